@@ -1,0 +1,570 @@
+//! The localization database: a directory the vehicle memory-maps and opens in milliseconds.
+//!
+//! Files (all little-endian, fixed-size records, see ARCHITECTURE.md):
+//! - `manifest.json`: format name and version, checksum of itself, origin, camera, grid, features,
+//!   counts, and the size and SHA-256 of every other file;
+//! - `poses.bin`: per view `[x, y, z, heading_deg, tilt_deg, roll_deg]` as f64 (ENU metres);
+//! - `global.bin`: per view the global descriptor, f32 x `global_dim`;
+//! - `kp_offsets.bin`: `views + 1` u64 prefix sums into the keypoint arrays;
+//! - `keypoints.bin`: per keypoint a [`KeypointRecord`] (2D pixel, 3D ENU point, score);
+//! - `descriptors.bin`: per keypoint `desc_bytes` bytes (f16, u8 or packed bits);
+//! - `codebook.bin` (VLAD only): `k x dim` f32 centroids.
+//!
+//! Writing is atomic: files go to a temporary directory that is renamed into place only after the
+//! manifest (written last) is synced, so an interrupted build never leaves a database that looks valid.
+//! Databases are never rewritten in place (a mapped file truncated under a reader gives SIGBUS).
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use bytemuck::{Pod, Zeroable};
+use memmap2::Mmap;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::camera::{Camera, Pose};
+use crate::features::{DescEncoding, Descriptors, FeatureConfig};
+use crate::geodesy::Geodetic;
+use crate::onnx::hex;
+use crate::vlad::Codebook;
+use crate::Error;
+
+/// Format name in the manifest.
+pub const FORMAT: &str = "geoloc-db";
+/// Format version this code reads and writes.
+pub const VERSION: u32 = 1;
+
+/// One stored keypoint: pixel position in the rendered view and the ENU point it sees.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct KeypointRecord {
+    pub u: f32,
+    pub v: f32,
+    pub x: f32,
+    pub y: f32,
+    pub z: f32,
+    pub score: f32,
+}
+
+/// Size and checksum of one file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileEntry {
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+/// Which slice of the full pose list a database holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardInfo {
+    pub index: usize,
+    pub count: usize,
+    /// Index of the first pose of this shard in the full list.
+    pub first_pose: usize,
+    pub poses_total: usize,
+}
+
+/// The pose grid the database was built from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GridInfo {
+    pub spacing_m: f64,
+    pub altitudes_agl_m: Vec<f64>,
+    pub tilts_deg: Vec<f64>,
+    pub heading_step_deg: f64,
+    /// Search area as a lat/lon polygon.
+    pub area: Vec<[f64; 2]>,
+    /// Hash of everything that determines the pose list and the descriptors (map, camera, grid, features).
+    pub build_hash: String,
+}
+
+/// Descriptor layout and backends.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeatureInfo {
+    pub config: FeatureConfig,
+    pub desc_encoding: DescEncoding,
+    /// Elements per descriptor (bytes for bits).
+    pub desc_dim: usize,
+    pub global_dim: usize,
+    /// SHA-256 of the model files used, by file name.
+    pub model_sha256: std::collections::BTreeMap<String, String>,
+}
+
+/// The manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format: String,
+    pub version: u32,
+    /// Identity of this database's content (hash of the file checksums and the build hash).
+    pub db_id: String,
+    pub created_by: String,
+    pub origin: Geodetic,
+    pub camera: Camera,
+    pub grid: GridInfo,
+    pub shard: ShardInfo,
+    pub features: FeatureInfo,
+    pub views: usize,
+    pub keypoints: usize,
+    pub map_source: String,
+    pub files: std::collections::BTreeMap<String, FileEntry>,
+    /// SHA-256 of the manifest serialised without this field.
+    #[serde(default)]
+    pub checksum: String,
+}
+
+fn db_err(path: &Path, msg: impl std::fmt::Display) -> Error {
+    Error::Database {
+        path: path.to_path_buf(),
+        msg: msg.to_string(),
+    }
+}
+
+fn manifest_checksum(m: &Manifest) -> Result<String, Error> {
+    let mut v = serde_json::to_value(m).map_err(|e| Error::Config(e.to_string()))?;
+    if let Some(o) = v.as_object_mut() {
+        o.remove("checksum");
+    }
+    Ok(hex(&Sha256::digest(v.to_string().as_bytes())))
+}
+
+/// Bytes per stored descriptor.
+pub fn desc_bytes(enc: DescEncoding, dim: usize) -> usize {
+    match enc {
+        DescEncoding::F16 => dim * 2,
+        DescEncoding::U8 | DescEncoding::Bits => dim,
+    }
+}
+
+/// Encodes descriptors for storage.
+pub fn encode_descriptors(d: &Descriptors, enc: DescEncoding) -> Result<Vec<u8>, Error> {
+    match (d, enc) {
+        (Descriptors::Float { data, .. }, DescEncoding::F16) => {
+            let h: Vec<half::f16> = data.iter().map(|&x| half::f16::from_f32(x)).collect();
+            Ok(bytemuck::cast_slice(&h).to_vec())
+        }
+        (Descriptors::Float { data, .. }, DescEncoding::U8) => Ok(data
+            .iter()
+            .map(|&x| x.round().clamp(0.0, 255.0) as u8)
+            .collect()),
+        (Descriptors::Binary { data, .. }, DescEncoding::Bits) => Ok(data.clone()),
+        _ => Err(Error::Backend(format!(
+            "descriptors cannot be stored as {enc:?}"
+        ))),
+    }
+}
+
+/// Decodes stored descriptors.
+pub fn decode_descriptors(bytes: &[u8], enc: DescEncoding, dim: usize) -> Descriptors {
+    match enc {
+        DescEncoding::F16 => {
+            let data = bytes
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect();
+            Descriptors::Float { dim, data }
+        }
+        DescEncoding::U8 => Descriptors::Float {
+            dim,
+            data: bytes.iter().map(|&b| b as f32).collect(),
+        },
+        DescEncoding::Bits => Descriptors::Binary {
+            bytes: dim,
+            data: bytes.to_vec(),
+        },
+    }
+}
+
+/// One view ready to store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewRecord {
+    pub pose: Pose,
+    pub global: Vec<f32>,
+    pub keypoints: Vec<KeypointRecord>,
+    /// Encoded descriptors, `keypoints.len() * desc_bytes`.
+    pub descriptors: Vec<u8>,
+}
+
+struct HashedFile {
+    name: &'static str,
+    w: BufWriter<File>,
+    h: Sha256,
+    bytes: u64,
+}
+
+impl HashedFile {
+    fn create(dir: &Path, name: &'static str) -> Result<Self, Error> {
+        let p = dir.join(name);
+        let f = File::create(&p).map_err(|e| Error::io(&p, e))?;
+        Ok(Self {
+            name,
+            w: BufWriter::with_capacity(1 << 20, f),
+            h: Sha256::new(),
+            bytes: 0,
+        })
+    }
+    fn write(&mut self, dir: &Path, b: &[u8]) -> Result<(), Error> {
+        self.h.update(b);
+        self.bytes += b.len() as u64;
+        self.w
+            .write_all(b)
+            .map_err(|e| Error::io(dir.join(self.name), e))
+    }
+    fn finish(self, dir: &Path) -> Result<(&'static str, FileEntry), Error> {
+        let p = dir.join(self.name);
+        let f = self
+            .w
+            .into_inner()
+            .map_err(|e| Error::io(&p, e.into_error()))?;
+        f.sync_all().map_err(|e| Error::io(&p, e))?;
+        Ok((
+            self.name,
+            FileEntry {
+                bytes: self.bytes,
+                sha256: hex(&self.h.finalize()),
+            },
+        ))
+    }
+}
+
+/// Streams views into a new database directory, atomically published by [`DbWriter::finish`].
+pub struct DbWriter {
+    out: PathBuf,
+    tmp: PathBuf,
+    poses: HashedFile,
+    global: HashedFile,
+    offsets: HashedFile,
+    kps: HashedFile,
+    desc: HashedFile,
+    views: usize,
+    keypoints: u64,
+    global_dim: usize,
+    desc_bytes: usize,
+}
+
+impl DbWriter {
+    /// Starts a database that will appear at `out`; `out` must not exist.
+    pub fn create(out: &Path, global_dim: usize, desc_bytes: usize) -> Result<Self, Error> {
+        if out.exists() {
+            return Err(db_err(
+                out,
+                "already exists; choose another --out or remove it",
+            ));
+        }
+        let name = out
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_else(|| "db".into());
+        let tmp = out.with_file_name(format!(".{name}.writing"));
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        }
+        std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let mut w = Self {
+            out: out.to_path_buf(),
+            poses: HashedFile::create(&tmp, "poses.bin")?,
+            global: HashedFile::create(&tmp, "global.bin")?,
+            offsets: HashedFile::create(&tmp, "kp_offsets.bin")?,
+            kps: HashedFile::create(&tmp, "keypoints.bin")?,
+            desc: HashedFile::create(&tmp, "descriptors.bin")?,
+            tmp,
+            views: 0,
+            keypoints: 0,
+            global_dim,
+            desc_bytes,
+        };
+        let t = w.tmp.clone();
+        w.offsets.write(&t, &0u64.to_le_bytes())?;
+        Ok(w)
+    }
+
+    /// Appends one view.
+    pub fn push(&mut self, v: &ViewRecord) -> Result<(), Error> {
+        if v.global.len() != self.global_dim {
+            return Err(Error::Backend(format!(
+                "global descriptor has {} values, expected {}",
+                v.global.len(),
+                self.global_dim
+            )));
+        }
+        if v.descriptors.len() != v.keypoints.len() * self.desc_bytes {
+            return Err(Error::Backend(
+                "descriptor bytes do not match the keypoint count".into(),
+            ));
+        }
+        let t = self.tmp.clone();
+        let p = &v.pose;
+        let pose = [
+            p.position[0],
+            p.position[1],
+            p.position[2],
+            p.heading_deg,
+            p.tilt_deg,
+            p.roll_deg,
+        ];
+        self.poses.write(&t, bytemuck::cast_slice(&pose))?;
+        self.global.write(&t, bytemuck::cast_slice(&v.global))?;
+        self.kps.write(&t, bytemuck::cast_slice(&v.keypoints))?;
+        self.desc.write(&t, &v.descriptors)?;
+        self.keypoints += v.keypoints.len() as u64;
+        self.offsets.write(&t, &self.keypoints.to_le_bytes())?;
+        self.views += 1;
+        Ok(())
+    }
+
+    /// Writes the codebook, the manifest, and publishes the directory. `manifest.files`, counts,
+    /// `db_id` and `checksum` are filled in here.
+    pub fn finish(
+        self,
+        mut manifest: Manifest,
+        codebook: Option<&Codebook>,
+    ) -> Result<Manifest, Error> {
+        let t = self.tmp.clone();
+        let mut files = std::collections::BTreeMap::new();
+        for f in [self.poses, self.global, self.offsets, self.kps, self.desc] {
+            let (n, e) = f.finish(&t)?;
+            files.insert(n.to_string(), e);
+        }
+        if let Some(cb) = codebook {
+            let mut f = HashedFile::create(&t, "codebook.bin")?;
+            f.write(&t, bytemuck::cast_slice(&cb.centroids))?;
+            let (n, e) = f.finish(&t)?;
+            files.insert(n.to_string(), e);
+        }
+        manifest.format = FORMAT.into();
+        manifest.version = VERSION;
+        manifest.views = self.views;
+        manifest.keypoints = self.keypoints as usize;
+        let mut h = Sha256::new();
+        h.update(manifest.grid.build_hash.as_bytes());
+        for (n, e) in &files {
+            h.update(n.as_bytes());
+            h.update(e.sha256.as_bytes());
+        }
+        manifest.db_id = hex(&h.finalize())[..16].to_string();
+        manifest.files = files;
+        manifest.checksum = String::new();
+        manifest.checksum = manifest_checksum(&manifest)?;
+        let mp = t.join("manifest.json");
+        let text =
+            serde_json::to_string_pretty(&manifest).map_err(|e| Error::Config(e.to_string()))?;
+        let mut f = File::create(&mp).map_err(|e| Error::io(&mp, e))?;
+        f.write_all(text.as_bytes())
+            .map_err(|e| Error::io(&mp, e))?;
+        f.sync_all().map_err(|e| Error::io(&mp, e))?;
+        std::fs::rename(&t, &self.out).map_err(|e| Error::io(&self.out, e))?;
+        Ok(manifest)
+    }
+}
+
+/// An open, memory-mapped database.
+pub struct Database {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+    poses: Mmap,
+    global: Mmap,
+    offsets: Mmap,
+    kps: Mmap,
+    desc: Mmap,
+    codebook: Option<Codebook>,
+}
+
+fn map_file(dir: &Path, name: &str, entry: Option<&FileEntry>) -> Result<Mmap, Error> {
+    let p = dir.join(name);
+    let e = entry.ok_or_else(|| db_err(dir, format!("manifest does not list {name}")))?;
+    let f = File::open(&p).map_err(|e| db_err(dir, format!("{name}: {e}")))?;
+    let len = f.metadata().map_err(|e| Error::io(&p, e))?.len();
+    if len != e.bytes {
+        return Err(db_err(
+            dir,
+            format!(
+                "{name} has {len} bytes, the manifest says {} (truncated or altered)",
+                e.bytes
+            ),
+        ));
+    }
+    // SAFETY: database files are never modified in place (writers publish new directories by rename),
+    // so the mapping stays valid for the lifetime of `Database`.
+    unsafe { Mmap::map(&f) }.map_err(|e| Error::io(&p, e))
+}
+
+impl Database {
+    /// Opens and structurally checks a database (sizes, counts, offsets); see [`Database::verify`]
+    /// for the full checksum pass.
+    pub fn open(dir: &Path) -> Result<Self, Error> {
+        let mp = dir.join("manifest.json");
+        if !dir.is_dir() {
+            return Err(db_err(dir, "not a directory"));
+        }
+        let text = std::fs::read_to_string(&mp)
+            .map_err(|e| db_err(dir, format!("no readable manifest.json: {e}")))?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| db_err(dir, format!("manifest.json is not valid JSON: {e}")))?;
+        let fmt = v.get("format").and_then(|f| f.as_str()).unwrap_or("");
+        let ver = v.get("version").and_then(|f| f.as_u64()).unwrap_or(0);
+        if fmt != FORMAT {
+            return Err(db_err(
+                dir,
+                format!("not a geoloc database (format '{fmt}')"),
+            ));
+        }
+        if ver != VERSION as u64 {
+            return Err(db_err(dir, format!("database format version {ver}, this geoloc reads version {VERSION}: rebuild it")));
+        }
+        let manifest: Manifest =
+            serde_json::from_value(v).map_err(|e| db_err(dir, format!("manifest.json: {e}")))?;
+        if manifest_checksum(&manifest)? != manifest.checksum {
+            return Err(db_err(
+                dir,
+                "manifest checksum mismatch (the manifest was altered or corrupted)",
+            ));
+        }
+        let f = &manifest.files;
+        let poses = map_file(dir, "poses.bin", f.get("poses.bin"))?;
+        let global = map_file(dir, "global.bin", f.get("global.bin"))?;
+        let offsets = map_file(dir, "kp_offsets.bin", f.get("kp_offsets.bin"))?;
+        let kps = map_file(dir, "keypoints.bin", f.get("keypoints.bin"))?;
+        let desc = map_file(dir, "descriptors.bin", f.get("descriptors.bin"))?;
+        let n = manifest.views;
+        let fi = &manifest.features;
+        let db = desc_bytes(fi.desc_encoding, fi.desc_dim);
+        let k = manifest.keypoints;
+        let checks = [
+            (poses.len(), n * 48, "poses.bin"),
+            (global.len(), n * fi.global_dim * 4, "global.bin"),
+            (offsets.len(), (n + 1) * 8, "kp_offsets.bin"),
+            (
+                kps.len(),
+                k * std::mem::size_of::<KeypointRecord>(),
+                "keypoints.bin",
+            ),
+            (desc.len(), k * db, "descriptors.bin"),
+        ];
+        for (have, want, name) in checks {
+            if have != want {
+                return Err(db_err(
+                    dir,
+                    format!("{name} has {have} bytes, {want} expected from the counts"),
+                ));
+            }
+        }
+        let codebook = match f.get("codebook.bin") {
+            Some(_) => {
+                let m = map_file(dir, "codebook.bin", f.get("codebook.bin"))?;
+                let cent: Vec<f32> = m
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect();
+                let kk = fi.config.vlad_clusters;
+                if kk == 0 || cent.len() % kk != 0 {
+                    return Err(db_err(
+                        dir,
+                        "codebook.bin does not hold vlad_clusters centroids",
+                    ));
+                }
+                Some(Codebook {
+                    k: kk,
+                    dim: cent.len() / kk,
+                    centroids: cent,
+                })
+            }
+            None => None,
+        };
+        let this = Self {
+            dir: dir.to_path_buf(),
+            manifest,
+            poses,
+            global,
+            offsets,
+            kps,
+            desc,
+            codebook,
+        };
+        let offs = this.offsets();
+        if offs.first() != Some(&0)
+            || offs.last() != Some(&(k as u64))
+            || offs.windows(2).any(|w| w[0] > w[1])
+        {
+            return Err(db_err(dir, "keypoint offsets are inconsistent"));
+        }
+        Ok(this)
+    }
+
+    /// Recomputes every file's SHA-256 against the manifest.
+    pub fn verify(&self) -> Result<(), Error> {
+        for (name, e) in &self.manifest.files {
+            let got = crate::onnx::file_sha256(&self.dir.join(name))?;
+            if got != e.sha256 {
+                return Err(db_err(
+                    &self.dir,
+                    format!("{name}: checksum mismatch (file corrupted)"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Number of views.
+    pub fn len(&self) -> usize {
+        self.manifest.views
+    }
+
+    /// Whether the database has no views.
+    pub fn is_empty(&self) -> bool {
+        self.manifest.views == 0
+    }
+
+    fn offsets(&self) -> &[u64] {
+        bytemuck::cast_slice(&self.offsets[..])
+    }
+
+    /// Pose of view `i`.
+    pub fn pose(&self, i: usize) -> Pose {
+        let p: &[f64] = bytemuck::cast_slice(&self.poses[i * 48..(i + 1) * 48]);
+        Pose {
+            position: [p[0], p[1], p[2]],
+            heading_deg: p[3],
+            tilt_deg: p[4],
+            roll_deg: p[5],
+        }
+    }
+
+    /// The global descriptor matrix, `views x global_dim`, row-major.
+    pub fn global_matrix(&self) -> &[f32] {
+        bytemuck::cast_slice(&self.global[..])
+    }
+
+    /// Keypoints of view `i`.
+    pub fn keypoints(&self, i: usize) -> &[KeypointRecord] {
+        let o = self.offsets();
+        let all: &[KeypointRecord] = bytemuck::cast_slice(&self.kps[..]);
+        &all[o[i] as usize..o[i + 1] as usize]
+    }
+
+    /// Raw stored descriptors of view `i`.
+    pub fn descriptor_bytes(&self, i: usize) -> &[u8] {
+        let o = self.offsets();
+        let fi = &self.manifest.features;
+        let b = desc_bytes(fi.desc_encoding, fi.desc_dim);
+        &self.desc[o[i] as usize * b..o[i + 1] as usize * b]
+    }
+
+    /// Decoded descriptors of view `i`.
+    pub fn descriptors(&self, i: usize) -> Descriptors {
+        let fi = &self.manifest.features;
+        decode_descriptors(self.descriptor_bytes(i), fi.desc_encoding, fi.desc_dim)
+    }
+
+    /// The VLAD codebook, for VLAD databases.
+    pub fn codebook(&self) -> Option<&Codebook> {
+        self.codebook.as_ref()
+    }
+
+    /// Total bytes of the database files.
+    pub fn total_bytes(&self) -> u64 {
+        self.manifest.files.values().map(|e| e.bytes).sum()
+    }
+}

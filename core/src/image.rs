@@ -1,0 +1,124 @@
+//! RGB images in memory and their conversion to and from OpenCV matrices and image files.
+
+use std::path::Path;
+
+use opencv::core::{Mat, Size, Vector};
+use opencv::prelude::*;
+use opencv::{imgcodecs, imgproc};
+
+use crate::Error;
+
+/// An 8-bit interleaved RGB image, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    /// Wraps interleaved RGB bytes; checks the length.
+    pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self, Error> {
+        if data.len() != width * height * 3 {
+            return Err(Error::Image(format!(
+                "{} bytes for a {width}x{height} RGB image",
+                data.len()
+            )));
+        }
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// A continuous 8UC3 matrix in RGB order (copied).
+    pub fn to_mat_rgb(&self) -> Result<Mat, Error> {
+        let flat = Mat::from_slice(&self.data)?;
+        let m = flat.reshape(3, self.height as i32)?;
+        Ok(m.try_clone()?)
+    }
+
+    /// An 8UC1 grey matrix.
+    pub fn to_gray(&self) -> Result<Mat, Error> {
+        let rgb = self.to_mat_rgb()?;
+        let mut g = Mat::default();
+        imgproc::cvt_color(&rgb, &mut g, imgproc::COLOR_RGB2GRAY, 0)?;
+        Ok(g)
+    }
+
+    /// From an 8UC3 matrix in BGR order (as OpenCV reads files).
+    pub fn from_mat_bgr(m: &Mat) -> Result<Self, Error> {
+        if m.typ() != opencv::core::CV_8UC3 {
+            return Err(Error::Image(format!(
+                "expected an 8-bit 3-channel image, got type {}",
+                m.typ()
+            )));
+        }
+        let mut rgb = Mat::default();
+        imgproc::cvt_color(m, &mut rgb, imgproc::COLOR_BGR2RGB, 0)?;
+        let rgb = if rgb.is_continuous() {
+            rgb
+        } else {
+            rgb.try_clone()?
+        };
+        Self::new(
+            m.cols() as usize,
+            m.rows() as usize,
+            rgb.data_bytes()?.to_vec(),
+        )
+    }
+
+    /// Reads a PNG/JPEG/... file; unreadable or empty files are errors.
+    pub fn read(path: &Path) -> Result<Self, Error> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        if bytes.is_empty() {
+            return Err(Error::Image(format!("{}: empty file", path.display())));
+        }
+        let buf = Vector::<u8>::from_slice(&bytes);
+        let m = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_COLOR)
+            .map_err(|e| Error::Image(format!("{}: cannot decode: {e}", path.display())))?;
+        if m.empty() {
+            return Err(Error::Image(format!(
+                "{}: not a readable image",
+                path.display()
+            )));
+        }
+        Self::from_mat_bgr(&m)
+    }
+
+    /// Writes the image (format from the extension: .png, .jpg, ...).
+    pub fn write(&self, path: &Path) -> Result<(), Error> {
+        let rgb = self.to_mat_rgb()?;
+        let mut bgr = Mat::default();
+        imgproc::cvt_color(&rgb, &mut bgr, imgproc::COLOR_RGB2BGR, 0)?;
+        let ok = imgcodecs::imwrite(path.to_string_lossy().as_ref(), &bgr, &Vector::new())?;
+        if !ok {
+            return Err(Error::Image(format!("cannot write {}", path.display())));
+        }
+        Ok(())
+    }
+
+    /// Resized copy (area interpolation when shrinking, linear when enlarging).
+    pub fn resized(&self, width: usize, height: usize) -> Result<Self, Error> {
+        if width == self.width && height == self.height {
+            return Ok(self.clone());
+        }
+        let src = self.to_mat_rgb()?;
+        let mut dst = Mat::default();
+        let interp = if width < self.width {
+            imgproc::INTER_AREA
+        } else {
+            imgproc::INTER_LINEAR
+        };
+        imgproc::resize(
+            &src,
+            &mut dst,
+            Size::new(width as i32, height as i32),
+            0.0,
+            0.0,
+            interp,
+        )?;
+        Self::new(width, height, dst.data_bytes()?.to_vec())
+    }
+}

@@ -1,0 +1,17 @@
+//! Domain library of the geoloc system, shared by the offline database builder and the onboard services:
+//! camera model, geodesy, map reading, rendering, feature backends and the database format.
+
+pub mod camera;
+pub mod error;
+pub mod geodesy;
+pub mod map;
+pub mod maploader;
+pub mod render;
+pub mod synth;
+
+pub use error::Error;
+pub mod db;
+pub mod features;
+pub mod image;
+pub mod onnx;
+pub mod vlad;

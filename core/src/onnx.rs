@@ -1,0 +1,353 @@
+//! ONNX Runtime backends (XFeat and ALIKED local features, EfficientNet-GeM global descriptor) and the
+//! loading of the ONNX Runtime shared library.
+//!
+//! The library is found, in order, at `ORT_DYLIB_PATH`, at the path given by configuration
+//! ([`set_runtime_path`]), or in the project-local virtualenv `.venv` that `scripts/setup.sh` creates
+//! (searched upwards from the working directory and from the executable). Models are checked against
+//! the contract in `models/MANIFEST.md` when they load; a model that does not fit is refused.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, OnceLock};
+
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+use ort::value::TensorRef;
+
+use crate::features::{
+    l2_normalize, Descriptors, ImageDescriptor, LocalExtractor, LocalFeatures, LocalKind,
+};
+use crate::image::RgbImage;
+use crate::Error;
+
+static CONFIGURED: Mutex<Option<PathBuf>> = Mutex::new(None);
+static INIT: OnceLock<Result<(PathBuf, ort::environment::Environment), String>> = OnceLock::new();
+
+/// Sets the ONNX Runtime library path from configuration (used when `ORT_DYLIB_PATH` is not set).
+pub fn set_runtime_path(path: PathBuf) {
+    if let Ok(mut g) = CONFIGURED.lock() {
+        *g = Some(path);
+    }
+}
+
+fn find_in_venv(start: &Path) -> Option<PathBuf> {
+    for dir in start.ancestors() {
+        let lib = dir.join(".venv").join("lib");
+        let Ok(rd) = std::fs::read_dir(&lib) else {
+            continue;
+        };
+        for py in rd.flatten() {
+            let capi = py.path().join("site-packages/onnxruntime/capi");
+            let Ok(files) = std::fs::read_dir(&capi) else {
+                continue;
+            };
+            let mut libs: Vec<PathBuf> = files
+                .flatten()
+                .map(|f| f.path())
+                .filter(|p| {
+                    p.file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with("libonnxruntime.so"))
+                })
+                .collect();
+            libs.sort();
+            if let Some(l) = libs.pop() {
+                return Some(l);
+            }
+        }
+    }
+    None
+}
+
+/// Locates the ONNX Runtime shared library without loading it.
+pub fn locate_runtime() -> Result<PathBuf, Error> {
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+        let p = PathBuf::from(p);
+        return if p.exists() {
+            Ok(p)
+        } else {
+            Err(Error::Backend(format!(
+                "ORT_DYLIB_PATH points to {}, which does not exist",
+                p.display()
+            )))
+        };
+    }
+    if let Some(p) = CONFIGURED.lock().ok().and_then(|g| g.clone()) {
+        return if p.exists() {
+            Ok(p)
+        } else {
+            Err(Error::Backend(format!(
+                "the configured onnxruntime library {} does not exist",
+                p.display()
+            )))
+        };
+    }
+    let mut starts = vec![];
+    if let Ok(cwd) = std::env::current_dir() {
+        starts.push(cwd);
+    }
+    if let Some(exe_dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
+        starts.push(exe_dir);
+    }
+    starts.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
+    for s in starts {
+        if let Some(p) = find_in_venv(&s) {
+            return Ok(p);
+        }
+    }
+    Err(Error::Backend(
+        "the ONNX Runtime library (libonnxruntime.so) was not found: run scripts/setup.sh (it installs \
+         onnxruntime into .venv), or set ORT_DYLIB_PATH to the library"
+            .into(),
+    ))
+}
+
+/// Loads ONNX Runtime once per process; returns the library path and the environment.
+pub fn ensure_runtime() -> Result<(PathBuf, &'static ort::environment::Environment), Error> {
+    let r = INIT.get_or_init(|| {
+        let path = locate_runtime().map_err(|e| e.to_string())?;
+        let builder =
+            ort::init_from(&path).map_err(|e| format!("cannot load {}: {e}", path.display()))?;
+        let env = builder
+            .with_name("geoloc")
+            .build()
+            .map_err(|e| format!("ONNX Runtime environment: {e}"))?;
+        Ok((path, env))
+    });
+    match r {
+        Ok((p, env)) => Ok((p.clone(), env)),
+        Err(e) => Err(Error::Backend(e.clone())),
+    }
+}
+
+fn model_err(path: &Path, msg: impl std::fmt::Display) -> Error {
+    Error::Model {
+        path: path.to_path_buf(),
+        msg: msg.to_string(),
+    }
+}
+
+/// Opens a session and checks its input and output names.
+fn open_session(
+    path: &Path,
+    threads: usize,
+    inputs: &[&str],
+    outputs: &[&str],
+) -> Result<Session, Error> {
+    if !path.exists() {
+        return Err(model_err(path, "file does not exist"));
+    }
+    let (_, env) = ensure_runtime()?;
+    let session = Session::builder(env)
+        .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::Level3)?))
+        .and_then(|b| Ok(b.with_intra_threads(threads.max(1))?))
+        .and_then(|mut b| b.commit_from_file(path))
+        .map_err(|e| model_err(path, format!("ONNX Runtime cannot load it: {e}")))?;
+    let have_in: Vec<String> = session
+        .inputs()
+        .iter()
+        .map(|i| i.name().to_string())
+        .collect();
+    let have_out: Vec<String> = session
+        .outputs()
+        .iter()
+        .map(|o| o.name().to_string())
+        .collect();
+    for want in inputs {
+        if !have_in.iter().any(|h| h == want) {
+            return Err(model_err(
+                path,
+                format!("expected an input '{want}', the model has {have_in:?}"),
+            ));
+        }
+    }
+    if have_in.len() != inputs.len() {
+        return Err(model_err(
+            path,
+            format!("expected inputs {inputs:?}, the model has {have_in:?}"),
+        ));
+    }
+    for want in outputs {
+        if !have_out.iter().any(|h| h == want) {
+            return Err(model_err(
+                path,
+                format!("expected an output '{want}', the model has {have_out:?}"),
+            ));
+        }
+    }
+    Ok(session)
+}
+
+/// NCHW float tensor data in [0, 1] of an RGB image.
+fn nchw(img: &RgbImage) -> Vec<f32> {
+    let plane = img.width * img.height;
+    let mut out = vec![0f32; plane * 3];
+    for (i, px) in img.data.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            out[c * plane + i] = px[c] as f32 / 255.0;
+        }
+    }
+    out
+}
+
+/// XFeat or ALIKED through ONNX Runtime.
+pub struct OnnxExtractor {
+    session: Session,
+    kind: LocalKind,
+    path: PathBuf,
+    max_keypoints: usize,
+}
+
+impl OnnxExtractor {
+    /// Loads and checks the model.
+    pub fn new(
+        path: &Path,
+        kind: LocalKind,
+        max_keypoints: usize,
+        threads: usize,
+    ) -> Result<Self, Error> {
+        if !matches!(kind, LocalKind::Xfeat | LocalKind::Aliked) {
+            return Err(Error::Backend(format!("{kind:?} is not an ONNX extractor")));
+        }
+        let session = open_session(
+            path,
+            threads,
+            &["image"],
+            &["keypoints", "scores", "descriptors"],
+        )?;
+        Ok(Self {
+            session,
+            kind,
+            path: path.to_path_buf(),
+            max_keypoints,
+        })
+    }
+}
+
+impl LocalExtractor for OnnxExtractor {
+    fn extract(&mut self, img: &RgbImage, mask: Option<&[bool]>) -> Result<LocalFeatures, Error> {
+        // Both extractors need H and W multiples of 32.
+        let w32 = ((img.width as f64 / 32.0).round() as usize).max(1) * 32;
+        let h32 = ((img.height as f64 / 32.0).round() as usize).max(1) * 32;
+        let (sx, sy) = (
+            w32 as f32 / img.width as f32,
+            h32 as f32 / img.height as f32,
+        );
+        let resized = img.resized(w32, h32)?;
+        let data = nchw(&resized);
+        let input = TensorRef::from_array_view(([1usize, 3, h32, w32], data.as_slice()))
+            .map_err(|e| model_err(&self.path, e))?;
+        let outputs = self
+            .session
+            .run(ort::inputs!["image" => input])
+            .map_err(|e| model_err(&self.path, e))?;
+        let (ks, kp) = outputs["keypoints"]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| model_err(&self.path, e))?;
+        let (_, sc) = outputs["scores"]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| model_err(&self.path, e))?;
+        let (ds, de) = outputs["descriptors"]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| model_err(&self.path, e))?;
+        let n = sc.len();
+        let dim = *ds.last().unwrap_or(&0) as usize;
+        let expect_dim = self.kind.encoding().1;
+        if ks.len() != 2 || kp.len() != 2 * n || dim != expect_dim || de.len() != n * dim {
+            return Err(model_err(
+                &self.path,
+                format!("outputs do not fit the contract: keypoints {ks:?}, {n} scores, descriptors {ds:?} (want dim {expect_dim})"),
+            ));
+        }
+        let (mut keypoints, mut scores, mut desc) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0..n {
+            if sc[i] <= 0.0 {
+                continue; // XFeat padding rows
+            }
+            let x = (kp[2 * i] + 0.5) / sx - 0.5;
+            let y = (kp[2 * i + 1] + 0.5) / sy - 0.5;
+            if let Some(m) = mask {
+                let (xi, yi) = (x.round() as isize, y.round() as isize);
+                if xi < 0 || yi < 0 || xi as usize >= img.width || yi as usize >= img.height {
+                    continue;
+                }
+                if !m[yi as usize * img.width + xi as usize] {
+                    continue;
+                }
+            }
+            keypoints.push([x, y]);
+            scores.push(sc[i]);
+            desc.extend_from_slice(&de[i * dim..(i + 1) * dim]);
+            if keypoints.len() >= self.max_keypoints {
+                break;
+            }
+        }
+        Ok(LocalFeatures {
+            keypoints,
+            scores,
+            descriptors: Descriptors::Float { dim, data: desc },
+        })
+    }
+}
+
+/// EfficientNet-Lite0 + GeM global descriptor (1280-d).
+pub struct EffnetDescriptor {
+    session: Session,
+    path: PathBuf,
+}
+
+impl EffnetDescriptor {
+    /// Loads and checks the model.
+    pub fn new(path: &Path, threads: usize) -> Result<Self, Error> {
+        let session = open_session(path, threads, &["image"], &["descriptor"])?;
+        Ok(Self {
+            session,
+            path: path.to_path_buf(),
+        })
+    }
+}
+
+impl ImageDescriptor for EffnetDescriptor {
+    fn describe(&mut self, img: &RgbImage) -> Result<Vec<f32>, Error> {
+        let data = nchw(img);
+        let input =
+            TensorRef::from_array_view(([1usize, 3, img.height, img.width], data.as_slice()))
+                .map_err(|e| model_err(&self.path, e))?;
+        let outputs = self
+            .session
+            .run(ort::inputs!["image" => input])
+            .map_err(|e| model_err(&self.path, e))?;
+        let (_, d) = outputs["descriptor"]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| model_err(&self.path, e))?;
+        if d.is_empty() {
+            return Err(model_err(&self.path, "empty descriptor"));
+        }
+        let mut v = d.to_vec();
+        l2_normalize(&mut v);
+        Ok(v)
+    }
+}
+
+/// SHA-256 of a file, hex.
+pub fn file_sha256(path: &Path) -> Result<String, Error> {
+    use sha2::{Digest, Sha256};
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(|e| Error::io(path, e))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(hex(&h.finalize()))
+}
+
+/// Lower-case hex of bytes.
+pub fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}

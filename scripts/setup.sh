@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+#! Sets up a fresh Debian/Ubuntu machine for geoloc: system packages and a project-local ONNX Runtime.
+# Idempotent: re-running it only installs what is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+SUDO=""
+if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
+
+need_pkgs=()
+for p in libopencv-dev clang libclang-dev libgdal-dev pkg-config; do
+  dpkg -s "$p" >/dev/null 2>&1 || need_pkgs+=("$p")
+done
+if [ ${#need_pkgs[@]} -gt 0 ]; then
+  echo "setup: installing system packages: ${need_pkgs[*]}"
+  $SUDO apt-get update -q
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q --no-install-recommends "${need_pkgs[@]}"
+fi
+
+# ONNX Runtime shared library, from the PyPI wheel, into a project-local virtualenv (.venv).
+ORT_VERSION="${GEOLOC_ORT_VERSION:-1.31.1}"
+if [ ! -x .venv/bin/python ]; then
+  python3 -m venv .venv
+fi
+if ! .venv/bin/python -c "import onnxruntime, sys; sys.exit(0 if onnxruntime.__version__ == '$ORT_VERSION' else 1)" 2>/dev/null; then
+  echo "setup: installing onnxruntime==$ORT_VERSION into .venv"
+  .venv/bin/pip install -q "onnxruntime==$ORT_VERSION"
+fi
+lib=$(find .venv/lib -path '*onnxruntime/capi/libonnxruntime.so*' -type f | head -n 1)
+if [ -z "$lib" ]; then
+  echo "setup: libonnxruntime.so not found inside .venv after install" >&2
+  exit 1
+fi
+echo "setup: ONNX Runtime library: $lib"
