@@ -1,1 +1,301 @@
-fn main() {}
+//! `geoloc`: the user-facing command of the GPS-free drone localization system.
+//!
+//! Exit codes: 0 success, 2 bad input (config, maps, database), 1 other failures.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use geoloc_core::camera::Pose;
+use geoloc_core::db::Database;
+use geoloc_core::features::LocalKind;
+use geoloc_core::geodesy::Geodetic;
+use geoloc_core::image::RgbImage;
+use geoloc_core::render::{render, write_depth_exr, RenderOptions};
+use geoloc_db_builder::{build, config, load_map, AreaConfig, BuildError, BuildOptions};
+
+#[derive(Parser)]
+#[command(name = "geoloc", version, about = "GPS-free 6-DOF drone localization against a database rendered from orthophotos and DEMs")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Build a localization database for an area (render every candidate pose, extract features).
+    ///
+    /// The pose grid follows the published method: positions every `spacing_m` inside the search area,
+    /// times `altitudes_agl_m`, `tilts_deg` and headings every `heading_step_deg`. If `spacing_m` is
+    /// not given it defaults to the published rule, a quarter of the shorter side of the nadir ground
+    /// footprint at the lowest altitude (23.6 m for an 84 deg 640x480 camera at 70 m; the paper itself
+    /// flew 10 m there, so set it explicitly for a denser grid). Keep at least 50 % overlap of the
+    /// horizontal FOV between headings (30 deg for 84 deg).
+    BuildDb {
+        /// Area config (TOML). See README.md for the keys.
+        #[arg(long)]
+        config: PathBuf,
+        /// Output database directory (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue an interrupted build from its checkpoints (`OUT.partial`).
+        #[arg(long)]
+        resume: bool,
+        /// Build only slice I of N (e.g. `--shard 0/4`); join the slices with `merge-db`.
+        #[arg(long, value_parser = parse_shard)]
+        shard: Option<(usize, usize)>,
+    },
+    /// Join shard databases built with `--shard I/N` into one database.
+    MergeDb {
+        #[arg(long)]
+        out: PathBuf,
+        /// The shard databases, in any order.
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+    },
+    /// Show what a database holds (counts, size, bytes per view, backend, area) and verify its checksums.
+    DbInfo {
+        dir: PathBuf,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+        /// Skip the full checksum pass (structure and sizes are still checked).
+        #[arg(long)]
+        no_verify: bool,
+    },
+    /// Render one view of an area config's map: colour PNG and depth OpenEXR (camera-frame z, metres).
+    Render {
+        /// Area config (TOML); `--demo` uses the built-in synthetic area instead.
+        #[arg(long, required_unless_present = "demo")]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        demo: bool,
+        /// Camera latitude and longitude (default: the centre of the search area).
+        #[arg(long)]
+        lat: Option<f64>,
+        #[arg(long)]
+        lon: Option<f64>,
+        /// Altitude above the ground below the camera (m).
+        #[arg(long, default_value_t = 70.0)]
+        alt_agl: f64,
+        /// Degrees clockwise from north.
+        #[arg(long, default_value_t = 0.0)]
+        heading: f64,
+        /// Degrees below the horizon (90 = nadir).
+        #[arg(long, default_value_t = 45.0)]
+        tilt: f64,
+        #[arg(long, default_value_t = 0.0)]
+        roll: f64,
+        /// Output prefix: writes PREFIX.png and PREFIX_depth.exr.
+        #[arg(long, default_value = "view")]
+        out: PathBuf,
+    },
+    /// Run the built-in demo: synthetic area, database build, database check, sample views.
+    Demo {
+        /// Output folder.
+        #[arg(long, default_value = "demo-out")]
+        out: PathBuf,
+        /// Local features (sift or orb need no model files).
+        #[arg(long, default_value = "sift", value_parser = parse_local)]
+        features: LocalKind,
+    },
+}
+
+fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let (a, b) = s.split_once('/').ok_or("expected I/N, e.g. 0/4")?;
+    let i: usize = a.trim().parse().map_err(|_| "I must be a number")?;
+    let n: usize = b.trim().parse().map_err(|_| "N must be a number")?;
+    if n == 0 || i >= n {
+        return Err(format!("shard index {i} must be below the count {n}"));
+    }
+    Ok((i, n))
+}
+
+fn parse_local(s: &str) -> Result<LocalKind, String> {
+    match s {
+        "sift" => Ok(LocalKind::Sift),
+        "orb" => Ok(LocalKind::Orb),
+        "xfeat" => Ok(LocalKind::Xfeat),
+        "aliked" => Ok(LocalKind::Aliked),
+        _ => Err(format!("unknown local features '{s}' (sift, orb, xfeat, aliked)")),
+    }
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+fn main() -> ExitCode {
+    init_tracing();
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            let input = e.chain().any(|c| {
+                c.downcast_ref::<BuildError>().is_some_and(|b| !matches!(b, BuildError::Core(geoloc_core::Error::Io { .. })))
+                    || c.downcast_ref::<geoloc_core::Error>().is_some_and(|g| !matches!(g, geoloc_core::Error::Io { .. }))
+            });
+            ExitCode::from(if input { 2 } else { 1 })
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::BuildDb { config, out, resume, shard } => {
+            let cfg = AreaConfig::from_file(&config)?;
+            let r = build(&cfg, &BuildOptions { out: out.clone(), resume, shard, progress: true })?;
+            print_build(&r);
+            Ok(())
+        }
+        Cmd::MergeDb { out, shards } => {
+            let m = geoloc_db_builder::merge::merge(&shards, &out)?;
+            println!("merged {} shards into {}: {} views", shards.len(), out.display(), m.views);
+            Ok(())
+        }
+        Cmd::DbInfo { dir, json, no_verify } => db_info(&dir, json, !no_verify),
+        Cmd::Render { config, demo, lat, lon, alt_agl, heading, tilt, roll, out } => {
+            let cfg = match (demo, config) {
+                (true, _) => config::demo_config(LocalKind::Sift),
+                (false, Some(p)) => AreaConfig::from_file(&p)?,
+                (false, None) => bail!("give --config or --demo"),
+            };
+            render_one(&cfg, lat, lon, alt_agl, heading, tilt, roll, &out)
+        }
+        Cmd::Demo { out, features } => demo(&out, features),
+    }
+}
+
+fn print_build(r: &geoloc_db_builder::BuildReport) {
+    let m = &r.manifest;
+    println!(
+        "built {} views ({} new, {} resumed) of {} poses in {:.1} s (render {:.1} s, features {:.1} s CPU-summed per stage)",
+        m.views, r.views_built, r.views_resumed, r.poses_total, r.seconds_total, r.seconds_render, r.seconds_features
+    );
+    let bytes: u64 = m.files.values().map(|e| e.bytes).sum();
+    println!(
+        "database: {} keypoints, {:.2} MB, {:.1} KB per view, id {}",
+        m.keypoints,
+        bytes as f64 / 1e6,
+        bytes as f64 / m.views.max(1) as f64 / 1e3,
+        m.db_id
+    );
+}
+
+fn db_info(dir: &Path, json: bool, verify: bool) -> Result<()> {
+    let t = std::time::Instant::now();
+    let db = Database::open(dir)?;
+    let open_ms = t.elapsed().as_secs_f64() * 1e3;
+    if verify {
+        db.verify()?;
+    }
+    let m = &db.manifest;
+    let bytes = db.total_bytes();
+    let f = &m.features;
+    if json {
+        let v = serde_json::json!({
+            "views": m.views,
+            "keypoints": m.keypoints,
+            "bytes": bytes,
+            "bytes_per_view": bytes as f64 / m.views.max(1) as f64,
+            "keypoints_per_view": m.keypoints as f64 / m.views.max(1) as f64,
+            "local": f.config.local,
+            "global": f.config.global,
+            "desc_encoding": f.desc_encoding,
+            "desc_dim": f.desc_dim,
+            "global_dim": f.global_dim,
+            "models": f.model_sha256,
+            "origin": m.origin,
+            "camera": m.camera,
+            "area": m.grid.area,
+            "spacing_m": m.grid.spacing_m,
+            "altitudes_agl_m": m.grid.altitudes_agl_m,
+            "tilts_deg": m.grid.tilts_deg,
+            "heading_step_deg": m.grid.heading_step_deg,
+            "shard": m.shard,
+            "db_id": m.db_id,
+            "version": m.version,
+            "map_source": m.map_source,
+            "verified": verify,
+            "open_ms": open_ms,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("database   {} (format v{}, id {})", dir.display(), m.version, m.db_id);
+    println!("views      {} ({} keypoints, {:.0} per view)", m.views, m.keypoints, m.keypoints as f64 / m.views.max(1) as f64);
+    println!("size       {:.2} MB, {:.1} KB per view", bytes as f64 / 1e6, bytes as f64 / m.views.max(1) as f64 / 1e3);
+    println!(
+        "features   local {:?} ({}-d {:?}), global {:?} ({}-d)",
+        f.config.local, f.desc_dim, f.desc_encoding, f.config.global, f.global_dim
+    );
+    println!("camera     {}x{}, hfov {:.1} deg", m.camera.width, m.camera.height, m.camera.hfov_deg());
+    println!(
+        "grid       spacing {:.1} m, altitudes {:?} m AGL, tilts {:?} deg, heading step {:.1} deg",
+        m.grid.spacing_m, m.grid.altitudes_agl_m, m.grid.tilts_deg, m.grid.heading_step_deg
+    );
+    let (la, lo): (Vec<f64>, Vec<f64>) = m.grid.area.iter().map(|p| (p[0], p[1])).unzip();
+    let mn = |v: &[f64]| v.iter().copied().fold(f64::MAX, f64::min);
+    let mx = |v: &[f64]| v.iter().copied().fold(f64::MIN, f64::max);
+    println!("area       lat {:.6}..{:.6}, lon {:.6}..{:.6}", mn(&la), mx(&la), mn(&lo), mx(&lo));
+    println!("origin     {:.7}, {:.7}", m.origin.lat_deg, m.origin.lon_deg);
+    if m.shard.count > 1 {
+        println!("shard      {}/{} (poses {}.. of {})", m.shard.index, m.shard.count, m.shard.first_pose, m.shard.poses_total);
+    }
+    println!("map        {}", m.map_source);
+    println!("opened in  {open_ms:.2} ms{}", if verify { ", checksums verified" } else { "" });
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn render_one(cfg: &AreaConfig, lat: Option<f64>, lon: Option<f64>, alt_agl: f64, heading: f64, tilt: f64, roll: f64, out: &Path) -> Result<()> {
+    let cam = cfg.camera()?;
+    let map = load_map(cfg, &cam)?;
+    let poly = cfg.area_polygon();
+    let n = poly.len() as f64;
+    let lat = lat.unwrap_or(poly.iter().map(|p| p[0]).sum::<f64>() / n);
+    let lon = lon.unwrap_or(poly.iter().map(|p| p[1]).sum::<f64>() / n);
+    let e = map.frame.to_enu(Geodetic { lat_deg: lat, lon_deg: lon, alt_m: 0.0 });
+    let ground = map.ground_height(e[0], e[1], (alt_agl * 0.5).max(5.0)).context("no ground below that position (outside the DEM)")?;
+    let pose = Pose { position: [e[0], e[1], ground + alt_agl], heading_deg: heading, tilt_deg: tilt, roll_deg: roll };
+    let t = std::time::Instant::now();
+    let r = render(&map, &cam, &pose, &RenderOptions { max_range_m: cfg.render.max_range_m, ..RenderOptions::default() });
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let png = out.with_extension("png");
+    let exr = PathBuf::from(format!("{}_depth.exr", out.display()));
+    RgbImage::new(r.width, r.height, r.rgb.clone())?.write(&png)?;
+    write_depth_exr(&exr, &r)?;
+    println!(
+        "rendered {}x{} in {ms:.1} ms, {:.1} % valid -> {} and {}",
+        r.width,
+        r.height,
+        r.valid_fraction() * 100.0,
+        png.display(),
+        exr.display()
+    );
+    Ok(())
+}
+
+fn demo(out: &Path, features: LocalKind) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let cfg = config::demo_config(features);
+    let db = out.join("demo.db");
+    if db.exists() {
+        std::fs::remove_dir_all(&db).with_context(|| format!("removing the previous {}", db.display()))?;
+    }
+    let partial = out.join("demo.db.partial");
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial)?;
+    }
+    println!("demo: synthetic area (seed 1, 700 m square), {features:?} features, database in {}", db.display());
+    let r = build(&cfg, &BuildOptions { out: db.clone(), resume: false, shard: None, progress: true })?;
+    print_build(&r);
+    db_info(&db, false, true)?;
+    for (i, (h, t)) in [(0.0, 45.0), (120.0, 60.0), (0.0, 90.0)].iter().enumerate() {
+        render_one(&cfg, None, None, 70.0, *h, *t, 0.0, &out.join(format!("view{i}")))?;
+    }
+    Ok(())
+}

@@ -52,7 +52,7 @@ impl LocalKind {
         match self {
             LocalKind::Xfeat => 512,
             LocalKind::Aliked => 320,
-            LocalKind::Sift => 600,
+            LocalKind::Sift => 400,
             LocalKind::Orb => 1000,
         }
     }

@@ -1,0 +1,442 @@
+//! The build itself: map loading, pose grid, then per view render -> local features -> 3D points ->
+//! global descriptor, checkpointed in chunks and assembled into a database at the end.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use geoloc_core::camera::{Camera, Pose};
+use geoloc_core::db::{self, DbWriter, FeatureInfo, GridInfo, KeypointRecord, Manifest, ShardInfo, ViewRecord};
+use geoloc_core::features::{self, FeatureConfig, GlobalKind, LocalExtractor, LocalFeatures};
+use geoloc_core::geodesy::Geodetic;
+use geoloc_core::image::RgbImage;
+use geoloc_core::map::MapData;
+use geoloc_core::onnx::{file_sha256, hex, EffnetDescriptor};
+use geoloc_core::render::{back_project, render, RenderOptions, Rendered};
+use geoloc_core::synth::{generate, SynthParams};
+use geoloc_core::vlad::Codebook;
+use geoloc_core::{features::ImageDescriptor, maploader};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use sha2::{Digest, Sha256};
+
+use crate::chunk::{read_chunk, write_chunk};
+use crate::config::AreaConfig;
+use crate::grid::{make_grid, polygon_enu, PoseGrid};
+use crate::BuildError;
+
+const CHUNK: usize = 32;
+const CODEBOOK_VIEWS: usize = 96;
+const CODEBOOK_SAMPLES: usize = 60_000;
+
+/// How to run a build.
+#[derive(Debug, Clone, Default)]
+pub struct BuildOptions {
+    pub out: PathBuf,
+    pub resume: bool,
+    /// `(index, count)`: build only slice `index` of `count`.
+    pub shard: Option<(usize, usize)>,
+    pub progress: bool,
+}
+
+/// What a build did.
+#[derive(Debug, Clone)]
+pub struct BuildReport {
+    pub manifest: Manifest,
+    pub poses_total: usize,
+    pub views_built: usize,
+    pub views_resumed: usize,
+    pub seconds_total: f64,
+    pub seconds_render: f64,
+    pub seconds_features: f64,
+}
+
+/// Loads the map of a config: the synthetic area, or the GDAL rasters cropped to the search area plus
+/// the distance a camera of the grid can see.
+pub fn load_map(cfg: &AreaConfig, cam: &Camera) -> Result<MapData, BuildError> {
+    if let Some(s) = &cfg.map.synthetic {
+        return Ok(generate(&SynthParams {
+            seed: s.seed,
+            size_m: s.size_m,
+            origin: Geodetic { lat_deg: s.origin[0], lon_deg: s.origin[1], alt_m: 0.0 },
+            ..SynthParams::default()
+        }));
+    }
+    let (Some(o), Some(d)) = (&cfg.map.ortho, &cfg.map.dem) else {
+        return Err(BuildError::Config("[map] needs ortho and dem".into()));
+    };
+    let poly = cfg.area_polygon();
+    let (la0, lo0, la1, lo1) = poly.iter().fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
+        (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
+    });
+    let origin = ((la0 + la1) / 2.0, (lo0 + lo1) / 2.0);
+    let frame = geoloc_core::geodesy::EnuFrame::new(Geodetic { lat_deg: origin.0, lon_deg: origin.1, alt_m: 0.0 });
+    let pe = polygon_enu(&frame, &poly);
+    let (x0, y0, x1, y1) = pe.iter().fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
+        (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
+    });
+    let margin = visible_margin(cfg, cam);
+    let region = (x0 - margin, y0 - margin, x1 + margin, y1 + margin);
+    Ok(maploader::load_gdal(&cfg.resolve(o), &cfg.resolve(d), origin, region)?)
+}
+
+/// How far beyond the search area a camera of the grid can see (bounded by `max_range_m`).
+fn visible_margin(cfg: &AreaConfig, cam: &Camera) -> f64 {
+    let half_v = cam.vfov_deg() / 2.0;
+    let half_h = (cam.hfov_deg() / 2.0).to_radians();
+    let mut m: f64 = 0.0;
+    for &alt in &cfg.grid.altitudes_agl_m {
+        for &t in &cfg.grid.tilts_deg {
+            let top = t - half_v;
+            let d = if top <= 1.0 { cfg.render.max_range_m } else { alt / top.to_radians().tan() };
+            m = m.max(d / half_h.cos());
+        }
+    }
+    m.min(cfg.render.max_range_m) + 20.0
+}
+
+/// Usable-pixel mask: valid and with a valid 5x5 neighbourhood (keypoints on the map's edge would
+/// describe the black void, which a real camera never sees).
+fn keypoint_mask(r: &Rendered) -> Vec<bool> {
+    let (w, h) = (r.width, r.height);
+    let mut m = vec![false; w * h];
+    for v in 2..h.saturating_sub(2) {
+        for u in 2..w.saturating_sub(2) {
+            let mut ok = true;
+            'n: for dv in 0..5 {
+                for du in 0..5 {
+                    if !r.valid(u + du - 2, v + dv - 2) {
+                        ok = false;
+                        break 'n;
+                    }
+                }
+            }
+            m[v * w + u] = ok;
+        }
+    }
+    m
+}
+
+/// Keypoints with their 3D points from the depth map; drops those without depth.
+fn lift(cam: &Camera, pose: &Pose, r: &Rendered, f: &LocalFeatures) -> (Vec<KeypointRecord>, Vec<usize>) {
+    let (mut recs, mut keep) = (Vec::new(), Vec::new());
+    for (i, k) in f.keypoints.iter().enumerate() {
+        let Some(d) = r.depth_at(k[0] as f64, k[1] as f64) else { continue };
+        let p = back_project(cam, pose, k[0] as f64, k[1] as f64, d);
+        recs.push(KeypointRecord {
+            u: k[0],
+            v: k[1],
+            x: p[0] as f32,
+            y: p[1] as f32,
+            z: p[2] as f32,
+            score: f.scores[i],
+        });
+        keep.push(i);
+    }
+    (recs, keep)
+}
+
+struct Backends {
+    fc: FeatureConfig,
+    /// One shared extractor for ONNX backends (they use ONNX Runtime's own threads).
+    onnx_local: Option<Box<dyn LocalExtractor>>,
+    effnet: Option<EffnetDescriptor>,
+}
+
+impl Backends {
+    fn new(fc: &FeatureConfig) -> Result<Self, BuildError> {
+        let onnx_local = if features::parallel_extractors(fc.local) { None } else { Some(features::local_extractor(fc)?) };
+        let effnet = match (&fc.global, &fc.global_model) {
+            (GlobalKind::Effnet, Some(p)) => Some(EffnetDescriptor::new(p, fc.threads)?),
+            (GlobalKind::Effnet, None) => return Err(BuildError::Config("effnet needs a model".into())),
+            _ => None,
+        };
+        Ok(Self { fc: fc.clone(), onnx_local, effnet })
+    }
+
+    /// Local features of rendered views (parallel for OpenCV backends).
+    fn extract(&mut self, views: &[(Rendered, Vec<bool>)]) -> Result<Vec<LocalFeatures>, BuildError> {
+        let img = |r: &Rendered| RgbImage::new(r.width, r.height, r.rgb.clone());
+        if let Some(e) = self.onnx_local.as_mut() {
+            return views.iter().map(|(r, m)| Ok(e.extract(&img(r)?, Some(m))?)).collect();
+        }
+        let fc = self.fc.clone();
+        views
+            .par_iter()
+            .map_init(
+                || features::local_extractor(&fc),
+                |e, (r, m)| match e {
+                    Ok(e) => Ok(e.extract(&img(r)?, Some(m))?),
+                    Err(err) => Err(BuildError::Core(geoloc_core::Error::Backend(err.to_string()))),
+                },
+            )
+            .collect()
+    }
+}
+
+fn build_hash(cfg: &AreaConfig, fc: &FeatureConfig, cam: &Camera, map: &MapData, grid: &PoseGrid, models: &std::collections::BTreeMap<String, String>) -> String {
+    let mut h = Sha256::new();
+    h.update(format!("v{}", db::VERSION));
+    h.update(serde_json::to_string(&cfg.map).unwrap_or_default());
+    h.update(serde_json::to_string(&cfg.grid).unwrap_or_default());
+    h.update(serde_json::to_string(&cfg.render).unwrap_or_default());
+    h.update(serde_json::to_string(cam).unwrap_or_default());
+    let mut fc2 = fc.clone();
+    fc2.local_model = None;
+    fc2.global_model = None;
+    fc2.threads = 0;
+    h.update(serde_json::to_string(&fc2).unwrap_or_default());
+    h.update(serde_json::to_string(models).unwrap_or_default());
+    h.update(format!("{:?}", map.frame.origin));
+    h.update(grid.poses.len().to_le_bytes());
+    hex(&h.finalize())[..32].to_string()
+}
+
+fn bar(show: bool, len: u64, msg: &str) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} views, {per_sec}, eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    b.set_message(msg.to_string());
+    b
+}
+
+/// Runs a build (or one shard of it) into `opts.out`.
+pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, BuildError> {
+    let t0 = Instant::now();
+    let cam = cfg.camera()?;
+    let fc = cfg.feature_config()?;
+    if opts.out.exists() {
+        return Err(BuildError::State(format!("{} already exists; choose another --out or remove it", opts.out.display())));
+    }
+    let mut models = std::collections::BTreeMap::new();
+    for p in [&fc.local_model, &fc.global_model].into_iter().flatten() {
+        let name = p.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        models.insert(name, file_sha256(p)?);
+    }
+    // Load backends before the (possibly long) map step, so a bad model fails fast.
+    let mut backends = Backends::new(&fc)?;
+    let map = load_map(cfg, &cam)?;
+    let area = cfg.area_polygon();
+    let g = &cfg.grid;
+    let grid = make_grid(&map, &cam, &area, &g.altitudes_agl_m, &g.tilts_deg, g.heading_step_deg, g.spacing_m)?;
+    let total = grid.poses.len();
+    let (si, sn) = opts.shard.unwrap_or((0, 1));
+    if sn == 0 || si >= sn {
+        return Err(BuildError::Config(format!("--shard {si}/{sn}: the index must be below the count")));
+    }
+    let first = total * si / sn;
+    let last = total * (si + 1) / sn;
+    let (enc, desc_dim) = fc.local.encoding();
+    let dbytes = db::desc_bytes(enc, desc_dim);
+    let global_dim_est = match fc.global {
+        GlobalKind::Vlad => fc.vlad_clusters * if enc == features::DescEncoding::Bits { desc_dim * 8 } else { desc_dim },
+        GlobalKind::Effnet => 1280,
+    };
+    let per_view = 48 + 8 + global_dim_est * 4 + fc.max_keypoints * (24 + dbytes);
+    let hash = build_hash(cfg, &fc, &cam, &map, &grid, &models);
+    if opts.progress {
+        eprintln!(
+            "grid: {} positions ({:.1} m spacing{}) x {} altitudes x {} tilts x {} headings = {} poses{}",
+            grid.positions,
+            grid.spacing_m,
+            if g.spacing_m.is_none() { ", default rule" } else { "" },
+            g.altitudes_agl_m.len(),
+            g.tilts_deg.len(),
+            grid.headings.len(),
+            total,
+            if sn > 1 { format!(", this shard {si}/{sn}: poses {first}..{last}") } else { String::new() }
+        );
+        if grid.dropped_positions > 0 {
+            eprintln!("grid: {} positions dropped (no DEM ground below them)", grid.dropped_positions);
+        }
+        eprintln!(
+            "estimated database size: {:.1} MB (at most {:.1} KB per view: {} keypoints, {}-d {:?} global)",
+            (last - first) as f64 * per_view as f64 / 1e6,
+            per_view as f64 / 1e3,
+            fc.max_keypoints,
+            global_dim_est,
+            fc.global
+        );
+    }
+
+    // Work directory for checkpoints.
+    let name = opts.out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "db".into());
+    let work = opts.out.with_file_name(format!("{name}.partial"));
+    let stamp = work.join("build-hash");
+    if work.exists() {
+        if !opts.resume {
+            return Err(BuildError::State(format!(
+                "{} holds an interrupted build: pass --resume to continue it, or remove it",
+                work.display()
+            )));
+        }
+        let old = std::fs::read_to_string(&stamp).unwrap_or_default();
+        if old.trim() != format!("{hash} {si}/{sn}") {
+            return Err(BuildError::State(format!(
+                "{} belongs to a build with another config, map, models or shard: remove it to start afresh",
+                work.display()
+            )));
+        }
+    } else {
+        std::fs::create_dir_all(&work).map_err(|e| geoloc_core::Error::io(&work, e))?;
+        std::fs::write(&stamp, format!("{hash} {si}/{sn}")).map_err(|e| geoloc_core::Error::io(&stamp, e))?;
+    }
+
+    let ropts = RenderOptions { max_range_m: cfg.render.max_range_m, ..RenderOptions::default() };
+    let render_views = |poses: &[Pose]| -> Vec<(Rendered, Vec<bool>)> {
+        poses
+            .par_iter()
+            .map(|p| {
+                let r = render(&map, &cam, p, &ropts);
+                let m = keypoint_mask(&r);
+                (r, m)
+            })
+            .collect()
+    };
+    let (mut t_render, mut t_feat) = (0.0, 0.0);
+
+    // VLAD codebook from a fixed, shard-independent sample of the whole grid.
+    let codebook = if fc.global == GlobalKind::Vlad {
+        let cb_path = work.join("codebook.bin");
+        let existing = std::fs::read(&cb_path).ok().filter(|b| b.len() % 4 == 0 && !b.is_empty());
+        let cb = if let Some(b) = existing {
+            let c: Vec<f32> = b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            Codebook { k: fc.vlad_clusters, dim: c.len() / fc.vlad_clusters, centroids: c }
+        } else {
+            let step = (total / CODEBOOK_VIEWS).max(1);
+            let sample: Vec<Pose> = grid.poses.iter().step_by(step).take(CODEBOOK_VIEWS).copied().collect();
+            let pb = bar(opts.progress, sample.len() as u64, "codebook");
+            let mut rows = Vec::new();
+            let mut dim = 0;
+            for part in sample.chunks(CHUNK) {
+                let t = Instant::now();
+                let views = render_views(part);
+                t_render += t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                let feats = backends.extract(&views)?;
+                t_feat += t.elapsed().as_secs_f64();
+                let mut row = Vec::new();
+                for f in &feats {
+                    for i in 0..f.descriptors.len() {
+                        f.descriptors.row_f32(i, &mut row);
+                        dim = row.len();
+                        rows.extend_from_slice(&row);
+                    }
+                }
+                pb.inc(part.len() as u64);
+            }
+            pb.finish_and_clear();
+            let n = rows.len() / dim.max(1);
+            let stride = (n / CODEBOOK_SAMPLES).max(1);
+            let sampled: Vec<f32> = (0..n).step_by(stride).flat_map(|i| rows[i * dim..(i + 1) * dim].iter().copied()).collect();
+            let cb = Codebook::train(&sampled, dim, fc.vlad_clusters, 0x6765_6f6c).ok_or_else(|| {
+                BuildError::State(format!(
+                    "too few local features ({n}) in the sample views to train a {}-word VLAD codebook: \
+                     is the map textured, and does the camera see it?",
+                    fc.vlad_clusters
+                ))
+            })?;
+            let tmp = cb_path.with_extension("tmp");
+            std::fs::write(&tmp, bytemuck::cast_slice(&cb.centroids)).map_err(|e| geoloc_core::Error::io(&tmp, e))?;
+            std::fs::rename(&tmp, &cb_path).map_err(|e| geoloc_core::Error::io(&cb_path, e))?;
+            cb
+        };
+        Some(cb)
+    } else {
+        None
+    };
+
+    // Views, chunk by chunk.
+    let poses = &grid.poses[first..last];
+    let nchunks = poses.len().div_ceil(CHUNK);
+    let pb = bar(opts.progress, poses.len() as u64, "views");
+    let (mut built, mut resumed) = (0, 0);
+    let mut global_dim = None;
+    for c in 0..nchunks {
+        let path = work.join(format!("chunk-{c:06}.bin"));
+        let part = &poses[c * CHUNK..((c + 1) * CHUNK).min(poses.len())];
+        if let Some(v) = read_chunk(&path).filter(|v| v.len() == part.len() && v.iter().zip(part).all(|(a, b)| a.pose == *b)) {
+            resumed += v.len();
+            global_dim = v.first().map(|x| x.global.len()).or(global_dim);
+            pb.inc(part.len() as u64);
+            continue;
+        }
+        let t = Instant::now();
+        let views = render_views(part);
+        t_render += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let feats = backends.extract(&views)?;
+        let mut recs = Vec::with_capacity(part.len());
+        for ((pose, (r, _)), f) in part.iter().zip(&views).zip(&feats) {
+            let (kps, keep) = lift(&cam, pose, r, f);
+            let f = f.select(&keep);
+            let global = match (&codebook, backends.effnet.as_mut()) {
+                (Some(cb), _) => cb.aggregate(&f),
+                (None, Some(e)) => e.describe(&RgbImage::new(r.width, r.height, r.rgb.clone())?)?,
+                (None, None) => return Err(BuildError::State("no global backend".into())),
+            };
+            global_dim = Some(global.len());
+            recs.push(ViewRecord { pose: *pose, global, keypoints: kps, descriptors: db::encode_descriptors(&f.descriptors, enc)? });
+        }
+        t_feat += t.elapsed().as_secs_f64();
+        write_chunk(&path, &recs)?;
+        built += recs.len();
+        pb.inc(part.len() as u64);
+    }
+    pb.finish_and_clear();
+
+    // Assemble the database.
+    let global_dim = global_dim.unwrap_or(global_dim_est);
+    let mut w = DbWriter::create(&opts.out, global_dim, dbytes)?;
+    for c in 0..nchunks {
+        let path = work.join(format!("chunk-{c:06}.bin"));
+        let views = read_chunk(&path).ok_or_else(|| BuildError::State(format!("checkpoint {} vanished or is corrupt", path.display())))?;
+        for v in &views {
+            w.push(v)?;
+        }
+    }
+    let manifest = Manifest {
+        format: db::FORMAT.into(),
+        version: db::VERSION,
+        db_id: String::new(),
+        created_by: format!("geoloc {}", env!("CARGO_PKG_VERSION")),
+        origin: map.frame.origin,
+        camera: cam,
+        grid: GridInfo {
+            spacing_m: grid.spacing_m,
+            altitudes_agl_m: g.altitudes_agl_m.clone(),
+            tilts_deg: g.tilts_deg.clone(),
+            heading_step_deg: 360.0 / grid.headings.len() as f64,
+            area,
+            build_hash: hash,
+        },
+        shard: ShardInfo { index: si, count: sn, first_pose: first, poses_total: total },
+        features: FeatureInfo { config: fc.clone(), desc_encoding: enc, desc_dim, global_dim, model_sha256: models },
+        views: 0,
+        keypoints: 0,
+        map_source: map.source.clone(),
+        files: Default::default(),
+        checksum: String::new(),
+    };
+    let manifest = w.finish(manifest, codebook.as_ref())?;
+    std::fs::remove_dir_all(&work).map_err(|e| geoloc_core::Error::io(&work, e))?;
+    Ok(BuildReport {
+        manifest,
+        poses_total: total,
+        views_built: built,
+        views_resumed: resumed,
+        seconds_total: t0.elapsed().as_secs_f64(),
+        seconds_render: t_render,
+        seconds_features: t_feat,
+    })
+}
+
+/// Default output folder next to a config: `<config stem>.db`.
+pub fn default_out(config: &Path) -> PathBuf {
+    config.with_extension("db")
+}
