@@ -39,22 +39,19 @@ pub fn ecef_to_geodetic(p: [f64; 3]) -> Geodetic {
     let lon = y.atan2(x);
     let r = (x * x + y * y).sqrt();
     let mut lat = z.atan2(r * (1.0 - WGS84_E2));
-    let mut h = 0.0;
     for _ in 0..10 {
         let sl = lat.sin();
         let n = WGS84_A / (1.0 - WGS84_E2 * sl * sl).sqrt();
-        h = if lat.cos().abs() > 1e-9 {
-            r / lat.cos() - n
-        } else {
-            z.abs() - n * (1.0 - WGS84_E2)
-        };
-        let new_lat = z.atan2(r * (1.0 - WGS84_E2 * n / (n + h)));
-        if (new_lat - lat).abs() < 1e-14 {
+        let new_lat = (z + WGS84_E2 * n * sl).atan2(r);
+        if (new_lat - lat).abs() < 1e-15 {
             lat = new_lat;
             break;
         }
         lat = new_lat;
     }
+    let (sl, cl) = lat.sin_cos();
+    // Numerically stable everywhere, poles included.
+    let h = r * cl + z * sl - WGS84_A * (1.0 - WGS84_E2 * sl * sl).sqrt();
     Geodetic {
         lat_deg: lat.to_degrees(),
         lon_deg: lon.to_degrees(),
