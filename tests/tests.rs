@@ -1,1 +1,6 @@
-//! x
+//! End-to-end tests of the database builder and the `geoloc` command (one test binary).
+
+mod build_db;
+mod cli;
+mod maps;
+mod models;

@@ -16,7 +16,11 @@ use geoloc_core::render::{render, write_depth_exr, RenderOptions};
 use geoloc_db_builder::{build, config, load_map, AreaConfig, BuildError, BuildOptions};
 
 #[derive(Parser)]
-#[command(name = "geoloc", version, about = "GPS-free 6-DOF drone localization against a database rendered from orthophotos and DEMs")]
+#[command(
+    name = "geoloc",
+    version,
+    about = "GPS-free 6-DOF drone localization against a database rendered from orthophotos and DEMs"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -118,13 +122,19 @@ fn parse_local(s: &str) -> Result<LocalKind, String> {
         "orb" => Ok(LocalKind::Orb),
         "xfeat" => Ok(LocalKind::Xfeat),
         "aliked" => Ok(LocalKind::Aliked),
-        _ => Err(format!("unknown local features '{s}' (sift, orb, xfeat, aliked)")),
+        _ => Err(format!(
+            "unknown local features '{s}' (sift, orb, xfeat, aliked)"
+        )),
     }
 }
 
 fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
 }
 
 fn main() -> ExitCode {
@@ -135,8 +145,10 @@ fn main() -> ExitCode {
         Err(e) => {
             eprintln!("error: {e:#}");
             let input = e.chain().any(|c| {
-                c.downcast_ref::<BuildError>().is_some_and(|b| !matches!(b, BuildError::Core(geoloc_core::Error::Io { .. })))
-                    || c.downcast_ref::<geoloc_core::Error>().is_some_and(|g| !matches!(g, geoloc_core::Error::Io { .. }))
+                c.downcast_ref::<BuildError>()
+                    .is_some_and(|b| !matches!(b, BuildError::Core(geoloc_core::Error::Io { .. })))
+                    || c.downcast_ref::<geoloc_core::Error>()
+                        .is_some_and(|g| !matches!(g, geoloc_core::Error::Io { .. }))
             });
             ExitCode::from(if input { 2 } else { 1 })
         }
@@ -145,19 +157,51 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::BuildDb { config, out, resume, shard } => {
+        Cmd::BuildDb {
+            config,
+            out,
+            resume,
+            shard,
+        } => {
             let cfg = AreaConfig::from_file(&config)?;
-            let r = build(&cfg, &BuildOptions { out: out.clone(), resume, shard, progress: true })?;
+            let r = build(
+                &cfg,
+                &BuildOptions {
+                    out: out.clone(),
+                    resume,
+                    shard,
+                    progress: true,
+                },
+            )?;
             print_build(&r);
             Ok(())
         }
         Cmd::MergeDb { out, shards } => {
             let m = geoloc_db_builder::merge::merge(&shards, &out)?;
-            println!("merged {} shards into {}: {} views", shards.len(), out.display(), m.views);
+            println!(
+                "merged {} shards into {}: {} views",
+                shards.len(),
+                out.display(),
+                m.views
+            );
             Ok(())
         }
-        Cmd::DbInfo { dir, json, no_verify } => db_info(&dir, json, !no_verify),
-        Cmd::Render { config, demo, lat, lon, alt_agl, heading, tilt, roll, out } => {
+        Cmd::DbInfo {
+            dir,
+            json,
+            no_verify,
+        } => db_info(&dir, json, !no_verify),
+        Cmd::Render {
+            config,
+            demo,
+            lat,
+            lon,
+            alt_agl,
+            heading,
+            tilt,
+            roll,
+            out,
+        } => {
             let cfg = match (demo, config) {
                 (true, _) => config::demo_config(LocalKind::Sift),
                 (false, Some(p)) => AreaConfig::from_file(&p)?,
@@ -225,14 +269,33 @@ fn db_info(dir: &Path, json: bool, verify: bool) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
-    println!("database   {} (format v{}, id {})", dir.display(), m.version, m.db_id);
-    println!("views      {} ({} keypoints, {:.0} per view)", m.views, m.keypoints, m.keypoints as f64 / m.views.max(1) as f64);
-    println!("size       {:.2} MB, {:.1} KB per view", bytes as f64 / 1e6, bytes as f64 / m.views.max(1) as f64 / 1e3);
+    println!(
+        "database   {} (format v{}, id {})",
+        dir.display(),
+        m.version,
+        m.db_id
+    );
+    println!(
+        "views      {} ({} keypoints, {:.0} per view)",
+        m.views,
+        m.keypoints,
+        m.keypoints as f64 / m.views.max(1) as f64
+    );
+    println!(
+        "size       {:.2} MB, {:.1} KB per view",
+        bytes as f64 / 1e6,
+        bytes as f64 / m.views.max(1) as f64 / 1e3
+    );
     println!(
         "features   local {:?} ({}-d {:?}), global {:?} ({}-d)",
         f.config.local, f.desc_dim, f.desc_encoding, f.config.global, f.global_dim
     );
-    println!("camera     {}x{}, hfov {:.1} deg", m.camera.width, m.camera.height, m.camera.hfov_deg());
+    println!(
+        "camera     {}x{}, hfov {:.1} deg",
+        m.camera.width,
+        m.camera.height,
+        m.camera.hfov_deg()
+    );
     println!(
         "grid       spacing {:.1} m, altitudes {:?} m AGL, tilts {:?} deg, heading step {:.1} deg",
         m.grid.spacing_m, m.grid.altitudes_agl_m, m.grid.tilts_deg, m.grid.heading_step_deg
@@ -240,29 +303,72 @@ fn db_info(dir: &Path, json: bool, verify: bool) -> Result<()> {
     let (la, lo): (Vec<f64>, Vec<f64>) = m.grid.area.iter().map(|p| (p[0], p[1])).unzip();
     let mn = |v: &[f64]| v.iter().copied().fold(f64::MAX, f64::min);
     let mx = |v: &[f64]| v.iter().copied().fold(f64::MIN, f64::max);
-    println!("area       lat {:.6}..{:.6}, lon {:.6}..{:.6}", mn(&la), mx(&la), mn(&lo), mx(&lo));
-    println!("origin     {:.7}, {:.7}", m.origin.lat_deg, m.origin.lon_deg);
+    println!(
+        "area       lat {:.6}..{:.6}, lon {:.6}..{:.6}",
+        mn(&la),
+        mx(&la),
+        mn(&lo),
+        mx(&lo)
+    );
+    println!(
+        "origin     {:.7}, {:.7}",
+        m.origin.lat_deg, m.origin.lon_deg
+    );
     if m.shard.count > 1 {
-        println!("shard      {}/{} (poses {}.. of {})", m.shard.index, m.shard.count, m.shard.first_pose, m.shard.poses_total);
+        println!(
+            "shard      {}/{} (poses {}.. of {})",
+            m.shard.index, m.shard.count, m.shard.first_pose, m.shard.poses_total
+        );
     }
     println!("map        {}", m.map_source);
-    println!("opened in  {open_ms:.2} ms{}", if verify { ", checksums verified" } else { "" });
+    println!(
+        "opened in  {open_ms:.2} ms{}",
+        if verify { ", checksums verified" } else { "" }
+    );
     Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]
-fn render_one(cfg: &AreaConfig, lat: Option<f64>, lon: Option<f64>, alt_agl: f64, heading: f64, tilt: f64, roll: f64, out: &Path) -> Result<()> {
+fn render_one(
+    cfg: &AreaConfig,
+    lat: Option<f64>,
+    lon: Option<f64>,
+    alt_agl: f64,
+    heading: f64,
+    tilt: f64,
+    roll: f64,
+    out: &Path,
+) -> Result<()> {
     let cam = cfg.camera()?;
     let map = load_map(cfg, &cam)?;
     let poly = cfg.area_polygon();
     let n = poly.len() as f64;
     let lat = lat.unwrap_or(poly.iter().map(|p| p[0]).sum::<f64>() / n);
     let lon = lon.unwrap_or(poly.iter().map(|p| p[1]).sum::<f64>() / n);
-    let e = map.frame.to_enu(Geodetic { lat_deg: lat, lon_deg: lon, alt_m: 0.0 });
-    let ground = map.ground_height(e[0], e[1], (alt_agl * 0.5).max(5.0)).context("no ground below that position (outside the DEM)")?;
-    let pose = Pose { position: [e[0], e[1], ground + alt_agl], heading_deg: heading, tilt_deg: tilt, roll_deg: roll };
+    let e = map.frame.to_enu(Geodetic {
+        lat_deg: lat,
+        lon_deg: lon,
+        alt_m: 0.0,
+    });
+    let ground = map
+        .ground_height(e[0], e[1], (alt_agl * 0.5).max(5.0))
+        .context("no ground below that position (outside the DEM)")?;
+    let pose = Pose {
+        position: [e[0], e[1], ground + alt_agl],
+        heading_deg: heading,
+        tilt_deg: tilt,
+        roll_deg: roll,
+    };
     let t = std::time::Instant::now();
-    let r = render(&map, &cam, &pose, &RenderOptions { max_range_m: cfg.render.max_range_m, ..RenderOptions::default() });
+    let r = render(
+        &map,
+        &cam,
+        &pose,
+        &RenderOptions {
+            max_range_m: cfg.render.max_range_m,
+            ..RenderOptions::default()
+        },
+    );
     let ms = t.elapsed().as_secs_f64() * 1e3;
     let png = out.with_extension("png");
     let exr = PathBuf::from(format!("{}_depth.exr", out.display()));
@@ -284,18 +390,39 @@ fn demo(out: &Path, features: LocalKind) -> Result<()> {
     let cfg = config::demo_config(features);
     let db = out.join("demo.db");
     if db.exists() {
-        std::fs::remove_dir_all(&db).with_context(|| format!("removing the previous {}", db.display()))?;
+        std::fs::remove_dir_all(&db)
+            .with_context(|| format!("removing the previous {}", db.display()))?;
     }
     let partial = out.join("demo.db.partial");
     if partial.exists() {
         std::fs::remove_dir_all(&partial)?;
     }
-    println!("demo: synthetic area (seed 1, 700 m square), {features:?} features, database in {}", db.display());
-    let r = build(&cfg, &BuildOptions { out: db.clone(), resume: false, shard: None, progress: true })?;
+    println!(
+        "demo: synthetic area (seed 1, 700 m square), {features:?} features, database in {}",
+        db.display()
+    );
+    let r = build(
+        &cfg,
+        &BuildOptions {
+            out: db.clone(),
+            resume: false,
+            shard: None,
+            progress: true,
+        },
+    )?;
     print_build(&r);
     db_info(&db, false, true)?;
     for (i, (h, t)) in [(0.0, 45.0), (120.0, 60.0), (0.0, 90.0)].iter().enumerate() {
-        render_one(&cfg, None, None, 70.0, *h, *t, 0.0, &out.join(format!("view{i}")))?;
+        render_one(
+            &cfg,
+            None,
+            None,
+            70.0,
+            *h,
+            *t,
+            0.0,
+            &out.join(format!("view{i}")),
+        )?;
     }
     Ok(())
 }

@@ -359,20 +359,44 @@ mod tests {
                 terrain.data[r * (tn - 1) + c] = height(x, y);
             }
         }
-        MapData { frame: EnuFrame::new(Geodetic { lat_deg: 45.0, lon_deg: 7.0, alt_m: 0.0 }), terrain, texture, source: "test".into() }
+        MapData {
+            frame: EnuFrame::new(Geodetic {
+                lat_deg: 45.0,
+                lon_deg: 7.0,
+                alt_m: 0.0,
+            }),
+            terrain,
+            texture,
+            source: "test".into(),
+        }
     }
 
     #[test]
     fn flat_plane_renders_to_the_homography_warped_ortho() {
         let map = textured_map(|_, _| 10.0);
         let cam = Camera::from_hfov(320, 240, 60.0).expect("camera");
-        let pose = Pose { position: [3.0, -7.0, 60.0], heading_deg: 25.0, tilt_deg: 60.0, roll_deg: 4.0 };
+        let pose = Pose {
+            position: [3.0, -7.0, 60.0],
+            heading_deg: 25.0,
+            tilt_deg: 60.0,
+            roll_deg: 4.0,
+        };
         let r = render(&map, &cam, &pose, &RenderOptions::default());
         // Homography from texture pixel (col, row_from_top) to image pixel.
         let t = &map.texture;
         let n = t.height as f64;
         // world (x, y, 10) = (x0 + (c + 0.5) res, y0 + (n - 1 - rt + 0.5) res, 10)
-        let a = nalgebra::Matrix3::new(t.res, 0.0, t.x0 + 0.5 * t.res, 0.0, -t.res, t.y0 + (n - 0.5) * t.res, 0.0, 0.0, 1.0);
+        let a = nalgebra::Matrix3::new(
+            t.res,
+            0.0,
+            t.x0 + 0.5 * t.res,
+            0.0,
+            -t.res,
+            t.y0 + (n - 0.5) * t.res,
+            0.0,
+            0.0,
+            1.0,
+        );
         let rcw = pose.r_cam_from_world();
         let cpos = Vector3::from(pose.position);
         // p_cam = R (X - C), X = (x, y, 10): columns for x, y, 1.
@@ -392,11 +416,23 @@ mod tests {
         }
         let src = Mat::from_slice(&img).expect("mat");
         let src = src.reshape(3, t.height as i32).expect("reshape");
-        let hm = Mat::from_slice_2d(&[[h[(0, 0)], h[(0, 1)], h[(0, 2)]], [h[(1, 0)], h[(1, 1)], h[(1, 2)]], [h[(2, 0)], h[(2, 1)], h[(2, 2)]]])
-            .expect("H");
+        let hm = Mat::from_slice_2d(&[
+            [h[(0, 0)], h[(0, 1)], h[(0, 2)]],
+            [h[(1, 0)], h[(1, 1)], h[(1, 2)]],
+            [h[(2, 0)], h[(2, 1)], h[(2, 2)]],
+        ])
+        .expect("H");
         let mut dst = Mat::default();
-        opencv::imgproc::warp_perspective(&src, &mut dst, &hm, Size::new(320, 240), opencv::imgproc::INTER_LINEAR, opencv::core::BORDER_CONSTANT, Scalar::all(0.0))
-            .expect("warp");
+        opencv::imgproc::warp_perspective(
+            &src,
+            &mut dst,
+            &hm,
+            Size::new(320, 240),
+            opencv::imgproc::INTER_LINEAR,
+            opencv::core::BORDER_CONSTANT,
+            Scalar::all(0.0),
+        )
+        .expect("warp");
         let warped = dst.data_bytes().expect("bytes");
         let (mut sum, mut n_px, mut worst) = (0.0, 0usize, 0i32);
         for v in 0..240 {
@@ -433,7 +469,12 @@ mod tests {
                 let c = t.sample_rgb(x, y).expect("inside");
                 for k in 0..3 {
                     let d = (r.rgb[(v * 320 + u) * 3 + k] as f64 - c[k] as f64).abs();
-                    assert!(d <= 0.5 + 1e-3, "pixel ({u},{v}) channel {k}: {} vs {}", r.rgb[(v * 320 + u) * 3 + k], c[k]);
+                    assert!(
+                        d <= 0.5 + 1e-3,
+                        "pixel ({u},{v}) channel {k}: {} vs {}",
+                        r.rgb[(v * 320 + u) * 3 + k],
+                        c[k]
+                    );
                 }
             }
         }
@@ -442,9 +483,20 @@ mod tests {
     #[test]
     fn depth_of_plane_and_box_are_analytic_and_back_project_to_their_colour() {
         // A 40 m x 40 m box of height 25 m on a plane at 5 m.
-        let map = textured_map(|x, y| if x.abs() < 20.0 && y.abs() < 20.0 { 30.0 } else { 5.0 });
+        let map = textured_map(|x, y| {
+            if x.abs() < 20.0 && y.abs() < 20.0 {
+                30.0
+            } else {
+                5.0
+            }
+        });
         let cam = Camera::from_hfov(200, 160, 70.0).expect("camera");
-        let nadir = Pose { position: [0.0, 0.0, 100.0], heading_deg: 0.0, tilt_deg: 90.0, roll_deg: 0.0 };
+        let nadir = Pose {
+            position: [0.0, 0.0, 100.0],
+            heading_deg: 0.0,
+            tilt_deg: 90.0,
+            roll_deg: 0.0,
+        };
         let r = render(&map, &cam, &nadir, &RenderOptions::default());
         // Centre pixel sees the roof: depth 70 m; a corner pixel sees the ground: depth 95 m.
         let dc = r.depth[80 * 200 + 100];
@@ -452,7 +504,12 @@ mod tests {
         let dg = r.depth[3 * 200 + 3];
         assert!((dg - 95.0).abs() < 1e-3, "ground depth {dg}");
         // Tilted view of the plane: depth equals the ray/plane intersection.
-        let tilted = Pose { position: [-150.0, 120.0, 80.0], heading_deg: 200.0, tilt_deg: 40.0, roll_deg: -3.0 };
+        let tilted = Pose {
+            position: [-150.0, 120.0, 80.0],
+            heading_deg: 200.0,
+            tilt_deg: 40.0,
+            roll_deg: -3.0,
+        };
         let r = render(&map, &cam, &tilted, &RenderOptions::default());
         let mut checked = 0;
         for v in (0..160).step_by(7) {
@@ -466,7 +523,10 @@ mod tests {
                 if p[0].abs() > 21.5 || p[1].abs() > 21.5 {
                     // On the ground plane z = 5 (away from the box's sloped walls).
                     let expect = (5.0 - tilted.position[2]) / ray.z;
-                    assert!((d as f64 - expect).abs() < 1e-3 * expect, "depth {d} vs {expect}");
+                    assert!(
+                        (d as f64 - expect).abs() < 1e-3 * expect,
+                        "depth {d} vs {expect}"
+                    );
                     assert!((p[2] - 5.0).abs() < 1e-3);
                 }
                 // The back-projected point is the one whose texture coloured the pixel.
@@ -479,7 +539,12 @@ mod tests {
         }
         assert!(checked > 300, "checked {checked}");
         // Looking above the horizon past the map: invalid pixels, not garbage.
-        let sky = Pose { position: [0.0, 0.0, 100.0], heading_deg: 0.0, tilt_deg: 1.0, roll_deg: 0.0 };
+        let sky = Pose {
+            position: [0.0, 0.0, 100.0],
+            heading_deg: 0.0,
+            tilt_deg: 1.0,
+            roll_deg: 0.0,
+        };
         let r = render(&map, &cam, &sky, &RenderOptions::default());
         assert!(!r.valid(100, 2), "the sky must be invalid");
         assert_eq!(&r.rgb[(2 * 200 + 100) * 3..][..3], &[0, 0, 0]);
@@ -487,7 +552,12 @@ mod tests {
 
     #[test]
     fn depth_exr_round_trips_bit_exactly() {
-        let r = Rendered { width: 3, height: 2, rgb: vec![0; 18], depth: vec![1.5, f32::NAN, 70.25, 1e-3, 123456.7, 0.0] };
+        let r = Rendered {
+            width: 3,
+            height: 2,
+            rgb: vec![0; 18],
+            depth: vec![1.5, f32::NAN, 70.25, 1e-3, 123456.7, 0.0],
+        };
         let dir = tempfile::tempdir().expect("tmp");
         let p = dir.path().join("d.exr");
         write_depth_exr(&p, &r).expect("write");

@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use geoloc_core::camera::{Camera, Pose};
-use geoloc_core::db::{self, DbWriter, FeatureInfo, GridInfo, KeypointRecord, Manifest, ShardInfo, ViewRecord};
+use geoloc_core::db::{
+    self, DbWriter, FeatureInfo, GridInfo, KeypointRecord, Manifest, ShardInfo, ViewRecord,
+};
 use geoloc_core::features::{self, FeatureConfig, GlobalKind, LocalExtractor, LocalFeatures};
 use geoloc_core::geodesy::Geodetic;
 use geoloc_core::image::RgbImage;
@@ -57,7 +59,11 @@ pub fn load_map(cfg: &AreaConfig, cam: &Camera) -> Result<MapData, BuildError> {
         return Ok(generate(&SynthParams {
             seed: s.seed,
             size_m: s.size_m,
-            origin: Geodetic { lat_deg: s.origin[0], lon_deg: s.origin[1], alt_m: 0.0 },
+            origin: Geodetic {
+                lat_deg: s.origin[0],
+                lon_deg: s.origin[1],
+                alt_m: 0.0,
+            },
             ..SynthParams::default()
         }));
     }
@@ -65,18 +71,31 @@ pub fn load_map(cfg: &AreaConfig, cam: &Camera) -> Result<MapData, BuildError> {
         return Err(BuildError::Config("[map] needs ortho and dem".into()));
     };
     let poly = cfg.area_polygon();
-    let (la0, lo0, la1, lo1) = poly.iter().fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
-        (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
-    });
+    let (la0, lo0, la1, lo1) = poly
+        .iter()
+        .fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
+            (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
+        });
     let origin = ((la0 + la1) / 2.0, (lo0 + lo1) / 2.0);
-    let frame = geoloc_core::geodesy::EnuFrame::new(Geodetic { lat_deg: origin.0, lon_deg: origin.1, alt_m: 0.0 });
-    let pe = polygon_enu(&frame, &poly);
-    let (x0, y0, x1, y1) = pe.iter().fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
-        (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
+    let frame = geoloc_core::geodesy::EnuFrame::new(Geodetic {
+        lat_deg: origin.0,
+        lon_deg: origin.1,
+        alt_m: 0.0,
     });
+    let pe = polygon_enu(&frame, &poly);
+    let (x0, y0, x1, y1) = pe
+        .iter()
+        .fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
+            (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
+        });
     let margin = visible_margin(cfg, cam);
     let region = (x0 - margin, y0 - margin, x1 + margin, y1 + margin);
-    Ok(maploader::load_gdal(&cfg.resolve(o), &cfg.resolve(d), origin, region)?)
+    Ok(maploader::load_gdal(
+        &cfg.resolve(o),
+        &cfg.resolve(d),
+        origin,
+        region,
+    )?)
 }
 
 /// How far beyond the search area a camera of the grid can see (bounded by `max_range_m`).
@@ -87,7 +106,11 @@ fn visible_margin(cfg: &AreaConfig, cam: &Camera) -> f64 {
     for &alt in &cfg.grid.altitudes_agl_m {
         for &t in &cfg.grid.tilts_deg {
             let top = t - half_v;
-            let d = if top <= 1.0 { cfg.render.max_range_m } else { alt / top.to_radians().tan() };
+            let d = if top <= 1.0 {
+                cfg.render.max_range_m
+            } else {
+                alt / top.to_radians().tan()
+            };
             m = m.max(d / half_h.cos());
         }
     }
@@ -117,10 +140,17 @@ fn keypoint_mask(r: &Rendered) -> Vec<bool> {
 }
 
 /// Keypoints with their 3D points from the depth map; drops those without depth.
-fn lift(cam: &Camera, pose: &Pose, r: &Rendered, f: &LocalFeatures) -> (Vec<KeypointRecord>, Vec<usize>) {
+fn lift(
+    cam: &Camera,
+    pose: &Pose,
+    r: &Rendered,
+    f: &LocalFeatures,
+) -> (Vec<KeypointRecord>, Vec<usize>) {
     let (mut recs, mut keep) = (Vec::new(), Vec::new());
     for (i, k) in f.keypoints.iter().enumerate() {
-        let Some(d) = r.depth_at(k[0] as f64, k[1] as f64) else { continue };
+        let Some(d) = r.depth_at(k[0] as f64, k[1] as f64) else {
+            continue;
+        };
         let p = back_project(cam, pose, k[0] as f64, k[1] as f64, d);
         recs.push(KeypointRecord {
             u: k[0],
@@ -144,20 +174,36 @@ struct Backends {
 
 impl Backends {
     fn new(fc: &FeatureConfig) -> Result<Self, BuildError> {
-        let onnx_local = if features::parallel_extractors(fc.local) { None } else { Some(features::local_extractor(fc)?) };
+        let onnx_local = if features::parallel_extractors(fc.local) {
+            None
+        } else {
+            Some(features::local_extractor(fc)?)
+        };
         let effnet = match (&fc.global, &fc.global_model) {
             (GlobalKind::Effnet, Some(p)) => Some(EffnetDescriptor::new(p, fc.threads)?),
-            (GlobalKind::Effnet, None) => return Err(BuildError::Config("effnet needs a model".into())),
+            (GlobalKind::Effnet, None) => {
+                return Err(BuildError::Config("effnet needs a model".into()))
+            }
             _ => None,
         };
-        Ok(Self { fc: fc.clone(), onnx_local, effnet })
+        Ok(Self {
+            fc: fc.clone(),
+            onnx_local,
+            effnet,
+        })
     }
 
     /// Local features of rendered views (parallel for OpenCV backends).
-    fn extract(&mut self, views: &[(Rendered, Vec<bool>)]) -> Result<Vec<LocalFeatures>, BuildError> {
+    fn extract(
+        &mut self,
+        views: &[(Rendered, Vec<bool>)],
+    ) -> Result<Vec<LocalFeatures>, BuildError> {
         let img = |r: &Rendered| RgbImage::new(r.width, r.height, r.rgb.clone());
         if let Some(e) = self.onnx_local.as_mut() {
-            return views.iter().map(|(r, m)| Ok(e.extract(&img(r)?, Some(m))?)).collect();
+            return views
+                .iter()
+                .map(|(r, m)| Ok(e.extract(&img(r)?, Some(m))?))
+                .collect();
         }
         let fc = self.fc.clone();
         views
@@ -166,14 +212,23 @@ impl Backends {
                 || features::local_extractor(&fc),
                 |e, (r, m)| match e {
                     Ok(e) => Ok(e.extract(&img(r)?, Some(m))?),
-                    Err(err) => Err(BuildError::Core(geoloc_core::Error::Backend(err.to_string()))),
+                    Err(err) => Err(BuildError::Core(geoloc_core::Error::Backend(
+                        err.to_string(),
+                    ))),
                 },
             )
             .collect()
     }
 }
 
-fn build_hash(cfg: &AreaConfig, fc: &FeatureConfig, cam: &Camera, map: &MapData, grid: &PoseGrid, models: &std::collections::BTreeMap<String, String>) -> String {
+fn build_hash(
+    cfg: &AreaConfig,
+    fc: &FeatureConfig,
+    cam: &Camera,
+    map: &MapData,
+    grid: &PoseGrid,
+    models: &std::collections::BTreeMap<String, String>,
+) -> String {
     let mut h = Sha256::new();
     h.update(format!("v{}", db::VERSION));
     h.update(serde_json::to_string(&cfg.map).unwrap_or_default());
@@ -197,9 +252,11 @@ fn bar(show: bool, len: u64, msg: &str) -> ProgressBar {
     }
     let b = ProgressBar::new(len);
     b.set_style(
-        ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} views, {per_sec}, eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{msg:>10} [{bar:40}] {pos}/{len} views, {per_sec}, eta {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     b.set_message(msg.to_string());
     b
@@ -211,11 +268,17 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
     let cam = cfg.camera()?;
     let fc = cfg.feature_config()?;
     if opts.out.exists() {
-        return Err(BuildError::State(format!("{} already exists; choose another --out or remove it", opts.out.display())));
+        return Err(BuildError::State(format!(
+            "{} already exists; choose another --out or remove it",
+            opts.out.display()
+        )));
     }
     let mut models = std::collections::BTreeMap::new();
     for p in [&fc.local_model, &fc.global_model].into_iter().flatten() {
-        let name = p.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default();
         models.insert(name, file_sha256(p)?);
     }
     // Load backends before the (possibly long) map step, so a bad model fails fast.
@@ -223,18 +286,35 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
     let map = load_map(cfg, &cam)?;
     let area = cfg.area_polygon();
     let g = &cfg.grid;
-    let grid = make_grid(&map, &cam, &area, &g.altitudes_agl_m, &g.tilts_deg, g.heading_step_deg, g.spacing_m)?;
+    let grid = make_grid(
+        &map,
+        &cam,
+        &area,
+        &g.altitudes_agl_m,
+        &g.tilts_deg,
+        g.heading_step_deg,
+        g.spacing_m,
+    )?;
     let total = grid.poses.len();
     let (si, sn) = opts.shard.unwrap_or((0, 1));
     if sn == 0 || si >= sn {
-        return Err(BuildError::Config(format!("--shard {si}/{sn}: the index must be below the count")));
+        return Err(BuildError::Config(format!(
+            "--shard {si}/{sn}: the index must be below the count"
+        )));
     }
     let first = total * si / sn;
     let last = total * (si + 1) / sn;
     let (enc, desc_dim) = fc.local.encoding();
     let dbytes = db::desc_bytes(enc, desc_dim);
     let global_dim_est = match fc.global {
-        GlobalKind::Vlad => fc.vlad_clusters * if enc == features::DescEncoding::Bits { desc_dim * 8 } else { desc_dim },
+        GlobalKind::Vlad => {
+            fc.vlad_clusters
+                * if enc == features::DescEncoding::Bits {
+                    desc_dim * 8
+                } else {
+                    desc_dim
+                }
+        }
         GlobalKind::Effnet => 1280,
     };
     let per_view = 48 + 8 + global_dim_est * 4 + fc.max_keypoints * (24 + dbytes);
@@ -252,7 +332,10 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
             if sn > 1 { format!(", this shard {si}/{sn}: poses {first}..{last}") } else { String::new() }
         );
         if grid.dropped_positions > 0 {
-            eprintln!("grid: {} positions dropped (no DEM ground below them)", grid.dropped_positions);
+            eprintln!(
+                "grid: {} positions dropped (no DEM ground below them)",
+                grid.dropped_positions
+            );
         }
         eprintln!(
             "estimated database size: {:.1} MB (at most {:.1} KB per view: {} keypoints, {}-d {:?} global)",
@@ -265,7 +348,11 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
     }
 
     // Work directory for checkpoints.
-    let name = opts.out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "db".into());
+    let name = opts
+        .out
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| "db".into());
     let work = opts.out.with_file_name(format!("{name}.partial"));
     let stamp = work.join("build-hash");
     if work.exists() {
@@ -284,10 +371,14 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
         }
     } else {
         std::fs::create_dir_all(&work).map_err(|e| geoloc_core::Error::io(&work, e))?;
-        std::fs::write(&stamp, format!("{hash} {si}/{sn}")).map_err(|e| geoloc_core::Error::io(&stamp, e))?;
+        std::fs::write(&stamp, format!("{hash} {si}/{sn}"))
+            .map_err(|e| geoloc_core::Error::io(&stamp, e))?;
     }
 
-    let ropts = RenderOptions { max_range_m: cfg.render.max_range_m, ..RenderOptions::default() };
+    let ropts = RenderOptions {
+        max_range_m: cfg.render.max_range_m,
+        ..RenderOptions::default()
+    };
     let render_views = |poses: &[Pose]| -> Vec<(Rendered, Vec<bool>)> {
         poses
             .par_iter()
@@ -303,13 +394,28 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
     // VLAD codebook from a fixed, shard-independent sample of the whole grid.
     let codebook = if fc.global == GlobalKind::Vlad {
         let cb_path = work.join("codebook.bin");
-        let existing = std::fs::read(&cb_path).ok().filter(|b| b.len() % 4 == 0 && !b.is_empty());
+        let existing = std::fs::read(&cb_path)
+            .ok()
+            .filter(|b| b.len() % 4 == 0 && !b.is_empty());
         let cb = if let Some(b) = existing {
-            let c: Vec<f32> = b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            Codebook { k: fc.vlad_clusters, dim: c.len() / fc.vlad_clusters, centroids: c }
+            let c: Vec<f32> = b
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            Codebook {
+                k: fc.vlad_clusters,
+                dim: c.len() / fc.vlad_clusters,
+                centroids: c,
+            }
         } else {
             let step = (total / CODEBOOK_VIEWS).max(1);
-            let sample: Vec<Pose> = grid.poses.iter().step_by(step).take(CODEBOOK_VIEWS).copied().collect();
+            let sample: Vec<Pose> = grid
+                .poses
+                .iter()
+                .step_by(step)
+                .take(CODEBOOK_VIEWS)
+                .copied()
+                .collect();
             let pb = bar(opts.progress, sample.len() as u64, "codebook");
             let mut rows = Vec::new();
             let mut dim = 0;
@@ -333,7 +439,10 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
             pb.finish_and_clear();
             let n = rows.len() / dim.max(1);
             let stride = (n / CODEBOOK_SAMPLES).max(1);
-            let sampled: Vec<f32> = (0..n).step_by(stride).flat_map(|i| rows[i * dim..(i + 1) * dim].iter().copied()).collect();
+            let sampled: Vec<f32> = (0..n)
+                .step_by(stride)
+                .flat_map(|i| rows[i * dim..(i + 1) * dim].iter().copied())
+                .collect();
             let cb = Codebook::train(&sampled, dim, fc.vlad_clusters, 0x6765_6f6c).ok_or_else(|| {
                 BuildError::State(format!(
                     "too few local features ({n}) in the sample views to train a {}-word VLAD codebook: \
@@ -342,7 +451,8 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 ))
             })?;
             let tmp = cb_path.with_extension("tmp");
-            std::fs::write(&tmp, bytemuck::cast_slice(&cb.centroids)).map_err(|e| geoloc_core::Error::io(&tmp, e))?;
+            std::fs::write(&tmp, bytemuck::cast_slice(&cb.centroids))
+                .map_err(|e| geoloc_core::Error::io(&tmp, e))?;
             std::fs::rename(&tmp, &cb_path).map_err(|e| geoloc_core::Error::io(&cb_path, e))?;
             cb
         };
@@ -360,7 +470,9 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
     for c in 0..nchunks {
         let path = work.join(format!("chunk-{c:06}.bin"));
         let part = &poses[c * CHUNK..((c + 1) * CHUNK).min(poses.len())];
-        if let Some(v) = read_chunk(&path).filter(|v| v.len() == part.len() && v.iter().zip(part).all(|(a, b)| a.pose == *b)) {
+        if let Some(v) = read_chunk(&path)
+            .filter(|v| v.len() == part.len() && v.iter().zip(part).all(|(a, b)| a.pose == *b))
+        {
             resumed += v.len();
             global_dim = v.first().map(|x| x.global.len()).or(global_dim);
             pb.inc(part.len() as u64);
@@ -381,7 +493,12 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 (None, None) => return Err(BuildError::State("no global backend".into())),
             };
             global_dim = Some(global.len());
-            recs.push(ViewRecord { pose: *pose, global, keypoints: kps, descriptors: db::encode_descriptors(&f.descriptors, enc)? });
+            recs.push(ViewRecord {
+                pose: *pose,
+                global,
+                keypoints: kps,
+                descriptors: db::encode_descriptors(&f.descriptors, enc)?,
+            });
         }
         t_feat += t.elapsed().as_secs_f64();
         write_chunk(&path, &recs)?;
@@ -395,7 +512,12 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
     let mut w = DbWriter::create(&opts.out, global_dim, dbytes)?;
     for c in 0..nchunks {
         let path = work.join(format!("chunk-{c:06}.bin"));
-        let views = read_chunk(&path).ok_or_else(|| BuildError::State(format!("checkpoint {} vanished or is corrupt", path.display())))?;
+        let views = read_chunk(&path).ok_or_else(|| {
+            BuildError::State(format!(
+                "checkpoint {} vanished or is corrupt",
+                path.display()
+            ))
+        })?;
         for v in &views {
             w.push(v)?;
         }
@@ -415,8 +537,19 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
             area,
             build_hash: hash,
         },
-        shard: ShardInfo { index: si, count: sn, first_pose: first, poses_total: total },
-        features: FeatureInfo { config: fc.clone(), desc_encoding: enc, desc_dim, global_dim, model_sha256: models },
+        shard: ShardInfo {
+            index: si,
+            count: sn,
+            first_pose: first,
+            poses_total: total,
+        },
+        features: FeatureInfo {
+            config: fc.clone(),
+            desc_encoding: enc,
+            desc_dim,
+            global_dim,
+            model_sha256: models,
+        },
         views: 0,
         keypoints: 0,
         map_source: map.source.clone(),

@@ -24,7 +24,14 @@ pub fn write_chunk(path: &Path, views: &[ViewRecord]) -> Result<(), BuildError> 
     put_u32(&mut b, views.len());
     for v in views {
         let p = &v.pose;
-        for x in [p.position[0], p.position[1], p.position[2], p.heading_deg, p.tilt_deg, p.roll_deg] {
+        for x in [
+            p.position[0],
+            p.position[1],
+            p.position[2],
+            p.heading_deg,
+            p.tilt_deg,
+            p.roll_deg,
+        ] {
             b.extend_from_slice(&x.to_le_bytes());
         }
         put_u32(&mut b, v.global.len());
@@ -54,7 +61,8 @@ impl<'a> Reader<'a> {
         Some(s)
     }
     fn u32(&mut self) -> Option<usize> {
-        self.take(4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
+        self.take(4)
+            .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
     }
     fn f64(&mut self) -> Option<f64> {
         let s = self.take(8)?;
@@ -83,14 +91,23 @@ pub fn read_chunk(path: &Path) -> Option<Vec<ViewRecord>> {
     for _ in 0..n {
         let p: Vec<f64> = (0..6).map(|_| r.f64()).collect::<Option<_>>()?;
         let g = r.u32()?;
-        let global: Vec<f32> = r.take(g * 4)?.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let global: Vec<f32> = r
+            .take(g * 4)?
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
         let k = r.u32()?;
         let kb = r.take(k * std::mem::size_of::<KeypointRecord>())?;
         let keypoints: Vec<KeypointRecord> = bytemuck::pod_collect_to_vec(kb);
         let d = r.u32()?;
         let descriptors = r.take(d)?.to_vec();
         out.push(ViewRecord {
-            pose: Pose { position: [p[0], p[1], p[2]], heading_deg: p[3], tilt_deg: p[4], roll_deg: p[5] },
+            pose: Pose {
+                position: [p[0], p[1], p[2]],
+                heading_deg: p[3],
+                tilt_deg: p[4],
+                roll_deg: p[5],
+            },
             global,
             keypoints,
             descriptors,

@@ -159,7 +159,9 @@ fn default_range() -> f64 {
 
 impl Default for RenderSection {
     fn default() -> Self {
-        Self { max_range_m: default_range() }
+        Self {
+            max_range_m: default_range(),
+        }
     }
 }
 
@@ -177,7 +179,8 @@ impl AreaConfig {
 
     /// Parses a config whose relative paths are relative to `base_dir`.
     pub fn from_str(text: &str, base_dir: &Path) -> Result<Self, BuildError> {
-        let mut c: AreaConfig = toml::from_str(text).map_err(|e| BuildError::Config(e.to_string()))?;
+        let mut c: AreaConfig =
+            toml::from_str(text).map_err(|e| BuildError::Config(e.to_string()))?;
         c.base_dir = base_dir.to_path_buf();
         c.validate()?;
         Ok(c)
@@ -196,37 +199,64 @@ impl AreaConfig {
         let m = &self.map;
         match (&m.ortho, &m.dem, &m.synthetic) {
             (Some(_), Some(_), None) | (None, None, Some(_)) => {}
-            _ => return Err(BuildError::Config("[map] needs either both `ortho` and `dem`, or `synthetic`".into())),
+            _ => {
+                return Err(BuildError::Config(
+                    "[map] needs either both `ortho` and `dem`, or `synthetic`".into(),
+                ))
+            }
         }
         let g = &self.grid;
         if g.area.is_some() == g.polygon.is_some() {
-            return Err(BuildError::Config("[grid] needs exactly one of `area` or `polygon`".into()));
+            return Err(BuildError::Config(
+                "[grid] needs exactly one of `area` or `polygon`".into(),
+            ));
         }
-        if g.altitudes_agl_m.is_empty() || g.altitudes_agl_m.iter().any(|a| !(a.is_finite() && *a > 0.0)) {
-            return Err(BuildError::Config("[grid] altitudes_agl_m must be a non-empty list of positive heights".into()));
+        if g.altitudes_agl_m.is_empty()
+            || g.altitudes_agl_m
+                .iter()
+                .any(|a| !(a.is_finite() && *a > 0.0))
+        {
+            return Err(BuildError::Config(
+                "[grid] altitudes_agl_m must be a non-empty list of positive heights".into(),
+            ));
         }
         if g.tilts_deg.is_empty() || g.tilts_deg.iter().any(|t| !(*t > 0.0 && *t <= 90.0)) {
-            return Err(BuildError::Config("[grid] tilts_deg must be a non-empty list in (0, 90] (90 = nadir)".into()));
+            return Err(BuildError::Config(
+                "[grid] tilts_deg must be a non-empty list in (0, 90] (90 = nadir)".into(),
+            ));
         }
         if !(g.heading_step_deg > 0.0 && g.heading_step_deg <= 360.0) {
-            return Err(BuildError::Config("[grid] heading_step_deg must be in (0, 360]".into()));
+            return Err(BuildError::Config(
+                "[grid] heading_step_deg must be in (0, 360]".into(),
+            ));
         }
         if let Some(s) = g.spacing_m {
             if !(s.is_finite() && s > 0.0) {
-                return Err(BuildError::Config("[grid] spacing_m must be positive".into()));
+                return Err(BuildError::Config(
+                    "[grid] spacing_m must be positive".into(),
+                ));
             }
         }
         if !(self.render.max_range_m > 10.0) {
-            return Err(BuildError::Config("[render] max_range_m must be above 10".into()));
+            return Err(BuildError::Config(
+                "[render] max_range_m must be above 10".into(),
+            ));
         }
         if let Some(b) = g.area {
-            if !(b.min_lat < b.max_lat && b.min_lon < b.max_lon) || b.min_lat < -90.0 || b.max_lat > 90.0 {
-                return Err(BuildError::Config("[grid] area must have min_lat < max_lat and min_lon < max_lon".into()));
+            if !(b.min_lat < b.max_lat && b.min_lon < b.max_lon)
+                || b.min_lat < -90.0
+                || b.max_lat > 90.0
+            {
+                return Err(BuildError::Config(
+                    "[grid] area must have min_lat < max_lat and min_lon < max_lon".into(),
+                ));
             }
         }
         if let Some(p) = &g.polygon {
             if p.len() < 3 {
-                return Err(BuildError::Config("[grid] polygon needs at least 3 [lat, lon] vertices".into()));
+                return Err(BuildError::Config(
+                    "[grid] polygon needs at least 3 [lat, lon] vertices".into(),
+                ));
             }
         }
         self.camera()?;
@@ -268,10 +298,14 @@ impl AreaConfig {
         if let Some(p) = &f.onnxruntime {
             geoloc_core::onnx::set_runtime_path(self.resolve(p));
         }
-        let threads = f
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2));
-        let model = |explicit: &Option<PathBuf>, name: Option<&str>| -> Result<Option<PathBuf>, BuildError> {
+        let threads = f.threads.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(2)
+        });
+        let model = |explicit: &Option<PathBuf>,
+                     name: Option<&str>|
+         -> Result<Option<PathBuf>, BuildError> {
             let Some(name) = name else { return Ok(None) };
             let p = match (explicit, &f.models_dir) {
                 (Some(p), _) => self.resolve(p),
@@ -283,19 +317,33 @@ impl AreaConfig {
                 }
             };
             if !p.is_file() {
-                return Err(BuildError::Config(format!("model file {} does not exist", p.display())));
+                return Err(BuildError::Config(format!(
+                    "model file {} does not exist",
+                    p.display()
+                )));
             }
             Ok(Some(p))
         };
         let local_model = model(&f.local_model, f.local.model_file())?;
-        let global_model = model(&f.global_model, (f.global == GlobalKind::Effnet).then_some("effnet_lite0_gem.onnx"))?;
-        let max_keypoints = f.max_keypoints.unwrap_or_else(|| f.local.default_max_keypoints());
+        let global_model = model(
+            &f.global_model,
+            (f.global == GlobalKind::Effnet).then_some("effnet_lite0_gem.onnx"),
+        )?;
+        let max_keypoints = f
+            .max_keypoints
+            .unwrap_or_else(|| f.local.default_max_keypoints());
         if max_keypoints == 0 || max_keypoints > 8192 {
-            return Err(BuildError::Config("[features] max_keypoints must be in 1..=8192".into()));
+            return Err(BuildError::Config(
+                "[features] max_keypoints must be in 1..=8192".into(),
+            ));
         }
-        let vlad_clusters = f.vlad_clusters.unwrap_or(if f.local == LocalKind::Orb { 16 } else { 32 });
+        let vlad_clusters =
+            f.vlad_clusters
+                .unwrap_or(if f.local == LocalKind::Orb { 16 } else { 32 });
         if !(2..=256).contains(&vlad_clusters) {
-            return Err(BuildError::Config("[features] vlad_clusters must be in 2..=256".into()));
+            return Err(BuildError::Config(
+                "[features] vlad_clusters must be in 2..=256".into(),
+            ));
         }
         Ok(FeatureConfig {
             local: f.local,
@@ -319,9 +367,21 @@ pub fn demo_config(local: LocalKind) -> AreaConfig {
         map: MapSection {
             ortho: None,
             dem: None,
-            synthetic: Some(SynthSection { seed: 1, size_m: 700.0, origin }),
+            synthetic: Some(SynthSection {
+                seed: 1,
+                size_m: 700.0,
+                origin,
+            }),
         },
-        camera: CameraSection { width: 640, height: 480, hfov_deg: Some(84.0), fx: None, fy: None, cx: None, cy: None },
+        camera: CameraSection {
+            width: 640,
+            height: 480,
+            hfov_deg: Some(84.0),
+            fx: None,
+            fy: None,
+            cx: None,
+            cy: None,
+        },
         grid: GridSection {
             area: Some(LatLonBox {
                 min_lat: origin[0] - dlat,
@@ -335,7 +395,10 @@ pub fn demo_config(local: LocalKind) -> AreaConfig {
             heading_step_deg: 45.0,
             spacing_m: Some(40.0),
         },
-        features: FeaturesSection { local, ..FeaturesSection::default() },
+        features: FeaturesSection {
+            local,
+            ..FeaturesSection::default()
+        },
         render: RenderSection { max_range_m: 600.0 },
         base_dir: PathBuf::from("."),
     }

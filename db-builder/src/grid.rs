@@ -41,7 +41,11 @@ pub fn polygon_enu(frame: &EnuFrame, latlon: &[[f64; 2]]) -> Vec<[f64; 2]> {
     latlon
         .iter()
         .map(|p| {
-            let e = frame.to_enu(Geodetic { lat_deg: p[0], lon_deg: p[1], alt_m: 0.0 });
+            let e = frame.to_enu(Geodetic {
+                lat_deg: p[0],
+                lon_deg: p[1],
+                alt_m: 0.0,
+            });
             [e[0], e[1]]
         })
         .collect()
@@ -61,13 +65,17 @@ pub fn make_grid(
     let min_alt = altitudes.iter().copied().fold(f64::MAX, f64::min);
     let spacing_m = spacing.unwrap_or_else(|| default_spacing(cam, min_alt));
     let poly = polygon_enu(&map.frame, area);
-    let (x0, y0, x1, y1) = poly.iter().fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
-        (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
-    });
+    let (x0, y0, x1, y1) = poly
+        .iter()
+        .fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
+            (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
+        });
     let nx = ((x1 - x0) / spacing_m).floor() as usize + 1;
     let ny = ((y1 - y0) / spacing_m).floor() as usize + 1;
     if nx * ny > 2_000_000 {
-        return Err(BuildError::Config(format!("{nx} x {ny} grid positions: spacing_m {spacing_m} is too small for the area")));
+        return Err(BuildError::Config(format!(
+            "{nx} x {ny} grid positions: spacing_m {spacing_m} is too small for the area"
+        )));
     }
     let sx = (x0 + x1) / 2.0 - (nx - 1) as f64 * spacing_m / 2.0;
     let sy = (y0 + y1) / 2.0 - (ny - 1) as f64 * spacing_m / 2.0;
@@ -82,11 +90,18 @@ pub fn make_grid(
             }
             let mut any = false;
             for &alt in altitudes {
-                let Some(g) = map.ground_height(x, y, (alt * 0.5).max(5.0)) else { continue };
+                let Some(g) = map.ground_height(x, y, (alt * 0.5).max(5.0)) else {
+                    continue;
+                };
                 any = true;
                 for &t in tilts {
                     for &h in &headings {
-                        poses.push(Pose { position: [x, y, g + alt], heading_deg: h, tilt_deg: t, roll_deg: 0.0 });
+                        poses.push(Pose {
+                            position: [x, y, g + alt],
+                            heading_deg: h,
+                            tilt_deg: t,
+                            roll_deg: 0.0,
+                        });
                     }
                 }
             }
@@ -104,5 +119,11 @@ pub fn make_grid(
             format!("the grid is empty: no position of a {spacing_m:.1} m grid falls inside the search area")
         }));
     }
-    Ok(PoseGrid { poses, positions, spacing_m, headings, dropped_positions: dropped })
+    Ok(PoseGrid {
+        poses,
+        positions,
+        spacing_m,
+        headings,
+        dropped_positions: dropped,
+    })
 }

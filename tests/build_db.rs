@@ -1,0 +1,204 @@
+//! Database builds: contents, 3D points, corruption detection, shards and resume.
+
+use geoloc_core::camera::Pose;
+use geoloc_core::db::Database;
+use geoloc_db_builder::{build, AreaConfig, BuildOptions};
+use geoloc_tests::*;
+
+fn build_small(
+    dir: &std::path::Path,
+    local: &str,
+    shard: Option<(usize, usize)>,
+    name: &str,
+) -> std::path::PathBuf {
+    let cfg = AreaConfig::from_str(&small_synthetic_config(local, ""), dir).expect("config");
+    let out = dir.join(name);
+    build(
+        &cfg,
+        &BuildOptions {
+            out: out.clone(),
+            resume: false,
+            shard,
+            progress: false,
+        },
+    )
+    .expect("build");
+    out
+}
+
+#[test]
+fn database_holds_every_pose_and_true_3d_points() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = build_small(tmp.path(), "orb", None, "db");
+    let db = Database::open(&out).expect("open");
+    db.verify().expect("checksums");
+    assert_eq!(db.len(), 9 * 4, "3 x 3 positions x 4 headings");
+    let m = &db.manifest;
+    assert_eq!(m.features.global_dim, db.global_matrix().len() / db.len());
+    let cam = m.camera;
+    let mut total = 0;
+    for i in 0..db.len() {
+        let pose: Pose = db.pose(i);
+        let kps = db.keypoints(i);
+        assert!(kps.len() > 100, "view {i} has only {} keypoints", kps.len());
+        assert_eq!(db.descriptors(i).len(), kps.len());
+        // Each stored 3D point projects back onto its keypoint.
+        for k in kps {
+            let pc = pose.world_to_cam(&nalgebra::Vector3::new(k.x as f64, k.y as f64, k.z as f64));
+            let (u, v) = cam.project(&pc).expect("in front");
+            assert!(
+                (u - k.u as f64).abs() < 0.05 && (v - k.v as f64).abs() < 0.05,
+                "view {i}: ({u},{v}) vs ({},{})",
+                k.u,
+                k.v
+            );
+        }
+        let g = &db.global_matrix()[i * m.features.global_dim..(i + 1) * m.features.global_dim];
+        let n: f32 = g.iter().map(|x| x * x).sum();
+        assert!((n - 1.0).abs() < 1e-3, "global descriptor norm {n}");
+        total += kps.len();
+    }
+    assert_eq!(total, m.keypoints);
+    assert!(
+        db.total_bytes() as f64 / (db.len() as f64) < 100e3,
+        "bytes per view"
+    );
+}
+
+#[test]
+fn corrupt_truncated_and_foreign_databases_are_refused() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = build_small(tmp.path(), "orb", None, "db");
+    // Flip one byte of the descriptors: open works (sizes fine), verify fails.
+    let dp = out.join("descriptors.bin");
+    let mut b = std::fs::read(&dp).expect("read");
+    b[100] ^= 0xFF;
+    std::fs::write(&dp, &b).expect("write");
+    let db = Database::open(&out).expect("structure is intact");
+    let e = db.verify().expect_err("checksum must fail");
+    assert!(e.to_string().contains("checksum"), "{e}");
+    drop(db);
+    // Truncate the keypoints.
+    let kp = out.join("keypoints.bin");
+    let b = std::fs::read(&kp).expect("read");
+    std::fs::write(&kp, &b[..b.len() - 7]).expect("write");
+    let e = Database::open(&out).err().expect("truncated must fail");
+    assert!(e.to_string().contains("truncated"), "{e}");
+    // Another version.
+    let out2 = build_small(tmp.path(), "orb", None, "db2");
+    let mp = out2.join("manifest.json");
+    let text = std::fs::read_to_string(&mp).expect("manifest");
+    std::fs::write(&mp, text.replace("\"version\": 1", "\"version\": 99")).expect("write");
+    let e = Database::open(&out2).err().expect("version must fail");
+    assert!(e.to_string().contains("version 99"), "{e}");
+    // An edited manifest.
+    std::fs::write(
+        &mp,
+        text.replace("\"spacing_m\": 30.0", "\"spacing_m\": 31.0"),
+    )
+    .expect("write");
+    let e = Database::open(&out2)
+        .err()
+        .expect("edited manifest must fail");
+    assert!(e.to_string().contains("manifest checksum"), "{e}");
+}
+
+#[test]
+fn shards_merge_into_the_same_database_as_one_build() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let whole = build_small(tmp.path(), "sift", None, "whole");
+    let s0 = build_small(tmp.path(), "sift", Some((0, 2)), "s0");
+    let s1 = build_small(tmp.path(), "sift", Some((1, 2)), "s1");
+    let a = Database::open(&s0).expect("s0");
+    let b = Database::open(&s1).expect("s1");
+    assert_eq!(a.len() + b.len(), 36);
+    drop((a, b));
+    let merged = tmp.path().join("merged");
+    let e = geoloc_db_builder::merge::merge(&[s1.clone()], &merged)
+        .err()
+        .expect("one shard is not enough");
+    assert!(e.to_string().contains("2 shards"), "{e}");
+    geoloc_db_builder::merge::merge(&[s1, s0], &merged).expect("merge");
+    let w = Database::open(&whole).expect("whole");
+    let m = Database::open(&merged).expect("merged");
+    assert_eq!(
+        w.manifest.files, m.manifest.files,
+        "merged files must equal the single build's"
+    );
+    assert_eq!(w.manifest.db_id, m.manifest.db_id);
+}
+
+#[test]
+fn an_interrupted_build_resumes_to_the_same_database() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let cfg_path = write_config(tmp.path(), &small_synthetic_config("orb", ""));
+    let reference = build_small(tmp.path(), "orb", None, "reference");
+    // Start a real build process and kill it once its first checkpoint exists.
+    let out = tmp.path().join("db");
+    let mut child = std::process::Command::new(geoloc_bin())
+        .args([
+            "build-db",
+            "--config",
+            cfg_path.to_str().expect("utf8"),
+            "--out",
+            out.to_str().expect("utf8"),
+        ])
+        .stderr(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn geoloc");
+    let partial = tmp.path().join("db.partial");
+    let first = partial.join("chunk-000000.bin");
+    let t0 = std::time::Instant::now();
+    while !first.exists() && t0.elapsed().as_secs() < 120 {
+        if child.try_wait().expect("wait").is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    if out.exists() {
+        // The machine was fast enough to finish; the resume path is then not exercised by this run.
+        eprintln!("build finished before it could be interrupted");
+        return;
+    }
+    assert!(first.exists(), "no checkpoint appeared");
+    assert!(
+        Database::open(&out).is_err(),
+        "an interrupted build must not look like a database"
+    );
+    // Without --resume the leftover is reported.
+    let o = geoloc(&[
+        "build-db",
+        "--config",
+        cfg_path.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
+    let o = geoloc(&[
+        "build-db",
+        "--config",
+        cfg_path.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+        "--resume",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        !stdout.contains(" 0 resumed"),
+        "nothing was resumed: {stdout}"
+    );
+    let a = Database::open(&reference).expect("reference");
+    let b = Database::open(&out).expect("resumed");
+    assert_eq!(a.manifest.files, b.manifest.files);
+    assert!(!partial.exists(), "checkpoints are removed after success");
+}
