@@ -114,7 +114,7 @@ fn shards_merge_into_the_same_database_as_one_build() {
     assert_eq!(a.len() + b.len(), 36);
     drop((a, b));
     let merged = tmp.path().join("merged");
-    let e = geoloc_db_builder::merge::merge(&[s1.clone()], &merged)
+    let e = geoloc_db_builder::merge::merge(std::slice::from_ref(&s1), &merged)
         .err()
         .expect("one shard is not enough");
     assert!(e.to_string().contains("2 shards"), "{e}");

@@ -46,9 +46,9 @@ pub fn geoloc(args: &[&str]) -> Output {
 
 /// A small synthetic area config (a 60 m square search area, 3 x 3 positions, 4 headings).
 pub fn small_synthetic_config(local: &str, extra: &str) -> String {
-    let (lat, lon) = (47.3769, 8.5417);
+    let (lat, lon): (f64, f64) = (47.3769, 8.5417);
     let dlat = 31.0 / 111_195.0;
-    let dlon = 31.0 / (111_195.0 * (lat as f64).to_radians().cos());
+    let dlon = 31.0 / (111_195.0 * lat.to_radians().cos());
     format!(
         r#"
 [map]

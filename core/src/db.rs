@@ -459,7 +459,7 @@ impl Database {
                     .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
                     .collect();
                 let kk = fi.config.vlad_clusters;
-                if kk == 0 || cent.len() % kk != 0 {
+                if kk == 0 || !cent.len().is_multiple_of(kk) {
                     return Err(db_err(
                         dir,
                         "codebook.bin does not hold vlad_clusters centroids",

@@ -404,7 +404,6 @@ pub fn load_gdal(
         band.offset().unwrap_or(0.0) * z_unit,
     );
     let nodata = band.no_data_value();
-    drop(band);
     let (pix, _) = d.pixel_map(&frame, &terrain, 0.0)?;
     let win = d
         .window(&pix)

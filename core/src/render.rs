@@ -234,7 +234,7 @@ pub fn render(map: &MapData, cam: &Camera, pose: &Pose, opts: &RenderOptions) ->
                 continue;
             }
             let depth = nrm.dot(&(p0 - c)) / denom;
-            if !(depth > 0.0) {
+            if depth.is_nan() || depth <= 0.0 {
                 continue;
             }
             let p = c + d * depth;
@@ -325,7 +325,7 @@ pub fn read_depth_exr(path: &Path) -> Result<(usize, usize, Vec<f32>), Error> {
         .channel_data
         .list
         .iter()
-        .find(|c| c.name == Text::from("Z"))
+        .find(|c| c.name.to_string() == "Z")
         .ok_or_else(|| crate::Error::Image(format!("{}: no Z channel", path.display())))?;
     let data: Vec<f32> = ch.sample_data.values_as_f32().collect();
     Ok((size.0, size.1, data))

@@ -237,7 +237,7 @@ impl AreaConfig {
                 ));
             }
         }
-        if !(self.render.max_range_m > 10.0) {
+        if self.render.max_range_m.is_nan() || self.render.max_range_m <= 10.0 {
             return Err(BuildError::Config(
                 "[render] max_range_m must be above 10".into(),
             ));

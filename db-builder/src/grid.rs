@@ -85,7 +85,7 @@ pub fn make_grid(
     for j in 0..ny {
         for i in 0..nx {
             let (x, y) = (sx + i as f64 * spacing_m, sy + j as f64 * spacing_m);
-            if !inside(&poly, x, y) && !(nx == 1 && ny == 1) {
+            if !(inside(&poly, x, y) || (nx == 1 && ny == 1)) {
                 continue;
             }
             let mut any = false;

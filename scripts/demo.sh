@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+#! Sets up a fresh machine (scripts/setup.sh) and runs `geoloc demo` on the built-in synthetic area.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup.sh
+cargo build --release -p geoloc
+./target/release/geoloc demo "$@"
