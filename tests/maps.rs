@@ -202,3 +202,55 @@ fn autzen_ortho_in_two_crs_agree() {
         "a 3 m shift should differ far more ({ms} vs {m})"
     );
 }
+
+/// A small database over the real Autzen maps through the whole builder: every view has keypoints
+/// whose 3D points lie on the DSM surface.
+#[test]
+fn autzen_database_points_lie_on_the_dsm() {
+    let Some(shared) = shared() else {
+        eprintln!("../shared is absent: skipped");
+        return;
+    };
+    let tmp = tempfile::tempdir().expect("tmp");
+    let text = std::fs::read_to_string(repo_root().join("perf/autzen.toml"))
+        .expect("perf/autzen.toml")
+        .replace("../../shared", &shared.display().to_string())
+        .replace("spacing_m = 10.0", "spacing_m = 200.0")
+        .replace("heading_step_deg = 30.0", "heading_step_deg = 90.0")
+        .replace("local = \"xfeat\"", "local = \"orb\"");
+    let cfg = geoloc_db_builder::AreaConfig::from_str(&text, tmp.path()).expect("config");
+    let out = tmp.path().join("autzen.db");
+    geoloc_db_builder::build(
+        &cfg,
+        &geoloc_db_builder::BuildOptions {
+            out: out.clone(),
+            ..Default::default()
+        },
+    )
+    .expect("build");
+    let db = geoloc_core::db::Database::open(&out).expect("open");
+    assert_eq!(db.len(), 9 * 4);
+    let cam = cfg.camera().expect("camera");
+    let map = geoloc_db_builder::load_map(&cfg, &cam).expect("map");
+    let mut off = Vec::new();
+    for i in 0..db.len() {
+        let k = db.keypoints(i);
+        assert!(k.len() > 300, "view {i}: {} keypoints", k.len());
+        for p in k.iter().step_by(10) {
+            if let Some(h) = map.terrain.sample(p.x as f64, p.y as f64) {
+                off.push((h - p.z as f64).abs());
+            }
+        }
+    }
+    // Points come from the rendered mesh: on the DSM surface up to its triangulation (1 m cells).
+    assert!(
+        percentile(off.clone(), 0.5) < 0.05,
+        "median {}",
+        percentile(off.clone(), 0.5)
+    );
+    assert!(
+        percentile(off.clone(), 0.9) < 0.5,
+        "p90 {}",
+        percentile(off, 0.9)
+    );
+}

@@ -33,7 +33,10 @@ pub struct FrameHeader {
 impl FrameHeader {
     /// Time a stage took, if it ran.
     pub fn stage_ns(&self, s: Stage) -> Option<u64> {
-        let (a, b) = (self.stage_start_ns[s as usize], self.stage_end_ns[s as usize]);
+        let (a, b) = (
+            self.stage_start_ns[s as usize],
+            self.stage_end_ns[s as usize],
+        );
         (a != 0 && b >= a).then(|| b - a)
     }
 }
@@ -45,7 +48,10 @@ mod tests {
     #[test]
     fn header_is_fixed_size_plain_data() {
         assert_eq!(std::mem::size_of::<FrameHeader>(), 8 * (2 + 2 * STAGES));
-        let mut h = FrameHeader { sequence: 7, ..Default::default() };
+        let mut h = FrameHeader {
+            sequence: 7,
+            ..Default::default()
+        };
         assert_eq!(h.stage_ns(Stage::Retrieve), None);
         h.stage_start_ns[Stage::Retrieve as usize] = 100;
         h.stage_end_ns[Stage::Retrieve as usize] = 350;

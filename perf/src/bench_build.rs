@@ -10,7 +10,9 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use geoloc_core::camera::Pose;
 use geoloc_core::db::Database;
-use geoloc_core::features::{local_extractor, FeatureConfig, GlobalKind, ImageDescriptor, LocalKind};
+use geoloc_core::features::{
+    local_extractor, FeatureConfig, GlobalKind, ImageDescriptor, LocalKind,
+};
 use geoloc_core::image::RgbImage;
 use geoloc_core::onnx::EffnetDescriptor;
 use geoloc_core::render::{render, RenderOptions};
@@ -34,26 +36,44 @@ fn main() -> Result<()> {
     let cam = cfg.camera()?;
     let map = load_map(&cfg, &cam)?;
     let threads = rayon::current_num_threads();
-    println!("# bench-build: {} views per measurement, {threads} threads, camera {}x{}", args.views, cam.width, cam.height);
+    println!(
+        "# bench-build: {} views per measurement, {threads} threads, camera {}x{}",
+        args.views, cam.width, cam.height
+    );
     let poses: Vec<Pose> = (0..args.views)
         .map(|i| Pose {
-            position: [(i % 8) as f64 * 20.0 - 70.0, (i / 8) as f64 * 20.0 - 70.0, 95.0],
+            position: [
+                (i % 8) as f64 * 20.0 - 70.0,
+                (i / 8) as f64 * 20.0 - 70.0,
+                95.0,
+            ],
             heading_deg: (i * 45 % 360) as f64,
             tilt_deg: 45.0,
             roll_deg: 0.0,
         })
         .collect();
-    let ropts = RenderOptions { max_range_m: cfg.render.max_range_m, ..RenderOptions::default() };
+    let ropts = RenderOptions {
+        max_range_m: cfg.render.max_range_m,
+        ..RenderOptions::default()
+    };
     let t = Instant::now();
     let views: Vec<RgbImage> = poses
         .par_iter()
         .map(|p| {
             let r = render(&map, &cam, p, &ropts);
-            RgbImage { width: r.width, height: r.height, data: r.rgb }
+            RgbImage {
+                width: r.width,
+                height: r.height,
+                data: r.rgb,
+            }
         })
         .collect();
     let s = t.elapsed().as_secs_f64();
-    println!("render            {:8.1} views/s  ({:.1} ms per view per thread)", views.len() as f64 / s, s * 1e3 * threads as f64 / views.len() as f64);
+    println!(
+        "render            {:8.1} views/s  ({:.1} ms per view per thread)",
+        views.len() as f64 / s,
+        s * 1e3 * threads as f64 / views.len() as f64
+    );
 
     let mut kinds = vec![(LocalKind::Sift, None), (LocalKind::Orb, None)];
     if let Some(m) = &args.models {
@@ -70,12 +90,24 @@ fn main() -> Result<()> {
             global_model: None,
             threads,
         };
-        let n = if kind == LocalKind::Aliked { views.len().min(16) } else { views.len() };
+        let n = if kind == LocalKind::Aliked {
+            views.len().min(16)
+        } else {
+            views.len()
+        };
         let t = Instant::now();
         let count: usize = if geoloc_core::features::parallel_extractors(kind) {
             views[..n]
                 .par_iter()
-                .map_init(|| local_extractor(&fc), |e, v| e.as_mut().ok().and_then(|e| e.extract(v, None).ok()).map_or(0, |f| f.keypoints.len()))
+                .map_init(
+                    || local_extractor(&fc),
+                    |e, v| {
+                        e.as_mut()
+                            .ok()
+                            .and_then(|e| e.extract(v, None).ok())
+                            .map_or(0, |f| f.keypoints.len())
+                    },
+                )
                 .sum()
         } else {
             let mut e = local_extractor(&fc)?;
@@ -86,7 +118,12 @@ fn main() -> Result<()> {
             c
         };
         let s = t.elapsed().as_secs_f64();
-        println!("local {:<10}  {:8.1} views/s  ({} keypoints per view)", format!("{kind:?}"), n as f64 / s, count / n);
+        println!(
+            "local {:<10}  {:8.1} views/s  ({} keypoints per view)",
+            format!("{kind:?}"),
+            n as f64 / s,
+            count / n
+        );
     }
     if let Some(m) = &args.models {
         let mut g = EffnetDescriptor::new(&m.join("effnet_lite0_gem.onnx"), threads)?;
@@ -94,12 +131,18 @@ fn main() -> Result<()> {
         for v in &views {
             g.describe(v)?;
         }
-        println!("global Effnet     {:8.1} views/s", views.len() as f64 / t.elapsed().as_secs_f64());
+        println!(
+            "global Effnet     {:8.1} views/s",
+            views.len() as f64 / t.elapsed().as_secs_f64()
+        );
     }
 
     // Whole builds of the demo area.
     let tmp = tempfile::tempdir()?;
-    let mut builds = vec![("sift+vlad", demo_config(LocalKind::Sift)), ("orb+vlad", demo_config(LocalKind::Orb))];
+    let mut builds = vec![
+        ("sift+vlad", demo_config(LocalKind::Sift)),
+        ("orb+vlad", demo_config(LocalKind::Orb)),
+    ];
     if let Some(m) = &args.models {
         let mut c = demo_config(LocalKind::Xfeat);
         c.features.models_dir = Some(m.clone());
@@ -108,7 +151,16 @@ fn main() -> Result<()> {
     }
     for (name, c) in builds {
         let out = tmp.path().join(name);
-        let r = build(&c, &BuildOptions { out: out.clone(), resume: false, shard: None, progress: false }).context(name)?;
+        let r = build(
+            &c,
+            &BuildOptions {
+                out: out.clone(),
+                resume: false,
+                shard: None,
+                progress: false,
+            },
+        )
+        .context(name)?;
         let db = Database::open(&out)?;
         let bytes = db.total_bytes();
         drop(db);
