@@ -121,19 +121,21 @@ fn visible_margin(cfg: &AreaConfig, cam: &Camera) -> f64 {
 /// describe the black void, which a real camera never sees).
 fn keypoint_mask(r: &Rendered) -> Vec<bool> {
     let (w, h) = (r.width, r.height);
+    // Integral image of invalid pixels; a pixel is usable when its 5x5 window has none.
+    let mut ii = vec![0u32; (w + 1) * (h + 1)];
+    for v in 0..h {
+        let mut row = 0u32;
+        for u in 0..w {
+            row += u32::from(!r.valid(u, v));
+            ii[(v + 1) * (w + 1) + u + 1] = ii[v * (w + 1) + u + 1] + row;
+        }
+    }
     let mut m = vec![false; w * h];
     for v in 2..h.saturating_sub(2) {
         for u in 2..w.saturating_sub(2) {
-            let mut ok = true;
-            'n: for dv in 0..5 {
-                for du in 0..5 {
-                    if !r.valid(u + du - 2, v + dv - 2) {
-                        ok = false;
-                        break 'n;
-                    }
-                }
-            }
-            m[v * w + u] = ok;
+            let (u0, v0, u1, v1) = (u - 2, v - 2, u + 3, v + 3);
+            let bad = ii[v1 * (w + 1) + u1] + ii[v0 * (w + 1) + u0] - ii[v0 * (w + 1) + u1] - ii[v1 * (w + 1) + u0];
+            m[v * w + u] = bad == 0;
         }
     }
     m
