@@ -13,5 +13,6 @@ pub use error::Error;
 pub mod db;
 pub mod features;
 pub mod image;
+pub mod matcher;
 pub mod onnx;
 pub mod vlad;

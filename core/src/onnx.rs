@@ -121,7 +121,7 @@ pub fn ensure_runtime() -> Result<(PathBuf, &'static ort::environment::Environme
     }
 }
 
-fn model_err(path: &Path, msg: impl std::fmt::Display) -> Error {
+pub(crate) fn model_err(path: &Path, msg: impl std::fmt::Display) -> Error {
     Error::Model {
         path: path.to_path_buf(),
         msg: msg.to_string(),
@@ -129,7 +129,7 @@ fn model_err(path: &Path, msg: impl std::fmt::Display) -> Error {
 }
 
 /// Opens a session and checks its input and output names.
-fn open_session(
+pub(crate) fn open_session(
     path: &Path,
     threads: usize,
     inputs: &[&str],

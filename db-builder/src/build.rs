@@ -134,7 +134,9 @@ fn keypoint_mask(r: &Rendered) -> Vec<bool> {
     for v in 2..h.saturating_sub(2) {
         for u in 2..w.saturating_sub(2) {
             let (u0, v0, u1, v1) = (u - 2, v - 2, u + 3, v + 3);
-            let bad = ii[v1 * (w + 1) + u1] + ii[v0 * (w + 1) + u0] - ii[v0 * (w + 1) + u1] - ii[v1 * (w + 1) + u0];
+            let bad = ii[v1 * (w + 1) + u1] + ii[v0 * (w + 1) + u0]
+                - ii[v0 * (w + 1) + u1]
+                - ii[v1 * (w + 1) + u0];
             m[v * w + u] = bad == 0;
         }
     }
