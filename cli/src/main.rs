@@ -9,10 +9,14 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use geoloc_core::camera::Pose;
 use geoloc_core::db::Database;
+use geoloc_core::eval::{run_query_set, write_outputs, Summary};
 use geoloc_core::features::LocalKind;
 use geoloc_core::geodesy::Geodetic;
 use geoloc_core::image::RgbImage;
+use geoloc_core::localize::{Localizer, LocalizerConfig};
+use geoloc_core::queryset::QuerySet;
 use geoloc_core::render::{render, write_depth_exr, RenderOptions};
+use geoloc_db_builder::simulate::{simulate_flight, FlightOptions};
 use geoloc_db_builder::{build, config, load_map, AreaConfig, BuildError, BuildOptions};
 
 #[derive(Parser)]
@@ -95,7 +99,77 @@ enum Cmd {
         #[arg(long, default_value = "view")]
         out: PathBuf,
     },
-    /// Run the built-in demo: synthetic area, database build, database check, sample views.
+    /// Localize every image of a query set against a database; writes poses.csv, details.csv, and with
+    /// truth.csv summary.json, plus trajectory.png and altitude.png.
+    ///
+    /// A query set is a folder with camera.toml (width, height, fx, fy, cx, cy, optional k1 k2 p1 p2
+    /// k3), images/ (PNG or JPEG) and optionally truth.csv
+    /// (image,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg).
+    Localize {
+        #[arg(long)]
+        db: PathBuf,
+        #[arg(long)]
+        queries: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Candidates per frame; a list (e.g. 1,3,10,20,30,50) evaluates each (the first is the main result).
+        #[arg(long, default_value = "3", value_delimiter = ',')]
+        top_n: Vec<usize>,
+        /// Do not search near the previous fix first (every frame bootstraps from the whole database).
+        #[arg(long)]
+        no_tracking: bool,
+        /// Folder with the ONNX models (default: where the database's models were).
+        #[arg(long)]
+        models_dir: Option<PathBuf>,
+        /// RANSAC reprojection threshold (pixels).
+        #[arg(long, default_value_t = 1.0)]
+        ransac_px: f64,
+        /// RANSAC iterations.
+        #[arg(long, default_value_t = 1000)]
+        ransac_iters: i32,
+        /// Fewest PnP inliers for a fix.
+        #[arg(long, default_value_t = 15)]
+        min_inliers: usize,
+        /// Reject fixes farther than this from their candidate (m; default twice the grid spacing).
+        #[arg(long)]
+        max_correction_m: Option<f64>,
+        /// Keypoints extracted per query (default: the database's per-view count).
+        #[arg(long)]
+        query_keypoints: Option<usize>,
+        /// Threads for ONNX Runtime (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Make a query set from a map: a simulated flight over the config's search area with off-grid
+    /// positions and headings, varying altitude, tilt and roll, and real-camera effects (exposure,
+    /// gamma, colour cast, blur, noise, vignetting, JPEG, lens distortion in the images and camera.toml).
+    SimulateFlight {
+        #[arg(long, required_unless_present = "demo")]
+        config: Option<PathBuf>,
+        /// Use the built-in demo area.
+        #[arg(long)]
+        demo: bool,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 60)]
+        frames: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Nominal altitude above ground (default: the config's first altitude).
+        #[arg(long)]
+        altitude: Option<f64>,
+        /// Relative altitude swing about the nominal.
+        #[arg(long, default_value_t = 0.2)]
+        altitude_swing: f64,
+        #[arg(long, default_value_t = 30.0)]
+        tilt_min: f64,
+        #[arg(long, default_value_t = 60.0)]
+        tilt_max: f64,
+        /// Clean pinhole renders: no distortion, no photometric changes.
+        #[arg(long)]
+        clean: bool,
+    },
+    /// Run the built-in demo: synthetic area, database, simulated flight, localization, report.
     Demo {
         /// Output folder.
         #[arg(long, default_value = "demo-out")]
@@ -210,6 +284,69 @@ fn run(cli: Cli) -> Result<()> {
             render_one(&cfg, lat, lon, alt_agl, heading, tilt, roll, &out)
         }
         Cmd::Demo { out, features } => demo(&out, features),
+        Cmd::Localize {
+            db,
+            queries,
+            out,
+            top_n,
+            no_tracking,
+            models_dir,
+            ransac_px,
+            ransac_iters,
+            min_inliers,
+            max_correction_m,
+            query_keypoints,
+            threads,
+        } => {
+            let cfg = LocalizerConfig {
+                top_n: top_n.first().copied().unwrap_or(3),
+                ransac_reproj_px: ransac_px,
+                ransac_iterations: ransac_iters,
+                min_inliers,
+                max_correction_m,
+                query_max_keypoints: query_keypoints,
+                models_dir,
+                threads,
+                ..LocalizerConfig::default()
+            };
+            localize(&db, &queries, &out, &top_n, !no_tracking, cfg).map(|_| ())
+        }
+        Cmd::SimulateFlight {
+            config,
+            demo,
+            out,
+            frames,
+            seed,
+            altitude,
+            altitude_swing,
+            tilt_min,
+            tilt_max,
+            clean,
+        } => {
+            let cfg = match (demo, config) {
+                (true, _) => config::demo_config(LocalKind::Sift),
+                (false, Some(p)) => AreaConfig::from_file(&p)?,
+                (false, None) => bail!("give --config or --demo"),
+            };
+            let opts = FlightOptions {
+                frames,
+                seed,
+                altitude_agl_m: altitude,
+                altitude_swing,
+                tilt_min_deg: tilt_min,
+                tilt_max_deg: tilt_max,
+                realistic: !clean,
+                ..FlightOptions::default()
+            };
+            let r = simulate_flight(&cfg, &out, &opts)?;
+            println!(
+                "simulated {} frames over {:.0} m into {}",
+                r.frames,
+                r.length_m,
+                out.display()
+            );
+            Ok(())
+        }
     }
 }
 
@@ -385,6 +522,63 @@ fn render_one(
     Ok(())
 }
 
+fn localize(
+    db: &Path,
+    queries: &Path,
+    out: &Path,
+    top_n: &[usize],
+    tracking: bool,
+    cfg: LocalizerConfig,
+) -> Result<Summary> {
+    if top_n.is_empty() || top_n.contains(&0) {
+        bail!("--top-n needs positive numbers");
+    }
+    let qs = QuerySet::open(queries)?;
+    if qs.images.is_empty() {
+        bail!(
+            "{} has no PNG or JPEG images",
+            queries.join("images").display()
+        );
+    }
+    let mut loc = Localizer::open(db, cfg)?;
+    let bar = indicatif::ProgressBar::new(qs.images.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "  localize [{bar:40}] {pos}/{len} frames, {per_sec}, eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let rows = run_query_set(&mut loc, &qs, top_n, tracking, |k, _| {
+        bar.set_position(k as u64)
+    })?;
+    bar.finish_and_clear();
+    let s = write_outputs(&loc, &qs, out, top_n, &rows)?;
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into());
+    println!("localized {} frames -> {}", qs.images.len(), out.display());
+    println!("  top-n  accepted  recall@5m  rmse3d  rmse2d  median3d  p90_3d  latency_ms");
+    for m in &s.per_top_n {
+        println!(
+            "  {:>5}  {:>4}/{:<4} {:>8.1}%  {:>6}  {:>6}  {:>8}  {:>6}  {:>9.1}",
+            m.top_n,
+            m.accepted,
+            m.queries,
+            m.recall_5m * 100.0,
+            f(m.rmse_3d_m),
+            f(m.rmse_2d_m),
+            f(m.median_err_3d_m),
+            f(m.p90_err_3d_m),
+            m.mean_latency_ms
+        );
+    }
+    let t = &s.main.mean_stage_ms;
+    println!(
+        "  stages (mean ms): prepare {:.1}, local {:.1}, global {:.1}, retrieve {:.2}, match {:.1}, pnp {:.1}",
+        t.prepare_ms, t.local_ms, t.global_ms, t.retrieve_ms, t.match_ms, t.pnp_ms
+    );
+    Ok(s)
+}
+
 fn demo(out: &Path, features: LocalKind) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let cfg = config::demo_config(features);
@@ -412,17 +606,37 @@ fn demo(out: &Path, features: LocalKind) -> Result<()> {
     )?;
     print_build(&r);
     db_info(&db, false, true)?;
-    for (i, (h, t)) in [(0.0, 45.0), (120.0, 60.0), (0.0, 90.0)].iter().enumerate() {
-        render_one(
-            &cfg,
-            None,
-            None,
-            70.0,
-            *h,
-            *t,
-            0.0,
-            &out.join(format!("view{i}")),
-        )?;
+    render_one(&cfg, None, None, 70.0, 30.0, 45.0, 0.0, &out.join("view"))?;
+    let flight = out.join("flight");
+    if flight.exists() {
+        std::fs::remove_dir_all(&flight)?;
     }
+    let r = simulate_flight(
+        &cfg,
+        &flight,
+        &FlightOptions {
+            frames: 40,
+            ..FlightOptions::default()
+        },
+    )?;
+    println!(
+        "simulated flight: {} frames over {:.0} m, 56-84 m AGL, tilt 30-60 deg, distorted camera -> {}",
+        r.frames,
+        r.length_m,
+        flight.display()
+    );
+    localize(
+        &db,
+        &flight,
+        &out.join("localization"),
+        &[3],
+        true,
+        LocalizerConfig::default(),
+    )?;
+    println!(
+        "plots: {} and {}",
+        out.join("localization/trajectory.png").display(),
+        out.join("localization/altitude.png").display()
+    );
     Ok(())
 }

@@ -93,6 +93,16 @@ pub struct FeatureInfo {
     pub model_sha256: std::collections::BTreeMap<String, String>,
 }
 
+/// Where `overview.png` lies in the local frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OverviewInfo {
+    pub min_x: f64,
+    pub min_y: f64,
+    pub max_x: f64,
+    pub max_y: f64,
+}
+
 /// The manifest.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -110,6 +120,9 @@ pub struct Manifest {
     pub views: usize,
     pub keypoints: usize,
     pub map_source: String,
+    /// A small picture of the map for plots (`overview.png`), with its ENU extent.
+    #[serde(default)]
+    pub overview: Option<OverviewInfo>,
     pub files: std::collections::BTreeMap<String, FileEntry>,
     /// SHA-256 of the manifest serialised without this field.
     #[serde(default)]
@@ -243,6 +256,7 @@ pub struct DbWriter {
     keypoints: u64,
     global_dim: usize,
     desc_bytes: usize,
+    extra: Vec<(&'static str, Vec<u8>)>,
 }
 
 impl DbWriter {
@@ -275,6 +289,7 @@ impl DbWriter {
             keypoints: 0,
             global_dim,
             desc_bytes,
+            extra: Vec::new(),
         };
         let t = w.tmp.clone();
         w.offsets.write(&t, &0u64.to_le_bytes())?;
@@ -315,6 +330,11 @@ impl DbWriter {
         Ok(())
     }
 
+    /// Adds a small extra file (e.g. `overview.png`), checksummed like the others.
+    pub fn add_file(&mut self, name: &'static str, bytes: Vec<u8>) {
+        self.extra.push((name, bytes));
+    }
+
     /// Writes the codebook, the manifest, and publishes the directory. `manifest.files`, counts,
     /// `db_id` and `checksum` are filled in here.
     pub fn finish(
@@ -325,6 +345,12 @@ impl DbWriter {
         let t = self.tmp.clone();
         let mut files = std::collections::BTreeMap::new();
         for f in [self.poses, self.global, self.offsets, self.kps, self.desc] {
+            let (n, e) = f.finish(&t)?;
+            files.insert(n.to_string(), e);
+        }
+        for (name, bytes) in &self.extra {
+            let mut f = HashedFile::create(&t, name)?;
+            f.write(&t, bytes)?;
             let (n, e) = f.finish(&t)?;
             files.insert(n.to_string(), e);
         }
@@ -561,6 +587,13 @@ impl Database {
     /// The VLAD codebook, for VLAD databases.
     pub fn codebook(&self) -> Option<&Codebook> {
         self.codebook.as_ref()
+    }
+
+    /// The overview picture and its ENU extent, when the database has one.
+    pub fn overview(&self) -> Option<(crate::image::RgbImage, OverviewInfo)> {
+        let info = self.manifest.overview.clone()?;
+        let img = crate::image::RgbImage::read(&self.dir.join("overview.png")).ok()?;
+        Some((img, info))
     }
 
     /// Total bytes of the database files.

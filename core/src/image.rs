@@ -99,6 +99,21 @@ impl RgbImage {
         Ok(())
     }
 
+    /// Encoded bytes in a format given by its extension (".png", ".jpg"); `quality` for JPEG.
+    pub fn encode(&self, ext: &str, quality: Option<i32>) -> Result<Vec<u8>, Error> {
+        let rgb = self.to_mat_rgb()?;
+        let mut bgr = Mat::default();
+        imgproc::cvt_color(&rgb, &mut bgr, imgproc::COLOR_RGB2BGR, 0)?;
+        let mut params = Vector::<i32>::new();
+        if let Some(q) = quality {
+            params.push(imgcodecs::IMWRITE_JPEG_QUALITY);
+            params.push(q);
+        }
+        let mut buf = Vector::<u8>::new();
+        imgcodecs::imencode(ext, &bgr, &mut buf, &params)?;
+        Ok(buf.to_vec())
+    }
+
     /// Resized copy (area interpolation when shrinking, linear when enlarging).
     pub fn resized(&self, width: usize, height: usize) -> Result<Self, Error> {
         if width == self.width && height == self.height {

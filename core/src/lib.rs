@@ -11,8 +11,11 @@ pub mod synth;
 
 pub use error::Error;
 pub mod db;
+pub mod eval;
 pub mod features;
 pub mod image;
+pub mod localize;
 pub mod matcher;
 pub mod onnx;
+pub mod queryset;
 pub mod vlad;

@@ -129,6 +129,48 @@ impl Grid<[u8; 4]> {
     }
 }
 
+/// A north-up RGB picture of the texture over an ENU box, at most `max_side` pixels on a side
+/// (masked areas black). Returns the image and the box actually covered.
+pub fn overview(
+    map: &MapData,
+    bbox: (f64, f64, f64, f64),
+    max_side: usize,
+) -> (crate::image::RgbImage, (f64, f64, f64, f64)) {
+    let e = map.extent();
+    let b = (
+        bbox.0.max(e.0),
+        bbox.1.max(e.1),
+        bbox.2.min(e.2),
+        bbox.3.min(e.3),
+    );
+    let (w_m, h_m) = ((b.2 - b.0).max(1.0), (b.3 - b.1).max(1.0));
+    let px = (w_m.max(h_m) / max_side as f64).max(map.texture.res);
+    let (w, h) = (
+        ((w_m / px).round() as usize).max(1),
+        ((h_m / px).round() as usize).max(1),
+    );
+    let mut data = vec![0u8; w * h * 3];
+    for r in 0..h {
+        for c in 0..w {
+            let x = b.0 + (c as f64 + 0.5) * px;
+            let y = b.3 - (r as f64 + 0.5) * px;
+            if let Some(rgb) = map.texture.sample_rgb(x, y) {
+                for k in 0..3 {
+                    data[(r * w + c) * 3 + k] = rgb[k].round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+    }
+    (
+        crate::image::RgbImage {
+            width: w,
+            height: h,
+            data,
+        },
+        (b.0, b.1, b.0 + w as f64 * px, b.1 + h as f64 * px),
+    )
+}
+
 /// A map ready for rendering: terrain (surface model, NaN = nodata) and texture, in one ENU frame.
 #[derive(Debug, Clone)]
 pub struct MapData {

@@ -526,6 +526,16 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
             w.push(v)?;
         }
     }
+    // A small map picture for plots: the search area and a quarter of its size around it.
+    let pe = polygon_enu(&map.frame, &area);
+    let (x0, y0, x1, y1) = pe
+        .iter()
+        .fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
+            (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
+        });
+    let pad = 0.25 * (x1 - x0).max(y1 - y0);
+    let (ov, ob) = geoloc_core::map::overview(&map, (x0 - pad, y0 - pad, x1 + pad, y1 + pad), 1024);
+    w.add_file("overview.png", ov.encode(".png", None)?);
     let manifest = Manifest {
         format: db::FORMAT.into(),
         version: db::VERSION,
@@ -557,6 +567,12 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
         views: 0,
         keypoints: 0,
         map_source: map.source.clone(),
+        overview: Some(db::OverviewInfo {
+            min_x: ob.0,
+            min_y: ob.1,
+            max_x: ob.2,
+            max_y: ob.3,
+        }),
         files: Default::default(),
         checksum: String::new(),
     };

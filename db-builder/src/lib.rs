@@ -7,6 +7,7 @@ pub mod chunk;
 pub mod config;
 pub mod grid;
 pub mod merge;
+pub mod simulate;
 
 pub use build::{build, load_map, BuildOptions, BuildReport};
 pub use config::AreaConfig;

@@ -76,6 +76,13 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest, BuildError> {
             })?;
         }
     }
+    if first.overview.is_some() {
+        let p = dbs[0].dir.join("overview.png");
+        w.add_file(
+            "overview.png",
+            std::fs::read(&p).map_err(|e| geoloc_core::Error::io(&p, e))?,
+        );
+    }
     let mut m = first.clone();
     m.shard = ShardInfo {
         index: 0,

@@ -1,0 +1,204 @@
+//! Query sets on disk: `camera.toml` (intrinsics and optional OpenCV distortion), `images/` (PNG or
+//! JPEG) and an optional `truth.csv` (`image,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg`, the last
+//! three may be empty).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::Camera;
+use crate::localize::QueryCamera;
+use crate::Error;
+
+/// `camera.toml`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraFile {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    #[serde(default)]
+    pub k1: f64,
+    #[serde(default)]
+    pub k2: f64,
+    #[serde(default)]
+    pub p1: f64,
+    #[serde(default)]
+    pub p2: f64,
+    #[serde(default)]
+    pub k3: f64,
+}
+
+impl CameraFile {
+    /// The query camera it describes.
+    pub fn query_camera(&self) -> Result<QueryCamera, Error> {
+        Ok(QueryCamera {
+            camera: Camera::new(self.width, self.height, self.fx, self.fy, self.cx, self.cy)?,
+            dist: [self.k1, self.k2, self.p1, self.p2, self.k3],
+        })
+    }
+
+    /// From a query camera.
+    pub fn from_query(q: &QueryCamera) -> Self {
+        let c = q.camera;
+        let d = q.dist;
+        Self {
+            width: c.width,
+            height: c.height,
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            k1: d[0],
+            k2: d[1],
+            p1: d[2],
+            p2: d[3],
+            k3: d[4],
+        }
+    }
+}
+
+/// One row of `truth.csv`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Truth {
+    pub lat: f64,
+    pub lon: f64,
+    pub alt_m: f64,
+    pub heading_deg: Option<f64>,
+    pub tilt_deg: Option<f64>,
+    pub roll_deg: Option<f64>,
+}
+
+/// The header of `truth.csv`.
+pub const TRUTH_HEADER: &str = "image,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg";
+
+/// An opened query set.
+#[derive(Debug, Clone)]
+pub struct QuerySet {
+    pub dir: PathBuf,
+    pub camera: QueryCamera,
+    /// Image files, sorted by name.
+    pub images: Vec<PathBuf>,
+    /// Truth by image file name.
+    pub truth: BTreeMap<String, Truth>,
+}
+
+fn qerr(path: &Path, msg: impl std::fmt::Display) -> Error {
+    Error::Config(format!("{}: {msg}", path.display()))
+}
+
+impl QuerySet {
+    /// Opens a query set directory.
+    pub fn open(dir: &Path) -> Result<Self, Error> {
+        let cp = dir.join("camera.toml");
+        let text =
+            std::fs::read_to_string(&cp).map_err(|e| qerr(&cp, format!("cannot read: {e}")))?;
+        let cam: CameraFile = toml::from_str(&text).map_err(|e| qerr(&cp, e))?;
+        let camera = cam.query_camera()?;
+        let idir = dir.join("images");
+        let rd = std::fs::read_dir(&idir)
+            .map_err(|e| qerr(&idir, format!("cannot list images: {e}")))?;
+        let mut images: Vec<PathBuf> = rd
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                p.extension()
+                    .map(|e| {
+                        matches!(
+                            e.to_string_lossy().to_ascii_lowercase().as_str(),
+                            "png" | "jpg" | "jpeg"
+                        )
+                    })
+                    .unwrap_or(false)
+            })
+            .collect();
+        images.sort();
+        let tp = dir.join("truth.csv");
+        let truth = if tp.exists() {
+            read_truth(&tp)?
+        } else {
+            BTreeMap::new()
+        };
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            camera,
+            images,
+            truth,
+        })
+    }
+}
+
+fn opt(s: &str) -> Result<Option<f64>, String> {
+    let s = s.trim();
+    if s.is_empty() {
+        Ok(None)
+    } else {
+        s.parse()
+            .map(Some)
+            .map_err(|_| format!("'{s}' is not a number"))
+    }
+}
+
+/// Reads `truth.csv`.
+pub fn read_truth(path: &Path) -> Result<BTreeMap<String, Truth>, Error> {
+    let text = std::fs::read_to_string(path).map_err(|e| qerr(path, e))?;
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or("").trim();
+    if header != TRUTH_HEADER {
+        return Err(qerr(
+            path,
+            format!("header must be '{TRUTH_HEADER}', found '{header}'"),
+        ));
+    }
+    let mut out = BTreeMap::new();
+    for (n, line) in lines.enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != 7 {
+            return Err(qerr(path, format!("line {}: expected 7 fields", n + 2)));
+        }
+        let num = |s: &str| {
+            opt(s)
+                .and_then(|v| v.ok_or_else(|| "empty".to_string()))
+                .map_err(|e| qerr(path, format!("line {}: {e}", n + 2)))
+        };
+        let o = |s: &str| opt(s).map_err(|e| qerr(path, format!("line {}: {e}", n + 2)));
+        out.insert(
+            f[0].trim().to_string(),
+            Truth {
+                lat: num(f[1])?,
+                lon: num(f[2])?,
+                alt_m: num(f[3])?,
+                heading_deg: o(f[4])?,
+                tilt_deg: o(f[5])?,
+                roll_deg: o(f[6])?,
+            },
+        );
+    }
+    Ok(out)
+}
+
+/// Writes `truth.csv`.
+pub fn write_truth(path: &Path, rows: &[(String, Truth)]) -> Result<(), Error> {
+    let mut s = String::from(TRUTH_HEADER);
+    s.push('\n');
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.4}")).unwrap_or_default();
+    for (name, t) in rows {
+        s.push_str(&format!(
+            "{name},{:.9},{:.9},{:.3},{},{},{}\n",
+            t.lat,
+            t.lon,
+            t.alt_m,
+            f(t.heading_deg),
+            f(t.tilt_deg),
+            f(t.roll_deg)
+        ));
+    }
+    std::fs::write(path, s).map_err(|e| Error::io(path, e))
+}
