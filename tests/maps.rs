@@ -215,7 +215,7 @@ fn autzen_database_points_lie_on_the_dsm() {
     let text = std::fs::read_to_string(repo_root().join("perf/autzen.toml"))
         .expect("perf/autzen.toml")
         .replace("../../shared", &shared.display().to_string())
-        .replace("spacing_m = 10.0", "spacing_m = 200.0")
+        .replace("spacing_m = 20.0", "spacing_m = 200.0")
         .replace("heading_step_deg = 30.0", "heading_step_deg = 90.0")
         .replace("local = \"xfeat\"", "local = \"orb\"");
     let cfg = geoloc_db_builder::AreaConfig::from_str(&text, tmp.path()).expect("config");

@@ -2,5 +2,6 @@
 
 mod build_db;
 mod cli;
+mod localize;
 mod maps;
 mod models;
