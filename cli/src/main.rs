@@ -121,8 +121,8 @@ enum Cmd {
         /// Folder with the ONNX models (default: where the database's models were).
         #[arg(long)]
         models_dir: Option<PathBuf>,
-        /// RANSAC reprojection threshold (pixels).
-        #[arg(long, default_value_t = 1.0)]
+        /// RANSAC reprojection threshold (pixels; the published method used 1.0).
+        #[arg(long, default_value_t = 3.0)]
         ransac_px: f64,
         /// RANSAC iterations.
         #[arg(long, default_value_t = 1000)]
@@ -130,6 +130,13 @@ enum Cmd {
         /// Fewest PnP inliers for a fix.
         #[arg(long, default_value_t = 15)]
         min_inliers: usize,
+        /// Minimal solver inside RANSAC: epnp, ap3p or sqpnp.
+        #[arg(long, default_value = "epnp", value_parser = ["epnp", "ap3p", "sqpnp"])]
+        pnp: String,
+        /// Latency option: stop at the first accepted candidate with at least this many inliers
+        /// (default: try all top-n and keep the most inliers, as the published method).
+        #[arg(long)]
+        early_accept: Option<usize>,
         /// Reject fixes farther than this from their candidate (m; default twice the grid spacing).
         #[arg(long)]
         max_correction_m: Option<f64>,
@@ -294,6 +301,8 @@ fn run(cli: Cli) -> Result<()> {
             ransac_px,
             ransac_iters,
             min_inliers,
+            pnp,
+            early_accept,
             max_correction_m,
             query_keypoints,
             threads,
@@ -303,6 +312,8 @@ fn run(cli: Cli) -> Result<()> {
                 ransac_reproj_px: ransac_px,
                 ransac_iterations: ransac_iters,
                 min_inliers,
+                pnp_method: pnp,
+                early_accept_inliers: early_accept,
                 max_correction_m,
                 query_max_keypoints: query_keypoints,
                 models_dir,

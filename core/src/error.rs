@@ -19,7 +19,7 @@ pub enum Error {
     Database { path: PathBuf, msg: String },
     #[error("image: {0}")]
     Image(String),
-    #[error("I/O on {path}: {source}")]
+    #[error("I/O on {path}")]
     Io {
         path: PathBuf,
         #[source]

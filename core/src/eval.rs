@@ -203,7 +203,13 @@ pub fn run_query_set(
             retrieve_ms += s.elapsed().as_secs_f64() * 1e3;
             let mut res = Vec::new();
             for &(v, _) in &cands {
-                res.push(loc.try_candidate(&f, v)?);
+                let r = loc.try_candidate(&f, v)?;
+                let done = r.reject.is_none()
+                    && loc.cfg.early_accept_inliers.is_some_and(|n| r.inliers >= n);
+                res.push(r);
+                if done {
+                    break;
+                }
             }
             let ok = res.iter().any(|r| r.reject.is_none());
             passes.push(res);

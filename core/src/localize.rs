@@ -184,12 +184,18 @@ pub fn retrieve(
 pub struct LocalizerConfig {
     /// Candidates from retrieval (published: 3).
     pub top_n: usize,
-    /// RANSAC reprojection threshold in pixels (published: 1.0).
+    /// RANSAC reprojection threshold in pixels (published: 1.0; 3.0 measured faster and more accurate
+    /// with XFeat on the Autzen flight, see perf/results).
     pub ransac_reproj_px: f64,
     /// RANSAC iterations (published: 1000).
     pub ransac_iterations: i32,
     /// Fewest PnP inliers for a fix.
     pub min_inliers: usize,
+    /// Minimal solver inside RANSAC: "epnp", "ap3p" or "sqpnp".
+    pub pnp_method: String,
+    /// Stop trying further candidates once one is accepted with at least this many inliers
+    /// (latency option; `None` = try all top-n as the published method does).
+    pub early_accept_inliers: Option<usize>,
     /// Reject a fix farther than this from its candidate's pose (m); default twice the grid spacing.
     pub max_correction_m: Option<f64>,
     /// With a prior fix, first search views within this horizontal radius (m) of it.
@@ -206,9 +212,11 @@ impl Default for LocalizerConfig {
     fn default() -> Self {
         Self {
             top_n: 3,
-            ransac_reproj_px: 1.0,
+            ransac_reproj_px: 3.0,
             ransac_iterations: 1000,
             min_inliers: 15,
+            pnp_method: "epnp".into(),
+            early_accept_inliers: None,
             max_correction_m: None,
             prior_radius_m: 150.0,
             query_max_keypoints: None,
@@ -320,6 +328,13 @@ impl Localizer {
         fc.threads = threads;
         fc.max_keypoints = cfg.query_max_keypoints.unwrap_or(fc.max_keypoints);
         let check = |p: &Path| -> Result<(), Error> {
+            if !p.is_file() {
+                return Err(Error::Model {
+                    path: p.to_path_buf(),
+                    msg: "not found: pass the folder holding the database's models (--models-dir)"
+                        .into(),
+                });
+            }
             let name = p
                 .file_name()
                 .map(|n| n.to_string_lossy().to_string())
@@ -457,7 +472,16 @@ impl Localizer {
         times.retrieve_ms = s.elapsed().as_secs_f64() * 1e3;
         let mut results = Vec::with_capacity(cands.len());
         for &(view, _) in &cands {
-            results.push(self.try_candidate(f, view)?);
+            let r = self.try_candidate(f, view)?;
+            let done = r.reject.is_none()
+                && self
+                    .cfg
+                    .early_accept_inliers
+                    .is_some_and(|n| r.inliers >= n);
+            results.push(r);
+            if done {
+                break;
+            }
         }
         times.match_ms = results.iter().map(|r| r.match_ms).sum();
         times.pnp_ms = results.iter().map(|r| r.pnp_ms).sum();
@@ -574,12 +598,18 @@ impl Localizer {
             res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
             return Ok(res);
         }
+        let method = match self.cfg.pnp_method.as_str() {
+            "ap3p" => calib3d::SOLVEPNP_AP3P,
+            "sqpnp" => calib3d::SOLVEPNP_SQPNP,
+            _ => calib3d::SOLVEPNP_EPNP,
+        };
         match solve_pnp(
             &cam,
             &pts3,
             &pts2,
             self.cfg.ransac_reproj_px,
             self.cfg.ransac_iterations,
+            method,
         )? {
             None => res.reject = Some("pnp_failed"),
             Some(p) => {
@@ -641,6 +671,7 @@ pub fn solve_pnp(
     pts2: &[[f64; 2]],
     reproj_px: f64,
     iterations: i32,
+    method: i32,
 ) -> Result<Option<PnpSolution>, Error> {
     if pts3.len() < 6 || pts3.len() != pts2.len() {
         return Ok(None);
@@ -668,7 +699,7 @@ pub fn solve_pnp(
         reproj_px as f32,
         0.999,
         &mut inl,
-        calib3d::SOLVEPNP_EPNP,
+        method,
     )?;
     if !ok || inl.empty() {
         return Ok(None);
@@ -790,7 +821,7 @@ mod tests {
                 [u, v]
             });
         }
-        let sol = solve_pnp(&cam, &p3, &p2, 1.0, 1000)
+        let sol = solve_pnp(&cam, &p3, &p2, 1.0, 1000, calib3d::SOLVEPNP_EPNP)
             .expect("pnp")
             .expect("solution");
         let c = sol.centre;

@@ -250,20 +250,59 @@ fn build_hash(
     hex(&h.finalize())[..32].to_string()
 }
 
-fn bar(show: bool, len: u64, msg: &str) -> ProgressBar {
-    if !show {
-        return ProgressBar::hidden();
+/// A progress bar on a terminal; without one (logs, CI), a line every 10 %.
+struct Progress {
+    bar: ProgressBar,
+    plain: bool,
+    len: u64,
+    pos: u64,
+    msg: String,
+    next_pct: u64,
+}
+
+impl Progress {
+    fn new(show: bool, len: u64, msg: &str) -> Self {
+        use std::io::IsTerminal;
+        let tty = std::io::stderr().is_terminal();
+        let bar = if show && tty {
+            let b = ProgressBar::new(len);
+            b.set_style(
+                ProgressStyle::with_template(
+                    "{msg:>10} [{bar:40}] {pos}/{len} views, {per_sec}, eta {eta}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+            );
+            b.set_message(msg.to_string());
+            b
+        } else {
+            ProgressBar::hidden()
+        };
+        Self {
+            bar,
+            plain: show && !tty,
+            len,
+            pos: 0,
+            msg: msg.to_string(),
+            next_pct: 10,
+        }
     }
-    let b = ProgressBar::new(len);
-    b.set_style(
-        ProgressStyle::with_template(
-            "{msg:>10} [{bar:40}] {pos}/{len} views, {per_sec}, eta {eta}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> "),
-    );
-    b.set_message(msg.to_string());
-    b
+
+    fn inc(&mut self, n: u64) {
+        self.bar.inc(n);
+        self.pos += n;
+        if self.plain && self.len > 0 {
+            let pct = self.pos * 100 / self.len;
+            if pct >= self.next_pct {
+                eprintln!("{}: {}/{} views ({pct} %)", self.msg, self.pos, self.len);
+                self.next_pct = (pct / 10 + 1) * 10;
+            }
+        }
+    }
+
+    fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
 }
 
 /// Runs a build (or one shard of it) into `opts.out`.
@@ -420,7 +459,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 .take(CODEBOOK_VIEWS)
                 .copied()
                 .collect();
-            let pb = bar(opts.progress, sample.len() as u64, "codebook");
+            let mut pb = Progress::new(opts.progress, sample.len() as u64, "codebook");
             let mut rows = Vec::new();
             let mut dim = 0;
             for part in sample.chunks(CHUNK) {
@@ -440,7 +479,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 }
                 pb.inc(part.len() as u64);
             }
-            pb.finish_and_clear();
+            pb.finish();
             let n = rows.len() / dim.max(1);
             let stride = (n / CODEBOOK_SAMPLES).max(1);
             let sampled: Vec<f32> = (0..n)
@@ -468,7 +507,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
     // Views, chunk by chunk.
     let poses = &grid.poses[first..last];
     let nchunks = poses.len().div_ceil(CHUNK);
-    let pb = bar(opts.progress, poses.len() as u64, "views");
+    let mut pb = Progress::new(opts.progress, poses.len() as u64, "views");
     let (mut built, mut resumed) = (0, 0);
     let mut global_dim = None;
     for c in 0..nchunks {
@@ -509,7 +548,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
         built += recs.len();
         pb.inc(part.len() as u64);
     }
-    pb.finish_and_clear();
+    pb.finish();
 
     // Assemble the database.
     let global_dim = global_dim.unwrap_or(global_dim_est);

@@ -171,6 +171,8 @@ impl AreaConfig {
         let text = std::fs::read_to_string(path)
             .map_err(|e| BuildError::Config(format!("cannot read {}: {e}", path.display())))?;
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        // Absolute, so that paths recorded in a database stay valid from any working directory.
+        let base = std::path::absolute(&base).unwrap_or(base);
         Self::from_str(&text, &base).map_err(|e| match e {
             BuildError::Config(m) => BuildError::Config(format!("{}: {m}", path.display())),
             other => other,
