@@ -290,19 +290,6 @@ enum GlobalBackend {
     Effnet(EffnetDescriptor),
 }
 
-/// The onboard localizer over one open database.
-pub struct Localizer {
-    pub db: Database,
-    pub cfg: LocalizerConfig,
-    extractor: Box<dyn LocalExtractor>,
-    global: GlobalBackend,
-    matcher: Box<dyn Matcher>,
-    frame: EnuFrame,
-    max_correction: f64,
-    /// Decoded database descriptors, cached per view on first use.
-    cache: std::collections::HashMap<usize, (Vec<[f32; 2]>, features::Descriptors)>,
-}
-
 fn model_path(dir: &Option<PathBuf>, recorded: &Option<PathBuf>, name: &str) -> PathBuf {
     match (dir, recorded) {
         (Some(d), _) => d.join(name),
@@ -314,53 +301,61 @@ fn model_path(dir: &Option<PathBuf>, recorded: &Option<PathBuf>, name: &str) -> 
     }
 }
 
-impl Localizer {
-    /// Opens a database and the backends it was built with (checking the model hashes).
-    pub fn open(db_dir: &Path, cfg: LocalizerConfig) -> Result<Self, Error> {
-        let db = Database::open(db_dir)?;
-        let fi = db.manifest.features.clone();
-        let threads = cfg.threads.unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(2)
+fn resolve_threads(t: Option<usize>) -> usize {
+    t.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(2)
+    })
+}
+
+/// Checks that a model file exists and is the one the database was built with.
+fn check_model(db: &Database, p: &Path) -> Result<(), Error> {
+    if !p.is_file() {
+        return Err(Error::Model {
+            path: p.to_path_buf(),
+            msg: "not found: pass the folder holding the database's models (--models-dir)".into(),
         });
+    }
+    let name = p
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    if let Some(want) = db.manifest.features.model_sha256.get(&name) {
+        if &file_sha256(p)? != want {
+            return Err(Error::Model {
+                path: p.to_path_buf(),
+                msg: "differs from the model the database was built with (SHA-256 mismatch)".into(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Stage "global-encode": local features and the global descriptor of a prepared query image,
+/// with exactly the backends and settings the database was built with.
+pub struct QueryEncoder {
+    extractor: Box<dyn LocalExtractor>,
+    global: GlobalBackend,
+}
+
+impl QueryEncoder {
+    /// The encoder for a database.
+    pub fn new(db: &Database, cfg: &LocalizerConfig) -> Result<Self, Error> {
+        let fi = &db.manifest.features;
+        let threads = resolve_threads(cfg.threads);
         let mut fc: FeatureConfig = fi.config.clone();
         fc.threads = threads;
         fc.max_keypoints = cfg.query_max_keypoints.unwrap_or(fc.max_keypoints);
-        let check = |p: &Path| -> Result<(), Error> {
-            if !p.is_file() {
-                return Err(Error::Model {
-                    path: p.to_path_buf(),
-                    msg: "not found: pass the folder holding the database's models (--models-dir)"
-                        .into(),
-                });
-            }
-            let name = p
-                .file_name()
-                .map(|n| n.to_string_lossy().to_string())
-                .unwrap_or_default();
-            if let Some(want) = fi.model_sha256.get(&name) {
-                let got = file_sha256(p)?;
-                if &got != want {
-                    return Err(Error::Model {
-                        path: p.to_path_buf(),
-                        msg:
-                            "differs from the model the database was built with (SHA-256 mismatch)"
-                                .into(),
-                    });
-                }
-            }
-            Ok(())
-        };
         if let Some(name) = fc.local.model_file() {
             let p = model_path(&cfg.models_dir, &fi.config.local_model, name);
-            check(&p)?;
+            check_model(db, &p)?;
             fc.local_model = Some(p);
         }
         let global = match fc.global {
             GlobalKind::Vlad => {
                 GlobalBackend::Vlad(db.codebook().cloned().ok_or_else(|| Error::Database {
-                    path: db_dir.to_path_buf(),
+                    path: db.dir.clone(),
                     msg: "VLAD database without codebook.bin".into(),
                 })?)
             }
@@ -370,27 +365,285 @@ impl Localizer {
                     &fi.config.global_model,
                     "effnet_lite0_gem.onnx",
                 );
-                check(&p)?;
+                check_model(db, &p)?;
                 GlobalBackend::Effnet(EffnetDescriptor::new(&p, threads)?)
             }
         };
-        let extractor = features::local_extractor(&fc)?;
-        let matcher_model =
-            matcher_file(fc.local).map(|n| model_path(&cfg.models_dir, &fi.config.local_model, n));
-        let matcher = matcher_for(fc.local, matcher_model.as_deref(), threads)?;
+        Ok(Self {
+            extractor: features::local_extractor(&fc)?,
+            global,
+        })
+    }
+
+    /// Local features and global descriptor; fills `local_ms` and `global_ms` of `t`.
+    pub fn encode(
+        &mut self,
+        img: &RgbImage,
+        mask: Option<&[bool]>,
+        t: &mut StageTimes,
+    ) -> Result<(LocalFeatures, Vec<f32>), Error> {
+        let s = Instant::now();
+        let f = self.extractor.extract(img, mask)?;
+        t.local_ms = s.elapsed().as_secs_f64() * 1e3;
+        let s = Instant::now();
+        let g = match &mut self.global {
+            GlobalBackend::Vlad(cb) => cb.aggregate(&f),
+            GlobalBackend::Effnet(e) => e.describe(img)?,
+        };
+        t.global_ms = s.elapsed().as_secs_f64() * 1e3;
+        Ok((f, g))
+    }
+}
+
+/// 2D query keypoints matched to the stored 3D points of one database view.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Correspondences {
+    pub view: usize,
+    /// Query pixels.
+    pub pts2: Vec<[f64; 2]>,
+    /// ENU points (m).
+    pub pts3: Vec<[f64; 3]>,
+    pub match_ms: f64,
+}
+
+/// Stage "local-match": matches query features against database views.
+pub struct CandidateMatcher {
+    matcher: Box<dyn Matcher>,
+    /// Database keypoints and decoded descriptors, cached per view on first use (bounded).
+    cache: std::collections::HashMap<usize, (Vec<[f32; 2]>, features::Descriptors)>,
+}
+
+const MATCH_CACHE_VIEWS: usize = 4096;
+
+impl CandidateMatcher {
+    /// The matcher of a database's feature family.
+    pub fn new(db: &Database, cfg: &LocalizerConfig) -> Result<Self, Error> {
+        let fi = &db.manifest.features;
+        let kind = fi.config.local;
+        let model =
+            matcher_file(kind).map(|n| model_path(&cfg.models_dir, &fi.config.local_model, n));
+        if let Some(p) = &model {
+            if !p.is_file() {
+                return Err(Error::Model {
+                    path: p.clone(),
+                    msg: "matcher not found: pass the folder holding the models (--models-dir)"
+                        .into(),
+                });
+            }
+        }
+        Ok(Self {
+            matcher: matcher_for(kind, model.as_deref(), resolve_threads(cfg.threads))?,
+            cache: Default::default(),
+        })
+    }
+
+    /// Matches query features `(keypoints, descriptors)` with view `view`.
+    pub fn match_view(
+        &mut self,
+        db: &Database,
+        keypoints: &[[f32; 2]],
+        descriptors: &features::Descriptors,
+        view: usize,
+    ) -> Result<Correspondences, Error> {
+        let cam = db.manifest.camera;
+        let s = Instant::now();
+        if self.cache.len() >= MATCH_CACHE_VIEWS && !self.cache.contains_key(&view) {
+            self.cache.clear();
+        }
+        let (dk, dd) = self.cache.entry(view).or_insert_with(|| {
+            let k: Vec<[f32; 2]> = db.keypoints(view).iter().map(|k| [k.u, k.v]).collect();
+            (k, db.descriptors(view))
+        });
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let pairs = self.matcher.match_pair(
+            MatchSide {
+                keypoints,
+                descriptors,
+                width: w,
+                height: h,
+            },
+            MatchSide {
+                keypoints: dk,
+                descriptors: dd,
+                width: w,
+                height: h,
+            },
+        )?;
+        let kps = db.keypoints(view);
+        Ok(Correspondences {
+            view,
+            pts2: pairs
+                .iter()
+                .map(|&(i, _)| [keypoints[i][0] as f64, keypoints[i][1] as f64])
+                .collect(),
+            pts3: pairs
+                .iter()
+                .map(|&(_, j)| [kps[j].x as f64, kps[j].y as f64, kps[j].z as f64])
+                .collect(),
+            match_ms: s.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+}
+
+/// Stage "pnp": pose from one candidate's correspondences and its acceptance.
+pub fn solve_candidate(
+    db: &Database,
+    cfg: &LocalizerConfig,
+    c: &Correspondences,
+) -> Result<CandidateResult, Error> {
+    let cam = db.manifest.camera;
+    let s = Instant::now();
+    let cand = db.pose(c.view);
+    let origin = Vector3::from(cand.position);
+    let pts3: Vec<Vector3<f64>> = c
+        .pts3
+        .iter()
+        .map(|p| Vector3::new(p[0], p[1], p[2]) - origin)
+        .collect();
+    let mut res = CandidateResult {
+        view: c.view,
+        matches: c.pts2.len(),
+        inliers: 0,
+        pose: None,
+        correction_m: f64::NAN,
+        position_cov: None,
+        match_ms: c.match_ms,
+        pnp_ms: 0.0,
+        reject: None,
+    };
+    if c.pts2.len() < cfg.min_inliers.max(6) {
+        res.reject = Some("too_few_matches");
+        res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
+        return Ok(res);
+    }
+    let method = match cfg.pnp_method.as_str() {
+        "ap3p" => calib3d::SOLVEPNP_AP3P,
+        "sqpnp" => calib3d::SOLVEPNP_SQPNP,
+        _ => calib3d::SOLVEPNP_EPNP,
+    };
+    let max_correction = cfg
+        .max_correction_m
+        .unwrap_or(2.0 * db.manifest.grid.spacing_m);
+    match solve_pnp(
+        &cam,
+        &pts3,
+        &c.pts2,
+        cfg.ransac_reproj_px,
+        cfg.ransac_iterations,
+        method,
+    )? {
+        None => res.reject = Some("pnp_failed"),
+        Some(p) => {
+            res.inliers = p.inliers;
+            let centre = p.centre + origin;
+            res.pose = Some(Pose::from_rotation(
+                [centre.x, centre.y, centre.z],
+                &p.r_world_from_cam,
+            ));
+            res.correction_m = (centre - origin).norm();
+            res.position_cov = p.cov;
+            if p.inliers < cfg.min_inliers {
+                res.reject = Some("too_few_inliers");
+            } else if res.correction_m > max_correction {
+                res.reject = Some("correction_too_large");
+            }
+        }
+    }
+    res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
+    Ok(res)
+}
+
+/// Picks the accepted candidate with the most inliers and converts it to WGS84.
+pub fn choose(
+    db: &Database,
+    frame: &EnuFrame,
+    results: Vec<CandidateResult>,
+    times: StageTimes,
+) -> Fix {
+    let best = results
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.reject.is_none())
+        .max_by_key(|(_, r)| r.inliers)
+        .map(|(i, _)| i);
+    let mut fix = Fix {
+        status: String::new(),
+        pose: None,
+        geodetic: None,
+        inliers: 0,
+        candidate: None,
+        candidate_pose: None,
+        sigma_h_m: None,
+        sigma_v_m: None,
+        times,
+        candidates: Vec::new(),
+    };
+    match best {
+        Some(i) => {
+            let r = &results[i];
+            fix.status = "ok".into();
+            fix.pose = r.pose;
+            fix.geodetic = r.pose.map(|p| frame.to_geodetic(p.position));
+            fix.inliers = r.inliers;
+            fix.candidate = Some(r.view);
+            fix.candidate_pose = Some(db.pose(r.view));
+            if let Some(c) = r.position_cov {
+                fix.sigma_h_m = Some((c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt());
+                fix.sigma_v_m = Some(c[(2, 2)].max(0.0).sqrt());
+            }
+        }
+        None => {
+            fix.status = if results.is_empty() {
+                "no_candidates".into()
+            } else {
+                // The reason of the candidate that came closest.
+                results
+                    .iter()
+                    .max_by_key(|r| (r.inliers, r.matches))
+                    .and_then(|r| r.reject)
+                    .unwrap_or("rejected")
+                    .into()
+            };
+            fix.inliers = results.iter().map(|r| r.inliers).max().unwrap_or(0);
+        }
+    }
+    fix.candidates = results;
+    fix
+}
+
+/// Views within `radius` (horizontal m) of `p`.
+pub fn views_near(db: &Database, p: [f64; 3], radius: f64) -> Vec<usize> {
+    let r2 = radius * radius;
+    (0..db.len())
+        .filter(|&i| {
+            let q = db.pose(i).position;
+            (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) <= r2
+        })
+        .collect()
+}
+
+/// The onboard localizer in one process: the stage components over one open database.
+pub struct Localizer {
+    pub db: Database,
+    pub cfg: LocalizerConfig,
+    encoder: QueryEncoder,
+    matcher: CandidateMatcher,
+    frame: EnuFrame,
+}
+
+impl Localizer {
+    /// Opens a database and the backends it was built with (checking the model hashes).
+    pub fn open(db_dir: &Path, cfg: LocalizerConfig) -> Result<Self, Error> {
+        let db = Database::open(db_dir)?;
+        let encoder = QueryEncoder::new(&db, &cfg)?;
+        let matcher = CandidateMatcher::new(&db, &cfg)?;
         let frame = EnuFrame::new(db.manifest.origin);
-        let max_correction = cfg
-            .max_correction_m
-            .unwrap_or(2.0 * db.manifest.grid.spacing_m);
         Ok(Self {
             db,
             cfg,
-            extractor,
-            global,
+            encoder,
             matcher,
             frame,
-            max_correction,
-            cache: Default::default(),
         })
     }
 
@@ -411,16 +664,7 @@ impl Localizer {
         mask: Option<&[bool]>,
         t: &mut StageTimes,
     ) -> Result<(LocalFeatures, Vec<f32>), Error> {
-        let s = Instant::now();
-        let f = self.extractor.extract(img, mask)?;
-        t.local_ms = s.elapsed().as_secs_f64() * 1e3;
-        let s = Instant::now();
-        let g = match &mut self.global {
-            GlobalBackend::Vlad(cb) => cb.aggregate(&f),
-            GlobalBackend::Effnet(e) => e.describe(img)?,
-        };
-        t.global_ms = s.elapsed().as_secs_f64() * 1e3;
-        Ok((f, g))
+        self.encoder.encode(img, mask, t)
     }
 
     /// Localizes a prepared image (database camera, undistorted). `prior` is a recent position (ENU)
@@ -441,13 +685,7 @@ impl Localizer {
         let mut times = StageTimes::default();
         let (f, g) = self.describe(img, mask, &mut times)?;
         if let Some(p) = prior {
-            let r2 = self.cfg.prior_radius_m.powi(2);
-            let near: Vec<usize> = (0..self.db.len())
-                .filter(|&i| {
-                    let q = self.db.pose(i).position;
-                    (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) <= r2
-                })
-                .collect();
+            let near = views_near(&self.db, p, self.cfg.prior_radius_m);
             if !near.is_empty() {
                 let fix = self.solve(&f, &g, Some(&near), self.cfg.top_n, times)?;
                 if fix.status == "ok" {
@@ -490,55 +728,7 @@ impl Localizer {
 
     /// Picks the accepted candidate with the most inliers.
     pub fn choose(&self, results: Vec<CandidateResult>, times: StageTimes) -> Fix {
-        let best = results
-            .iter()
-            .enumerate()
-            .filter(|(_, r)| r.reject.is_none())
-            .max_by_key(|(_, r)| r.inliers)
-            .map(|(i, _)| i);
-        let mut fix = Fix {
-            status: String::new(),
-            pose: None,
-            geodetic: None,
-            inliers: 0,
-            candidate: None,
-            candidate_pose: None,
-            sigma_h_m: None,
-            sigma_v_m: None,
-            times,
-            candidates: Vec::new(),
-        };
-        match best {
-            Some(i) => {
-                let r = &results[i];
-                let pose = r.pose;
-                fix.status = "ok".into();
-                fix.pose = pose;
-                fix.geodetic = pose.map(|p| self.frame.to_geodetic(p.position));
-                fix.inliers = r.inliers;
-                fix.candidate = Some(r.view);
-                fix.candidate_pose = Some(self.db.pose(r.view));
-                if let Some(c) = r.position_cov {
-                    fix.sigma_h_m = Some((c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt());
-                    fix.sigma_v_m = Some(c[(2, 2)].max(0.0).sqrt());
-                }
-            }
-            None => {
-                fix.status = if results.is_empty() {
-                    "no_candidates".into()
-                } else {
-                    // The most informative reason: that of the candidate that came closest.
-                    let r = results
-                        .iter()
-                        .max_by_key(|r| (r.inliers, r.matches))
-                        .map(|r| r.reject.unwrap_or("rejected"));
-                    r.unwrap_or("rejected").into()
-                };
-                fix.inliers = results.iter().map(|r| r.inliers).max().unwrap_or(0);
-            }
-        }
-        fix.candidates = results;
-        fix
+        choose(&self.db, &self.frame, results, times)
     }
 
     /// Matches the query against one view and solves PnP.
@@ -547,87 +737,10 @@ impl Localizer {
         f: &LocalFeatures,
         view: usize,
     ) -> Result<CandidateResult, Error> {
-        let cam = self.camera();
-        let s = Instant::now();
-        let db = &self.db;
-        let (dk, dd) = self.cache.entry(view).or_insert_with(|| {
-            let k: Vec<[f32; 2]> = db.keypoints(view).iter().map(|k| [k.u, k.v]).collect();
-            (k, db.descriptors(view))
-        });
-        let (w, h) = (cam.width as usize, cam.height as usize);
-        let pairs = self.matcher.match_pair(
-            MatchSide {
-                keypoints: &f.keypoints,
-                descriptors: &f.descriptors,
-                width: w,
-                height: h,
-            },
-            MatchSide {
-                keypoints: dk,
-                descriptors: dd,
-                width: w,
-                height: h,
-            },
-        )?;
-        let match_ms = s.elapsed().as_secs_f64() * 1e3;
-        let s = Instant::now();
-        let cand = self.db.pose(view);
-        let kps = self.db.keypoints(view);
-        let origin = Vector3::from(cand.position);
-        let pts3: Vec<Vector3<f64>> = pairs
-            .iter()
-            .map(|&(_, j)| Vector3::new(kps[j].x as f64, kps[j].y as f64, kps[j].z as f64) - origin)
-            .collect();
-        let pts2: Vec<[f64; 2]> = pairs
-            .iter()
-            .map(|&(i, _)| [f.keypoints[i][0] as f64, f.keypoints[i][1] as f64])
-            .collect();
-        let mut res = CandidateResult {
-            view,
-            matches: pairs.len(),
-            inliers: 0,
-            pose: None,
-            correction_m: f64::NAN,
-            position_cov: None,
-            match_ms,
-            pnp_ms: 0.0,
-            reject: None,
-        };
-        if pairs.len() < self.cfg.min_inliers.max(6) {
-            res.reject = Some("too_few_matches");
-            res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
-            return Ok(res);
-        }
-        let method = match self.cfg.pnp_method.as_str() {
-            "ap3p" => calib3d::SOLVEPNP_AP3P,
-            "sqpnp" => calib3d::SOLVEPNP_SQPNP,
-            _ => calib3d::SOLVEPNP_EPNP,
-        };
-        match solve_pnp(
-            &cam,
-            &pts3,
-            &pts2,
-            self.cfg.ransac_reproj_px,
-            self.cfg.ransac_iterations,
-            method,
-        )? {
-            None => res.reject = Some("pnp_failed"),
-            Some(p) => {
-                res.inliers = p.inliers;
-                let c = p.centre + origin;
-                let pose = Pose::from_rotation([c.x, c.y, c.z], &p.r_world_from_cam);
-                res.correction_m = (c - origin).norm();
-                res.pose = Some(pose);
-                res.position_cov = p.cov;
-                if p.inliers < self.cfg.min_inliers {
-                    res.reject = Some("too_few_inliers");
-                } else if res.correction_m > self.max_correction {
-                    res.reject = Some("correction_too_large");
-                }
-            }
-        }
-        res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
-        Ok(res)
+        let c = self
+            .matcher
+            .match_view(&self.db, &f.keypoints, &f.descriptors, view)?;
+        solve_candidate(&self.db, &self.cfg, &c)
     }
 }
 

@@ -254,7 +254,7 @@ mod tests {
         };
         let b = Descriptors::Float {
             dim: 2,
-            data: vec![10.1, 10.0, 0.1, 0.0, 5.0, 5.0, 5.05, 5.1],
+            data: vec![10.1, 10.0, 0.1, 0.0, 5.0, 5.0, 5.0, 5.2],
         };
         let kp = [[0.0f32, 0.0]; 4];
         let side = |d| MatchSide {

@@ -282,7 +282,7 @@ pub fn simulate_flight(
         let a = std::f64::consts::TAU * s;
         (
             cx + ax * (a + ph1).sin(),
-            cy + ay * (2.0 * a + ph2).sin() * 0.9,
+            cy + ay * (2.0 * (a + ph1)).sin() * 0.9,
         )
     };
     let mut poses = Vec::with_capacity(opts.frames);
@@ -300,7 +300,7 @@ pub fn simulate_flight(
         let tilt = tm + ta * (std::f64::consts::TAU * 2.0 * s + ph4).sin();
         let roll = opts.max_roll_deg * (std::f64::consts::TAU * 5.0 * s).sin();
         let alt =
-            alt0 * (1.0 + opts.altitude_swing * (std::f64::consts::TAU * 1.5 * s + ph1).sin());
+            alt0 * (1.0 + opts.altitude_swing * (std::f64::consts::TAU * 1.5 * s + ph2).sin());
         let ground = map
             .ground_height(x, y, (alt * 0.5).max(5.0))
             .ok_or_else(|| {

@@ -1,12 +1,20 @@
-//! The only crate that defines what crosses a process boundary in the onboard pipeline.
+//! The only crate that defines what crosses a process boundary in the onboard pipeline: the message
+//! headers (plain `#[repr(C)]` data, `ZeroCopySend`, versioned type names, fixed capacities), the
+//! service names, their QoS, and the attributes checked when a stage connects.
 //!
-//! Status: the multi-process pipeline (issue 4) is not built yet. This crate holds the frame header
-//! that every message will carry, so its layout is fixed early; the iceoryx2 services, their
-//! `ZeroCopySend` payloads and the service-name constants arrive with the pipeline.
+//! Payloads are byte slices in shared memory (`[u8]`, 8-byte aligned) whose layout each header
+//! describes; the image is written once by capture and read in place by the encoder.
+//!
+//! Shared memory per service (iceoryx2 keeps `publishers x (subscribers x buffer + loans + 1)` samples):
+//! with [`MAX_PUBLISHERS`] = 2, [`MAX_SUBSCRIBERS`] = 3, [`BUFFER`] = 4 and [`MAX_LOANS`] = 2, about
+//! 15 samples per publisher: 15 x 0.92 MB = 14 MB for 640x480 frames, 15 x 0.25 MB for features,
+//! and a few KB for matches and poses.
+
+use iceoryx2::prelude::*;
 
 /// Pipeline stages, in data-flow order.
 #[repr(u8)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Stage {
     Capture = 0,
     GlobalEncode = 1,
@@ -16,18 +24,67 @@ pub enum Stage {
     Sink = 5,
 }
 
+impl Stage {
+    /// Every stage in order.
+    pub const ALL: [Stage; STAGES] = [
+        Stage::Capture,
+        Stage::GlobalEncode,
+        Stage::Retrieve,
+        Stage::LocalMatch,
+        Stage::Pnp,
+        Stage::Sink,
+    ];
+
+    /// The stage's name in configs and traces.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Capture => "capture",
+            Stage::GlobalEncode => "global-encode",
+            Stage::Retrieve => "retrieve",
+            Stage::LocalMatch => "local-match",
+            Stage::Pnp => "pnp",
+            Stage::Sink => "sink",
+        }
+    }
+
+    /// From a name.
+    pub fn from_name(s: &str) -> Option<Stage> {
+        Stage::ALL.into_iter().find(|st| st.name() == s)
+    }
+}
+
 /// Number of stages a frame can pass.
 pub const STAGES: usize = 6;
+/// Most candidates a frame can carry.
+pub const MAX_CANDIDATES: usize = 64;
+/// Most query keypoints.
+pub const MAX_KEYPOINTS: usize = 4096;
+/// Publishers per service (a restarted stage may briefly coexist with its dead predecessor).
+pub const MAX_PUBLISHERS: usize = 2;
+/// Subscribers per service (the next stage, its restarted twin, one observer).
+pub const MAX_SUBSCRIBERS: usize = 3;
+/// Samples a subscriber buffers; when full the oldest is overwritten (latest wins).
+pub const BUFFER: usize = 4;
+/// Samples a publisher may hold loaned at once.
+pub const MAX_LOANS: usize = 2;
 
 /// Per-frame header: sequence number, capture time and a start/end stamp per stage (monotonic
 /// nanoseconds, 0 = not passed). Plain data: no heap, no pointers.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("geoloc.FrameHeader.v1")]
 pub struct FrameHeader {
     pub sequence: u64,
     pub capture_ns: u64,
     pub stage_start_ns: [u64; STAGES],
     pub stage_end_ns: [u64; STAGES],
+    /// Index of the image in its source (file order), for naming outputs.
+    pub image_index: u32,
+    /// Frames the source holds (0 = unbounded stream).
+    pub total_frames: u32,
+    /// 0 = fine; otherwise an [`ErrorCode`] set by the stage that failed the frame.
+    pub error: u32,
+    pub _pad: u32,
 }
 
 impl FrameHeader {
@@ -41,13 +98,221 @@ impl FrameHeader {
     }
 }
 
+/// Why a frame carries no result.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ErrorCode {
+    None = 0,
+    Unreadable = 1,
+    WrongSize = 2,
+    NoFeatures = 3,
+    Internal = 4,
+}
+
+impl ErrorCode {
+    /// The status text used in poses.csv.
+    pub fn status(code: u32) -> &'static str {
+        match code {
+            1 => "unreadable",
+            2 => "wrong size",
+            3 => "no_features",
+            4 => "stage_error",
+            _ => "ok",
+        }
+    }
+}
+
+/// capture -> global-encode: the prepared (undistorted, database-camera) RGB image as the payload.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("geoloc.FrameMeta.v1")]
+pub struct FrameMeta {
+    pub header: FrameHeader,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// global-encode -> retrieve -> local-match: query features. Payload: `n` keypoints (2 x f32), then
+/// `n` descriptors (`desc_bytes` each: f32 x dim, or packed bits), then the global descriptor
+/// (f32 x `global_dim`). Retrieve adds its candidate list and forwards the same layout.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("geoloc.FeaturesMeta.v1")]
+pub struct FeaturesMeta {
+    pub header: FrameHeader,
+    pub n: u32,
+    /// Descriptor length in floats, or bytes when `binary` is 1.
+    pub dim: u32,
+    pub binary: u32,
+    pub global_dim: u32,
+    pub n_candidates: u32,
+    /// True when the candidates came from the tracking prior's neighbourhood.
+    pub from_prior: u32,
+    pub candidates: [u32; MAX_CANDIDATES],
+}
+
+impl Default for FeaturesMeta {
+    fn default() -> Self {
+        Self {
+            header: FrameHeader::default(),
+            n: 0,
+            dim: 0,
+            binary: 0,
+            global_dim: 0,
+            n_candidates: 0,
+            from_prior: 0,
+            candidates: [0; MAX_CANDIDATES],
+        }
+    }
+}
+
+impl FeaturesMeta {
+    /// Bytes per descriptor.
+    pub fn desc_bytes(&self) -> usize {
+        if self.binary == 1 {
+            self.dim as usize
+        } else {
+            self.dim as usize * 4
+        }
+    }
+
+    /// Payload length in bytes.
+    pub fn payload_len(&self) -> usize {
+        self.n as usize * (8 + self.desc_bytes()) + self.global_dim as usize * 4
+    }
+}
+
+/// local-match -> pnp: per candidate its correspondences. Payload: for each candidate in order,
+/// `counts[i]` rows of 5 x f64 (u, v, x, y, z).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("geoloc.MatchesMeta.v1")]
+pub struct MatchesMeta {
+    pub header: FrameHeader,
+    pub n_candidates: u32,
+    pub _pad: u32,
+    pub candidates: [u32; MAX_CANDIDATES],
+    pub counts: [u32; MAX_CANDIDATES],
+    pub match_ms: [f32; MAX_CANDIDATES],
+}
+
+impl Default for MatchesMeta {
+    fn default() -> Self {
+        Self {
+            header: FrameHeader::default(),
+            n_candidates: 0,
+            _pad: 0,
+            candidates: [0; MAX_CANDIDATES],
+            counts: [0; MAX_CANDIDATES],
+            match_ms: [0.0; MAX_CANDIDATES],
+        }
+    }
+}
+
+/// pnp -> sink and any other program: the fix (a fixed-size message, no payload slice).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("geoloc.PoseMsg.v1")]
+pub struct PoseMsg {
+    pub header: FrameHeader,
+    /// 1 when there is a fix.
+    pub ok: u32,
+    /// Reason code when `ok` is 0 (see [`reject_reason`]).
+    pub reason: u32,
+    pub lat_deg: f64,
+    pub lon_deg: f64,
+    pub alt_m: f64,
+    pub heading_deg: f64,
+    pub tilt_deg: f64,
+    pub roll_deg: f64,
+    /// Camera-to-ENU rotation (w, x, y, z).
+    pub quaternion: [f64; 4],
+    /// ENU position in the database's frame.
+    pub enu: [f64; 3],
+    pub sigma_h_m: f64,
+    pub sigma_v_m: f64,
+    pub inliers: u32,
+    pub candidate: u32,
+}
+
+/// Reject reasons carried by [`PoseMsg::reason`], in the order of their codes (code = index + 1).
+pub const REJECT_REASONS: [&str; 6] = [
+    "no_candidates",
+    "too_few_matches",
+    "pnp_failed",
+    "too_few_inliers",
+    "correction_too_large",
+    "rejected",
+];
+
+/// The text of a reason code.
+pub fn reject_reason(code: u32) -> &'static str {
+    REJECT_REASONS
+        .get((code as usize).wrapping_sub(1))
+        .copied()
+        .unwrap_or("rejected")
+}
+
+/// The code of a reason text.
+pub fn reject_code(reason: &str) -> u32 {
+    REJECT_REASONS
+        .iter()
+        .position(|r| *r == reason)
+        .map(|i| i as u32 + 1)
+        .unwrap_or(6)
+}
+
+/// Service names of one pipeline instance (`instance` keeps pipelines apart on one machine).
+#[derive(Debug, Clone)]
+pub struct ServiceNames {
+    pub frames: String,
+    pub features: String,
+    pub candidates: String,
+    pub matches: String,
+    pub poses: String,
+    pub heartbeat: String,
+}
+
+impl ServiceNames {
+    /// The names for an instance.
+    pub fn new(instance: &str) -> Self {
+        let n = |s: &str| format!("geoloc/{instance}/{s}");
+        Self {
+            frames: n("frames"),
+            features: n("features"),
+            candidates: n("candidates"),
+            matches: n("matches"),
+            poses: n("poses"),
+            heartbeat: n("heartbeat"),
+        }
+    }
+
+    /// The event service paired with a data service (wakes its subscriber).
+    pub fn event_of(data: &str) -> String {
+        format!("{data}.event")
+    }
+}
+
+/// Attribute keys checked at connect time.
+pub mod attr {
+    /// The database id (`manifest.db_id`).
+    pub const DB_ID: &str = "geoloc.db_id";
+    /// Database camera `WIDTHxHEIGHT`.
+    pub const IMAGE: &str = "geoloc.image";
+    /// Descriptor `dim/global_dim/binary`.
+    pub const DESCRIPTORS: &str = "geoloc.descriptors";
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn header_is_fixed_size_plain_data() {
-        assert_eq!(std::mem::size_of::<FrameHeader>(), 8 * (2 + 2 * STAGES));
+    fn headers_are_fixed_size_plain_data() {
+        assert_eq!(
+            std::mem::size_of::<FrameHeader>(),
+            8 * (2 + 2 * STAGES) + 16
+        );
         let mut h = FrameHeader {
             sequence: 7,
             ..Default::default()
@@ -56,5 +321,19 @@ mod tests {
         h.stage_start_ns[Stage::Retrieve as usize] = 100;
         h.stage_end_ns[Stage::Retrieve as usize] = 350;
         assert_eq!(h.stage_ns(Stage::Retrieve), Some(250));
+        let m = FeaturesMeta {
+            n: 10,
+            dim: 64,
+            global_dim: 100,
+            ..Default::default()
+        };
+        assert_eq!(m.payload_len(), 10 * (8 + 256) + 400);
+        assert_eq!(
+            reject_reason(reject_code("too_few_inliers")),
+            "too_few_inliers"
+        );
+        for s in Stage::ALL {
+            assert_eq!(Stage::from_name(s.name()), Some(s));
+        }
     }
 }
