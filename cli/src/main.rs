@@ -176,11 +176,27 @@ enum Cmd {
         #[arg(long)]
         clean: bool,
     },
+    /// Run the multi-process pipeline (capture, global-encode, retrieve, local-match, pnp, sink over
+    /// iceoryx2 shared memory) from a pipeline config, supervise it, and print a per-stage summary
+    /// and latency profile on exit. See launch/README.md for the config.
+    Launch {
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// Per-stage latency percentiles, queueing, throughput and drops of a pipeline run (its output
+    /// folder); writes trace.json (Chrome/Perfetto, one track per stage).
+    Profile {
+        /// The pipeline's output folder (holding timings.csv).
+        dir: PathBuf,
+    },
     /// Run the built-in demo: synthetic area, database, simulated flight, localization, report.
     Demo {
         /// Output folder.
         #[arg(long, default_value = "demo-out")]
         out: PathBuf,
+        /// Localize through the multi-process pipeline instead of in one process.
+        #[arg(long)]
+        pipeline: bool,
         /// Local features (sift or orb need no model files).
         #[arg(long, default_value = "sift", value_parser = parse_local)]
         features: LocalKind,
@@ -290,7 +306,22 @@ fn run(cli: Cli) -> Result<()> {
             };
             render_one(&cfg, lat, lon, alt_agl, heading, tilt, roll, &out)
         }
-        Cmd::Demo { out, features } => demo(&out, features),
+        Cmd::Demo {
+            out,
+            features,
+            pipeline,
+        } => demo(&out, features, pipeline),
+        Cmd::Launch { config } => launch(&config).map(|_| ()),
+        Cmd::Profile { dir } => {
+            let p = geoloc_services::profile::profile(&dir.join("timings.csv"))?;
+            print!("{}", geoloc_services::profile::format_profile(&p));
+            geoloc_services::profile::write_trace(
+                &dir.join("timings.csv"),
+                &dir.join("trace.json"),
+            )?;
+            println!("trace: {}", dir.join("trace.json").display());
+            Ok(())
+        }
         Cmd::Localize {
             db,
             queries,
@@ -564,7 +595,7 @@ fn localize(
         bar.set_position(k as u64)
     })?;
     bar.finish_and_clear();
-    let s = write_outputs(&loc, &qs, out, top_n, &rows)?;
+    let s = write_outputs(&loc.db, &qs, out, top_n, &rows)?;
     let f = |v: Option<f64>| v.map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into());
     println!("localized {} frames -> {}", qs.images.len(), out.display());
     println!("  top-n  accepted  recall@5m  rmse3d  rmse2d  median3d  p90_3d  latency_ms");
@@ -590,7 +621,44 @@ fn localize(
     Ok(s)
 }
 
-fn demo(out: &Path, features: LocalKind) -> Result<()> {
+fn launch(config: &Path) -> Result<geoloc_launch::LaunchReport> {
+    let exe = std::env::current_exe().context("locating the geoloc executable")?;
+    let bin_dir = exe.parent().context("executable without a folder")?;
+    let report = geoloc_launch::launch(config, bin_dir, |m| eprintln!("launch: {m}"))?;
+    println!("pipeline finished; per stage:");
+    for s in &report.stages {
+        println!(
+            "  {:<14} starts {}  restarts {}  hangs {}  exits [{}]",
+            s.name,
+            s.starts,
+            s.restarts,
+            s.hangs,
+            s.exits.join(", ")
+        );
+    }
+    let timings = report.out.join("timings.csv");
+    if timings.exists() {
+        let p = geoloc_services::profile::profile(&timings)?;
+        print!("{}", geoloc_services::profile::format_profile(&p));
+    }
+    if let Ok(text) = std::fs::read_to_string(report.out.join("summary.json")) {
+        let v: serde_json::Value = serde_json::from_str(&text)?;
+        println!(
+            "accepted {}/{}, recall@5m {:.1} %, rmse3d {} m -> {}",
+            v["accepted"],
+            v["queries"],
+            v["recall_5m"].as_f64().unwrap_or(0.0) * 100.0,
+            v["rmse_3d_m"]
+                .as_f64()
+                .map(|x| format!("{x:.2}"))
+                .unwrap_or_else(|| "-".into()),
+            report.out.display()
+        );
+    }
+    Ok(report)
+}
+
+fn demo(out: &Path, features: LocalKind, pipeline: bool) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let cfg = config::demo_config(features);
     let db = out.join("demo.db");
@@ -636,14 +704,25 @@ fn demo(out: &Path, features: LocalKind) -> Result<()> {
         r.length_m,
         flight.display()
     );
-    localize(
-        &db,
-        &flight,
-        &out.join("localization"),
-        &[3],
-        true,
-        LocalizerConfig::default(),
-    )?;
+    if pipeline {
+        let cfg = format!(
+            "[pipeline]\ndb = \"demo.db\"\nsource = \"flight\"\nout = \"localization\"\ninstance = \"demo_{}\"\n\n\
+             [stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n",
+            std::process::id()
+        );
+        let p = out.join("pipeline.toml");
+        std::fs::write(&p, cfg).with_context(|| format!("writing {}", p.display()))?;
+        launch(&p)?;
+    } else {
+        localize(
+            &db,
+            &flight,
+            &out.join("localization"),
+            &[3],
+            true,
+            LocalizerConfig::default(),
+        )?;
+    }
     println!(
         "plots: {} and {}",
         out.join("localization/trajectory.png").display(),

@@ -55,7 +55,8 @@ fn percentile(v: &[f64], p: f64) -> Option<f64> {
     Some(s[((s.len() - 1) as f64 * p).round() as usize])
 }
 
-fn metrics(top_n: usize, rows: &[Row]) -> Metrics {
+/// Metrics of the rows of one top-n.
+pub fn metrics(top_n: usize, rows: &[Row]) -> Metrics {
     let acc: Vec<&Row> = rows.iter().filter(|r| r.status == "ok").collect();
     let e3: Vec<f64> = acc.iter().filter_map(|r| r.err_3d_m).collect();
     let e2: Vec<f64> = acc.iter().filter_map(|r| r.err_2d_m).collect();
@@ -334,7 +335,7 @@ pub fn write_poses(path: &Path, rows: &[Row]) -> Result<(), Error> {
 
 /// Writes `poses.csv`, `details.csv`, `summary.json` and the plots into `out`.
 pub fn write_outputs(
-    loc: &Localizer,
+    db: &crate::db::Database,
     qs: &QuerySet,
     out: &Path,
     top_ns: &[usize],
@@ -353,7 +354,7 @@ pub fn write_outputs(
     let summary = Summary {
         main: per[0].clone(),
         per_top_n: per,
-        database: loc.db.dir.display().to_string(),
+        database: db.dir.display().to_string(),
         query_set: qs.dir.display().to_string(),
     };
     if !qs.truth.is_empty() {
@@ -362,7 +363,7 @@ pub fn write_outputs(
             serde_json::to_string_pretty(&summary).map_err(|e| Error::Config(e.to_string()))?;
         std::fs::write(&p, text).map_err(|e| Error::io(&p, e))?;
     }
-    plot_trajectory(loc, &rows[0], &out.join("trajectory.png"))?;
+    plot_trajectory(db, &rows[0], &out.join("trajectory.png"))?;
     if rows[0].iter().any(|r| r.truth_enu.is_some()) {
         plot_altitude(&rows[0], &out.join("altitude.png"))?;
     }
@@ -403,11 +404,11 @@ fn text(m: &mut Mat, s: &str, at: Point, colour: Scalar) -> Result<(), Error> {
 }
 
 /// Top view: truth (green line), initial candidates (blue), refined poses (red), corrections (yellow).
-fn plot_trajectory(loc: &Localizer, rows: &[Row], path: &Path) -> Result<(), Error> {
-    let (mut m, info) = match loc.db.overview() {
+fn plot_trajectory(db: &crate::db::Database, rows: &[Row], path: &Path) -> Result<(), Error> {
+    let (mut m, info) = match db.overview() {
         Some((img, info)) => (to_mat(&img)?, info),
         None => {
-            let ps: Vec<[f64; 3]> = (0..loc.db.len()).map(|i| loc.db.pose(i).position).collect();
+            let ps: Vec<[f64; 3]> = (0..db.len()).map(|i| db.pose(i).position).collect();
             let (x0, y0, x1, y1) = ps
                 .iter()
                 .fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {

@@ -1,0 +1,326 @@
+//! The supervising launcher: validates a pipeline config before anything starts, cleans stale
+//! iceoryx2 resources with iceoryx2's own dead-node mechanism, starts the stage processes (the
+//! capture last, once every other stage has reported ready), restarts stages that die or hang
+//! (policy, back-off, limits per stage), reaps children, shuts down in data-flow order, and reports.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use geoloc_ipc_types::{ServiceNames, Stage};
+use geoloc_services::config::{PipelineConfig, RestartPolicy};
+use geoloc_services::ipc::{cleanup_dead_nodes, event_service};
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+
+/// A launcher failure.
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchError {
+    #[error("config: {0}")]
+    Config(String),
+    #[error("{0}")]
+    Runtime(String),
+}
+
+/// The binary of a stage.
+pub fn stage_binary(s: Stage) -> &'static str {
+    match s {
+        Stage::Capture => "geoloc-capture",
+        Stage::GlobalEncode => "geoloc-encode",
+        Stage::Retrieve => "geoloc-retrieve",
+        Stage::LocalMatch => "geoloc-match",
+        Stage::Pnp => "geoloc-pnp",
+        Stage::Sink => "geoloc-sink",
+    }
+}
+
+/// What happened to one stage.
+#[derive(Debug, Clone, Default)]
+pub struct StageReport {
+    pub name: String,
+    pub starts: u32,
+    pub restarts: u32,
+    pub hangs: u32,
+    pub exits: Vec<String>,
+}
+
+/// What a launch did.
+#[derive(Debug, Clone)]
+pub struct LaunchReport {
+    pub stages: Vec<StageReport>,
+    pub out: PathBuf,
+    pub dead_nodes_cleaned: usize,
+}
+
+struct Running {
+    stage: Stage,
+    child: Option<Child>,
+    started: Instant,
+    restart_at: Option<Instant>,
+    report: StageReport,
+}
+
+fn spawn(bin_dir: &Path, cfg_path: &Path, s: Stage) -> Result<Child, LaunchError> {
+    let bin = bin_dir.join(stage_binary(s));
+    Command::new(&bin)
+        .arg("--config")
+        .arg(cfg_path)
+        .stdin(Stdio::null())
+        .spawn()
+        .map_err(|e| LaunchError::Runtime(format!("starting {}: {e}", bin.display())))
+}
+
+fn signal(child: &Child, sig: Signal) {
+    let _ = kill(Pid::from_raw(child.id() as i32), sig);
+}
+
+/// Runs a pipeline until its capture has delivered every frame (or until SIGINT/SIGTERM), then stops
+/// it. `bin_dir` holds the stage binaries; `log` receives state changes.
+pub fn launch(
+    cfg_path: &Path,
+    bin_dir: &Path,
+    mut log: impl FnMut(&str),
+) -> Result<LaunchReport, LaunchError> {
+    let cfg = PipelineConfig::from_file(cfg_path).map_err(LaunchError::Config)?;
+    let cfg_path = std::path::absolute(cfg_path).unwrap_or_else(|_| cfg_path.to_path_buf());
+    for s in Stage::ALL {
+        let b = bin_dir.join(stage_binary(s));
+        if !b.is_file() {
+            return Err(LaunchError::Config(format!(
+                "stage binary {} is missing (build the workspace)",
+                b.display()
+            )));
+        }
+    }
+    geoloc_core::db::Database::open(&cfg.resolve(&cfg.pipeline.db))
+        .map_err(|e| LaunchError::Config(e.to_string()))?;
+    geoloc_core::queryset::QuerySet::open(&cfg.resolve(&cfg.pipeline.source))
+        .map_err(|e| LaunchError::Config(e.to_string()))?;
+    let instance = cfg.pipeline.instance.clone();
+    let cleaned = cleanup_dead_nodes(&instance).map_err(|e| LaunchError::Runtime(e.to_string()))?;
+    if cleaned > 0 {
+        log(&format!(
+            "cleaned {cleaned} dead iceoryx2 nodes of instance '{instance}'"
+        ));
+    }
+    let alive = geoloc_services::ipc::alive_nodes(&instance)
+        .map_err(|e| LaunchError::Runtime(e.to_string()))?;
+    if alive > 0 {
+        return Err(LaunchError::Config(format!(
+            "{alive} processes of pipeline instance '{instance}' are already running"
+        )));
+    }
+    let out = cfg.resolve(&cfg.pipeline.out);
+    std::fs::create_dir_all(&out)
+        .map_err(|e| LaunchError::Runtime(format!("{}: {e}", out.display())))?;
+    let _ = std::fs::remove_file(out.join("capture.progress"));
+    let _ = std::fs::remove_file(out.join("timings.csv"));
+
+    let node = geoloc_services::ipc::node(&instance, "launcher")
+        .map_err(|e| LaunchError::Runtime(e.to_string()))?;
+    let names = ServiceNames::new(&instance);
+    let listener = event_service(&node, &names.heartbeat)
+        .map_err(|e| LaunchError::Runtime(e.to_string()))?
+        .listener_builder()
+        .create()
+        .map_err(|e| LaunchError::Runtime(format!("heartbeat listener: {e:?}")))?;
+    let mut beats: HashMap<usize, Instant> = HashMap::new();
+    let mut run: Vec<Running> = Stage::ALL
+        .iter()
+        .map(|&s| Running {
+            stage: s,
+            child: None,
+            started: Instant::now(),
+            restart_at: None,
+            report: StageReport {
+                name: s.name().into(),
+                ..Default::default()
+            },
+        })
+        .collect();
+    // Downstream first; the capture once everything else reported ready.
+    for r in run.iter_mut().rev().filter(|r| r.stage != Stage::Capture) {
+        r.child = Some(spawn(bin_dir, &cfg_path, r.stage)?);
+        r.started = Instant::now();
+        r.report.starts += 1;
+        log(&format!(
+            "started {} (pid {})",
+            r.stage.name(),
+            r.child.as_ref().map(|c| c.id()).unwrap_or(0)
+        ));
+    }
+    let ready_deadline = Instant::now() + Duration::from_secs(120);
+    let mut capture_started = false;
+    let mut failure: Option<String> = None;
+    let mut finished = false;
+    while !finished {
+        if node.wait(Duration::ZERO).is_err() {
+            log("termination requested");
+            break;
+        }
+        let _ = listener.timed_wait(
+            |e| {
+                beats.insert(e.id.as_value(), Instant::now());
+            },
+            Duration::from_millis(20),
+        );
+        if !capture_started {
+            let ready = Stage::ALL
+                .iter()
+                .filter(|&&s| s != Stage::Capture)
+                .all(|&s| beats.contains_key(&(s as usize)));
+            if ready {
+                let r = &mut run[0];
+                r.child = Some(spawn(bin_dir, &cfg_path, Stage::Capture)?);
+                r.started = Instant::now();
+                r.report.starts += 1;
+                capture_started = true;
+                log(&format!(
+                    "all stages ready; started capture (pid {})",
+                    r.child.as_ref().map(|c| c.id()).unwrap_or(0)
+                ));
+            } else if Instant::now() > ready_deadline {
+                failure = Some("stages did not become ready within 120 s".into());
+                break;
+            }
+        }
+        for r in run.iter_mut() {
+            let st = cfg.stages.get(r.stage);
+            // Restart when due.
+            if let Some(at) = r.restart_at {
+                if Instant::now() >= at {
+                    match cleanup_dead_nodes(&instance) {
+                        Ok(n) if n > 0 => log(&format!(
+                            "cleaned {n} dead iceoryx2 nodes before restarting {}",
+                            r.stage.name()
+                        )),
+                        Ok(_) => {}
+                        Err(e) => log(&format!("dead-node cleanup failed: {e}")),
+                    }
+                    r.child = Some(spawn(bin_dir, &cfg_path, r.stage)?);
+                    r.started = Instant::now();
+                    r.restart_at = None;
+                    r.report.starts += 1;
+                    r.report.restarts += 1;
+                    beats.remove(&(r.stage as usize));
+                    log(&format!(
+                        "restarted {} (pid {}, restart {})",
+                        r.stage.name(),
+                        r.child.as_ref().map(|c| c.id()).unwrap_or(0),
+                        r.report.restarts
+                    ));
+                }
+                continue;
+            }
+            let Some(child) = r.child.as_mut() else {
+                continue;
+            };
+            // Hang detection: no heartbeat for hang_timeout_s.
+            let last = beats.get(&(r.stage as usize)).copied().unwrap_or(r.started);
+            if last.max(r.started).elapsed().as_secs_f64() > st.hang_timeout_s {
+                log(&format!(
+                    "{} hung (no heartbeat for {:.0} s): killing it",
+                    r.stage.name(),
+                    st.hang_timeout_s
+                ));
+                signal(child, Signal::SIGKILL);
+                r.report.hangs += 1;
+                beats.insert(r.stage as usize, Instant::now());
+            }
+            let Ok(Some(status)) = child.try_wait() else {
+                continue;
+            };
+            r.child = None;
+            let desc = match (
+                status.code(),
+                std::os::unix::process::ExitStatusExt::signal(&status),
+            ) {
+                (Some(c), _) => format!("exit code {c}"),
+                (None, Some(sig)) => format!("signal {sig}"),
+                _ => "unknown".into(),
+            };
+            r.report.exits.push(desc.clone());
+            if r.stage == Stage::Capture && status.success() {
+                log("capture delivered every frame");
+                finished = true;
+                continue;
+            }
+            let restart = match st.restart {
+                RestartPolicy::Never => false,
+                RestartPolicy::OnFailure => !status.success(),
+                RestartPolicy::Always => true,
+            };
+            if status.code() == Some(2) {
+                failure = Some(format!(
+                    "{} refused to run (bad config or database): see its error above",
+                    r.stage.name()
+                ));
+            } else if restart && r.report.restarts < st.max_restarts {
+                let backoff = Duration::from_millis(
+                    st.backoff_ms.saturating_mul(1 << r.report.restarts.min(5)),
+                )
+                .min(Duration::from_secs(5));
+                log(&format!(
+                    "{} died ({desc}); restarting in {} ms",
+                    r.stage.name(),
+                    backoff.as_millis()
+                ));
+                r.restart_at = Some(Instant::now() + backoff);
+            } else {
+                failure = Some(format!(
+                    "{} stopped ({desc}) and is not restarted (policy {:?}, {} restarts)",
+                    r.stage.name(),
+                    st.restart,
+                    r.report.restarts
+                ));
+            }
+        }
+        if failure.is_some() {
+            break;
+        }
+    }
+    // Orderly shutdown in data-flow order; the sink last so that it writes everything it received.
+    for r in run.iter_mut() {
+        let Some(child) = r.child.as_mut() else {
+            continue;
+        };
+        if r.stage == Stage::Sink {
+            std::thread::sleep(Duration::from_millis(300));
+        }
+        signal(child, Signal::SIGTERM);
+        let t = Instant::now();
+        loop {
+            if let Ok(Some(status)) = child.try_wait() {
+                r.report.exits.push(format!(
+                    "stopped ({})",
+                    status
+                        .code()
+                        .map(|c| format!("exit code {c}"))
+                        .unwrap_or_else(|| "signal".into())
+                ));
+                break;
+            }
+            if t.elapsed() > Duration::from_secs(10) {
+                signal(child, Signal::SIGKILL);
+                let _ = child.wait();
+                r.report.exits.push("killed at shutdown".into());
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        r.child = None;
+    }
+    drop(listener);
+    drop(node);
+    let cleaned_end = cleanup_dead_nodes(&instance).unwrap_or(0);
+    let report = LaunchReport {
+        stages: run.into_iter().map(|r| r.report).collect(),
+        out,
+        dead_nodes_cleaned: cleaned + cleaned_end,
+    };
+    match failure {
+        Some(f) => Err(LaunchError::Runtime(f)),
+        None => Ok(report),
+    }
+}

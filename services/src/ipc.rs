@@ -1,0 +1,275 @@
+//! iceoryx2 plumbing shared by every stage and the launcher: the node, services with their QoS and
+//! connect-time attributes, publishers that notify, subscribers that wait on events.
+
+use std::time::Duration;
+
+use geoloc_ipc_types::{attr, ServiceNames, BUFFER, MAX_LOANS, MAX_PUBLISHERS, MAX_SUBSCRIBERS};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::attribute::{AttributeKey, AttributeValue, AttributeVerifier};
+
+/// The iceoryx2 service flavour (inter-process).
+pub type Svc = ipc::Service;
+
+/// An error of the IPC layer, with what was being done.
+#[derive(Debug, thiserror::Error)]
+#[error("{what}: {msg}")]
+pub struct IpcError {
+    pub what: String,
+    pub msg: String,
+}
+
+fn err(what: impl Into<String>, e: impl std::fmt::Debug) -> IpcError {
+    IpcError {
+        what: what.into(),
+        msg: format!("{e:?}"),
+    }
+}
+
+/// The iceoryx2 config of a pipeline instance: its own file prefix, so pipelines (and tests) on
+/// one machine never see each other.
+pub fn iox_config(instance: &str) -> Result<Config, IpcError> {
+    let mut c = Config::default();
+    c.global.prefix = FileName::new(format!("geoloc_{instance}_").as_bytes())
+        .map_err(|e| err("iceoryx2 prefix", e))?;
+    Ok(c)
+}
+
+/// A node named after its role.
+pub fn node(instance: &str, name: &str) -> Result<Node<Svc>, IpcError> {
+    let cfg = iox_config(instance)?;
+    NodeBuilder::new()
+        .name(&NodeName::new(name).map_err(|e| err("node name", e))?)
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Svc>()
+        .map_err(|e| err("creating the iceoryx2 node", e))
+}
+
+/// What a stage connects with: services are created with these attributes and opening them
+/// with other values fails, so a stage built for another database or camera refuses to run.
+#[derive(Debug, Clone)]
+pub struct Attrs {
+    pub db_id: String,
+    pub image: String,
+    pub descriptors: String,
+}
+
+impl Attrs {
+    fn verifier(&self) -> Result<AttributeVerifier, IpcError> {
+        let kv = |k: &str, v: &str| -> Result<(AttributeKey, AttributeValue), IpcError> {
+            Ok((
+                AttributeKey::try_from(k).map_err(|e| err("attribute key", e))?,
+                AttributeValue::try_from(v).map_err(|e| err("attribute value", e))?,
+            ))
+        };
+        let mut a = AttributeVerifier::new();
+        for (k, v) in [
+            kv(attr::DB_ID, &self.db_id)?,
+            kv(attr::IMAGE, &self.image)?,
+            kv(attr::DESCRIPTORS, &self.descriptors)?,
+        ] {
+            a = a.require(&k, &v).map_err(|e| err("attribute", e))?;
+        }
+        Ok(a)
+    }
+}
+
+fn service_name(s: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(s).map_err(|e| err(format!("service name {s}"), e))
+}
+
+/// Opens (or creates) the event service paired with a data service. Every process opens it with
+/// these same settings.
+pub fn event_service(
+    node: &Node<Svc>,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(MAX_PUBLISHERS + 8)
+        .max_listeners(MAX_SUBSCRIBERS + 1)
+        .max_nodes(16)
+        .event_id_max_value(64)
+        .open_or_create()
+        .map_err(|e| err(format!("event service {name}"), e))
+}
+
+/// A slice publisher that wakes its subscribers.
+pub struct Out<H: std::fmt::Debug + ZeroCopySend + 'static> {
+    pub publisher: Publisher<Svc, [u8], H>,
+    notifier: Notifier<Svc>,
+}
+
+/// A slice subscriber woken by events.
+pub struct In<H: std::fmt::Debug + ZeroCopySend + 'static> {
+    pub subscriber: Subscriber<Svc, [u8], H>,
+    listener: Listener<Svc>,
+}
+
+fn slice_service<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static>(
+    node: &Node<Svc>,
+    name: &str,
+    attrs: &Attrs,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], H>, IpcError>
+{
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<H>()
+        .payload_alignment(Alignment::new(8).ok_or_else(|| err("alignment", "8"))?)
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(BUFFER)
+        .history_size(0)
+        .subscriber_max_borrowed_samples(2)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_nodes(16)
+        .open_or_create_with_attributes(&attrs.verifier()?)
+        .map_err(|e| {
+            err(
+                format!("service {name} (a stage of another database, camera or geoloc version is running, or the service is stale)"),
+                e,
+            )
+        })
+}
+
+impl<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static> Out<H> {
+    /// Publisher on `name` for payloads up to `max_len` bytes (grows if needed).
+    pub fn open(
+        node: &Node<Svc>,
+        name: &str,
+        attrs: &Attrs,
+        max_len: usize,
+    ) -> Result<Self, IpcError> {
+        let svc = slice_service::<H>(node, name, attrs)?;
+        let publisher = svc
+            .publisher_builder()
+            .initial_max_slice_len(max_len.max(8))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(MAX_LOANS)
+            .create()
+            .map_err(|e| err(format!("publisher on {name}"), e))?;
+        let notifier = event_service(node, &ServiceNames::event_of(name))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| err(format!("notifier on {name}"), e))?;
+        Ok(Self {
+            publisher,
+            notifier,
+        })
+    }
+
+    /// Sends `header` with `payload` (written once into shared memory) and wakes the subscribers.
+    pub fn send(&self, header: H, payload: &[u8]) -> Result<(), IpcError> {
+        let mut s = self
+            .publisher
+            .loan_slice_uninit(payload.len())
+            .map_err(|e| err("loan", e))?;
+        *s.user_header_mut() = header;
+        let s = s.write_from_slice(payload);
+        s.send().map_err(|e| err("send", e))?;
+        self.notifier.notify().map_err(|e| err("notify", e))?;
+        Ok(())
+    }
+}
+
+impl<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static> In<H> {
+    /// Subscriber on `name`.
+    pub fn open(node: &Node<Svc>, name: &str, attrs: &Attrs) -> Result<Self, IpcError> {
+        let svc = slice_service::<H>(node, name, attrs)?;
+        let subscriber = svc
+            .subscriber_builder()
+            .create()
+            .map_err(|e| err(format!("subscriber on {name}"), e))?;
+        let listener = event_service(node, &ServiceNames::event_of(name))?
+            .listener_builder()
+            .create()
+            .map_err(|e| err(format!("listener on {name}"), e))?;
+        Ok(Self {
+            subscriber,
+            listener,
+        })
+    }
+
+    /// Waits for a wake-up (at most `timeout`; `poll` spins instead). `false` on shutdown.
+    pub fn wait(&self, node: &Node<Svc>, timeout: Duration, poll: bool) -> bool {
+        if node.wait(Duration::ZERO).is_err() {
+            return false;
+        }
+        if poll {
+            std::thread::yield_now();
+            return true;
+        }
+        self.listener.timed_wait(|_| {}, timeout).is_ok()
+    }
+}
+
+/// The fixed-size pose service (pnp publishes; the sink, the capture's flow control and any other
+/// program subscribe).
+pub fn pose_service(
+    node: &Node<Svc>,
+    name: &str,
+    attrs: &Attrs,
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        Svc,
+        geoloc_ipc_types::PoseMsg,
+        (),
+    >,
+    IpcError,
+> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<geoloc_ipc_types::PoseMsg>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(64)
+        .history_size(0)
+        .subscriber_max_borrowed_samples(2)
+        .max_subscribers(MAX_SUBSCRIBERS + 2)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_nodes(16)
+        .open_or_create_with_attributes(&attrs.verifier()?)
+        .map_err(|e| err(format!("service {name}"), e))
+}
+
+/// Removes the resources of dead nodes of an instance with iceoryx2's own mechanism (never by
+/// deleting files). Returns how many dead nodes were cleaned.
+pub fn cleanup_dead_nodes(instance: &str) -> Result<usize, IpcError> {
+    let cfg = iox_config(instance)?;
+    let mut dead = Vec::new();
+    Node::<Svc>::list(&cfg, |state| {
+        if let NodeState::Dead(d) = state {
+            dead.push(d);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err("listing nodes", e))?;
+    let n = dead.len();
+    for d in dead {
+        let _ = d.try_remove_stale_resources();
+    }
+    Ok(n)
+}
+
+/// Nodes of an instance that are alive.
+pub fn alive_nodes(instance: &str) -> Result<usize, IpcError> {
+    let cfg = iox_config(instance)?;
+    let mut n = 0;
+    Node::<Svc>::list(&cfg, |state| {
+        if let NodeState::Alive(_) = state {
+            n += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err("listing nodes", e))?;
+    Ok(n)
+}
+
+/// Monotonic clock in nanoseconds (the same clock in every process).
+pub fn now_ns() -> u64 {
+    nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC)
+        .map(|t| t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64)
+        .unwrap_or(0)
+}

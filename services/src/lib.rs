@@ -1,0 +1,76 @@
+//! The onboard pipeline stages as separate processes over iceoryx2 shared memory: capture,
+//! global-encode, retrieve, local-match, pnp and sink. Each binary in `src/bin` is a thin `main` over
+//! [`stage_main`]; the processing itself is `geoloc_core::localize`'s.
+
+pub mod config;
+pub mod ipc;
+pub mod profile;
+pub mod sink;
+pub mod stages;
+
+use std::process::ExitCode;
+
+use geoloc_ipc_types::Stage;
+
+pub use config::PipelineConfig;
+
+/// Pins the calling process to `cores` (no-op when empty).
+pub fn pin_to_cores(cores: &[usize]) -> Result<(), String> {
+    if cores.is_empty() {
+        return Ok(());
+    }
+    let mut set = nix::sched::CpuSet::new();
+    for &c in cores {
+        set.set(c).map_err(|e| format!("core {c}: {e}"))?;
+    }
+    nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
+        .map_err(|e| format!("pinning to cores {cores:?}: {e}"))
+}
+
+/// The `main` of a stage binary: `geoloc-<stage> --config PIPELINE.toml`.
+/// Exit codes: 0 after a termination request, 2 bad config or database, 1 runtime failure.
+pub fn stage_main(stage: Stage) -> ExitCode {
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    let args: Vec<String> = std::env::args().collect();
+    let Some(path) = args
+        .iter()
+        .position(|a| a == "--config")
+        .and_then(|i| args.get(i + 1))
+    else {
+        eprintln!(
+            "usage: geoloc-{} --config PIPELINE.toml (normally started by `geoloc launch`)",
+            stage.name()
+        );
+        return ExitCode::from(2);
+    };
+    let cfg = match PipelineConfig::from_file(std::path::Path::new(path)) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("{}: error: {e}", stage.name());
+            return ExitCode::from(2);
+        }
+    };
+    if let Err(e) = pin_to_cores(&cfg.stages.get(stage).cores) {
+        eprintln!("{}: error: {e}", stage.name());
+        return ExitCode::from(2);
+    }
+    let ctx = match stages::Ctx::open(cfg, stage) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("{}: error: {e}", stage.name());
+            return ExitCode::from(2);
+        }
+    };
+    match stages::run(ctx) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{}: error: {e}", stage.name());
+            ExitCode::from(1)
+        }
+    }
+}

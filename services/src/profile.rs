@@ -1,0 +1,220 @@
+//! Per-stage latency profiling from the frames' own timestamps: `timings.csv` (one row per frame),
+//! percentiles per stage and of the queueing between stages, throughput, drops, and a
+//! Chrome/Perfetto trace with one track per stage.
+
+use std::path::Path;
+
+use geoloc_ipc_types::{PoseMsg, Stage, STAGES};
+use serde::Serialize;
+
+use crate::stages::StageError;
+
+/// Writes one row per frame: sequence, image index, capture time, error, then start/end per stage (ns).
+pub fn write_timings<'a>(
+    path: &Path,
+    msgs: impl Iterator<Item = &'a PoseMsg>,
+) -> Result<(), StageError> {
+    let mut s = String::from("sequence,image_index,total_frames,capture_ns,error,ok");
+    for st in Stage::ALL {
+        s.push_str(&format!(",{0}_start_ns,{0}_end_ns", st.name()));
+    }
+    s.push('\n');
+    for m in msgs {
+        let h = &m.header;
+        s.push_str(&format!(
+            "{},{},{},{},{},{}",
+            h.sequence, h.image_index, h.total_frames, h.capture_ns, h.error, m.ok
+        ));
+        for k in 0..STAGES {
+            s.push_str(&format!(",{},{}", h.stage_start_ns[k], h.stage_end_ns[k]));
+        }
+        s.push('\n');
+    }
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, s).map_err(|e| StageError::Io(format!("{}: {e}", tmp.display())))?;
+    std::fs::rename(&tmp, path).map_err(|e| StageError::Io(format!("{}: {e}", path.display())))
+}
+
+struct Frame {
+    sequence: u64,
+    total: u64,
+    capture: u64,
+    start: [u64; STAGES],
+    end: [u64; STAGES],
+}
+
+fn read(path: &Path) -> Result<Vec<Frame>, StageError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| StageError::Io(format!("{}: {e}", path.display())))?;
+    let mut out = Vec::new();
+    for line in text.lines().skip(1) {
+        let v: Vec<u64> = line
+            .split(',')
+            .map(|x| x.trim().parse().unwrap_or(0))
+            .collect();
+        if v.len() < 6 + 2 * STAGES {
+            continue;
+        }
+        let mut f = Frame {
+            sequence: v[0],
+            total: v[2],
+            capture: v[3],
+            start: [0; STAGES],
+            end: [0; STAGES],
+        };
+        for k in 0..STAGES {
+            f.start[k] = v[6 + 2 * k];
+            f.end[k] = v[7 + 2 * k];
+        }
+        out.push(f);
+    }
+    Ok(out)
+}
+
+/// Latency percentiles (ms).
+#[derive(Debug, Clone, Serialize)]
+pub struct Percentiles {
+    pub p50: f64,
+    pub p90: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+fn pct(mut v: Vec<f64>) -> Option<Percentiles> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    Some(Percentiles {
+        p50: at(0.5),
+        p90: at(0.9),
+        p99: at(0.99),
+        max: v[v.len() - 1],
+    })
+}
+
+/// The profile of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Profile {
+    pub frames: usize,
+    pub expected: u64,
+    pub dropped: u64,
+    pub throughput_hz: f64,
+    pub end_to_end_ms: Option<Percentiles>,
+    /// Per stage (in order): its own processing time.
+    pub stage_ms: Vec<(String, Option<Percentiles>)>,
+    /// Waiting between the end of one stage and the start of the next.
+    pub queue_ms: Vec<(String, Option<Percentiles>)>,
+}
+
+/// Computes the profile from `timings.csv`.
+pub fn profile(timings: &Path) -> Result<Profile, StageError> {
+    let f = read(timings)?;
+    let expected = f.iter().map(|x| x.total).max().unwrap_or(0);
+    let d = |a: u64, b: u64| (a != 0 && b >= a).then(|| (b - a) as f64 / 1e6);
+    let stage_ms = Stage::ALL
+        .iter()
+        .map(|s| {
+            (
+                s.name().to_string(),
+                pct(f
+                    .iter()
+                    .filter_map(|x| d(x.start[*s as usize], x.end[*s as usize]))
+                    .collect()),
+            )
+        })
+        .collect();
+    let queue_ms = Stage::ALL
+        .windows(2)
+        .map(|w| {
+            let (a, b) = (w[0] as usize, w[1] as usize);
+            (
+                format!("{} -> {}", w[0].name(), w[1].name()),
+                pct(f.iter().filter_map(|x| d(x.end[a], x.start[b])).collect()),
+            )
+        })
+        .collect();
+    let e2e = pct(f
+        .iter()
+        .filter_map(|x| d(x.capture, x.end[Stage::Pnp as usize]))
+        .collect());
+    let first = f
+        .iter()
+        .map(|x| x.capture)
+        .filter(|&c| c > 0)
+        .min()
+        .unwrap_or(0);
+    let last = f
+        .iter()
+        .map(|x| x.end[Stage::Pnp as usize])
+        .max()
+        .unwrap_or(0);
+    let throughput_hz = if last > first && f.len() > 1 {
+        (f.len() - 1) as f64 / ((last - first) as f64 / 1e9)
+    } else {
+        0.0
+    };
+    let seen: std::collections::BTreeSet<u64> = f.iter().map(|x| x.sequence).collect();
+    let dropped = (1..=expected).filter(|s| !seen.contains(s)).count() as u64;
+    Ok(Profile {
+        frames: f.len(),
+        expected,
+        dropped,
+        throughput_hz,
+        end_to_end_ms: e2e,
+        stage_ms,
+        queue_ms,
+    })
+}
+
+/// A readable table of a profile.
+pub fn format_profile(p: &Profile) -> String {
+    let row = |name: &str, q: &Option<Percentiles>| match q {
+        Some(q) => format!(
+            "  {name:<28} {:>9.2} {:>9.2} {:>9.2} {:>9.2}\n",
+            q.p50, q.p90, q.p99, q.max
+        ),
+        None => format!("  {name:<28} {:>9} {:>9} {:>9} {:>9}\n", "-", "-", "-", "-"),
+    };
+    let mut s = format!(
+        "frames {} of {} ({} dropped), throughput {:.2} Hz\n  {:<28} {:>9} {:>9} {:>9} {:>9}\n",
+        p.frames, p.expected, p.dropped, p.throughput_hz, "ms", "p50", "p90", "p99", "max"
+    );
+    for (n, q) in &p.stage_ms {
+        s.push_str(&row(n, q));
+    }
+    for (n, q) in &p.queue_ms {
+        s.push_str(&row(&format!("queue {n}"), q));
+    }
+    s.push_str(&row("end to end (capture->pnp)", &p.end_to_end_ms));
+    s
+}
+
+/// Writes a Chrome/Perfetto trace (`chrome://tracing`, ui.perfetto.dev) with one track per stage.
+pub fn write_trace(timings: &Path, out: &Path) -> Result<(), StageError> {
+    let f = read(timings)?;
+    let t0 = f
+        .iter()
+        .map(|x| x.capture)
+        .filter(|&c| c > 0)
+        .min()
+        .unwrap_or(0);
+    let mut ev = Vec::new();
+    for s in Stage::ALL {
+        ev.push(serde_json::json!({"name": "thread_name", "ph": "M", "pid": 1, "tid": s as u8, "args": {"name": s.name()}}));
+    }
+    for x in &f {
+        for s in Stage::ALL {
+            let (a, b) = (x.start[s as usize], x.end[s as usize]);
+            if a != 0 && b >= a && a >= t0 {
+                ev.push(serde_json::json!({
+                    "name": format!("frame {}", x.sequence), "ph": "X", "pid": 1, "tid": s as u8,
+                    "ts": (a - t0) as f64 / 1e3, "dur": ((b - a) as f64 / 1e3).max(0.001),
+                }));
+            }
+        }
+    }
+    let text = serde_json::json!({"traceEvents": ev, "displayTimeUnit": "ms"}).to_string();
+    std::fs::write(out, text).map_err(|e| StageError::Io(format!("{}: {e}", out.display())))
+}

@@ -1,0 +1,171 @@
+//! The sink stage: collects the poses, writes `poses.csv` (the localization issue's format),
+//! `timings.csv` (every frame's per-stage stamps) and, on shutdown, `summary.json`, the plots and a
+//! Chrome/Perfetto `trace.json`. Frames that never arrived are written as `dropped`.
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use geoloc_core::camera::Pose;
+use geoloc_core::eval::{write_outputs, Row};
+use geoloc_core::geodesy::{EnuFrame, Geodetic};
+use geoloc_core::localize::{Fix, StageTimes};
+use geoloc_core::queryset::QuerySet;
+use geoloc_ipc_types::{reject_reason, ErrorCode, PoseMsg, ServiceNames, Stage};
+
+use crate::ipc::{event_service, now_ns, pose_service, IpcError};
+use crate::profile::write_timings;
+use crate::stages::{Ctx, StageError};
+
+fn ms(h: &geoloc_ipc_types::FrameHeader, s: Stage) -> f64 {
+    h.stage_ns(s).map(|n| n as f64 / 1e6).unwrap_or(0.0)
+}
+
+/// The evaluation row of a pose message.
+fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&PoseMsg>) -> Row {
+    let name = qs
+        .images
+        .get(index)
+        .and_then(|p| p.file_name())
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let truth_enu = qs.truth.get(&name).map(|t| {
+        frame.to_enu(Geodetic {
+            lat_deg: t.lat,
+            lon_deg: t.lon,
+            alt_m: t.alt_m,
+        })
+    });
+    let Some(m) = m else {
+        return Row {
+            image: name,
+            fix: None,
+            status: "dropped".into(),
+            latency_ms: 0.0,
+            truth_enu,
+            err_3d_m: None,
+            err_2d_m: None,
+        };
+    };
+    let h = &m.header;
+    let status = if h.error != 0 {
+        ErrorCode::status(h.error).to_string()
+    } else if m.ok == 1 {
+        "ok".to_string()
+    } else {
+        reject_reason(m.reason).to_string()
+    };
+    let times = StageTimes {
+        prepare_ms: ms(h, Stage::Capture),
+        local_ms: ms(h, Stage::GlobalEncode),
+        global_ms: 0.0,
+        retrieve_ms: ms(h, Stage::Retrieve),
+        match_ms: ms(h, Stage::LocalMatch),
+        pnp_ms: ms(h, Stage::Pnp),
+    };
+    let latency_ms = h.stage_end_ns[Stage::Pnp as usize].saturating_sub(h.capture_ns) as f64 / 1e6;
+    let ok = status == "ok";
+    let pose = ok.then_some(Pose {
+        position: m.enu,
+        heading_deg: m.heading_deg,
+        tilt_deg: m.tilt_deg,
+        roll_deg: m.roll_deg,
+    });
+    let fix = Fix {
+        status: status.clone(),
+        pose,
+        geodetic: ok.then_some(Geodetic {
+            lat_deg: m.lat_deg,
+            lon_deg: m.lon_deg,
+            alt_m: m.alt_m,
+        }),
+        inliers: m.inliers as usize,
+        candidate: ok.then_some(m.candidate as usize),
+        candidate_pose: (ok && (m.candidate as usize) < ctx.db.len())
+            .then(|| ctx.db.pose(m.candidate as usize)),
+        sigma_h_m: ok.then_some(m.sigma_h_m),
+        sigma_v_m: ok.then_some(m.sigma_v_m),
+        times,
+        candidates: Vec::new(),
+    };
+    let (e3, e2) = match (pose, truth_enu) {
+        (Some(p), Some(t)) => {
+            let d = [
+                p.position[0] - t[0],
+                p.position[1] - t[1],
+                p.position[2] - t[2],
+            ];
+            (
+                Some((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()),
+                Some((d[0] * d[0] + d[1] * d[1]).sqrt()),
+            )
+        }
+        _ => (None, None),
+    };
+    Row {
+        image: name,
+        fix: Some(fix),
+        status,
+        latency_ms,
+        truth_enu,
+        err_3d_m: e3,
+        err_2d_m: e2,
+    }
+}
+
+/// Runs the sink until shutdown, then writes the final outputs.
+pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
+    let qs = ctx.query_set()?;
+    let sub = pose_service(&ctx.node, &ctx.names.poses, &ctx.attrs)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| IpcError {
+            what: "pose subscriber".into(),
+            msg: format!("{e:?}"),
+        })?;
+    let listener = event_service(&ctx.node, &ServiceNames::event_of(&ctx.names.poses))?
+        .listener_builder()
+        .create()
+        .map_err(|e| IpcError {
+            what: "pose listener".into(),
+            msg: format!("{e:?}"),
+        })?;
+    let out = ctx.out_dir();
+    std::fs::create_dir_all(&out).map_err(|e| StageError::Io(e.to_string()))?;
+    let mut got: BTreeMap<u64, PoseMsg> = BTreeMap::new();
+    loop {
+        if ctx.node.wait(Duration::ZERO).is_err()
+            || listener
+                .timed_wait(|_| {}, Duration::from_millis(100))
+                .is_err()
+        {
+            break;
+        }
+        ctx.beat();
+        let mut new = false;
+        while let Some(p) = sub.receive().map_err(|e| IpcError {
+            what: "receive pose".into(),
+            msg: format!("{e:?}"),
+        })? {
+            let mut m = *p;
+            m.header.stage_start_ns[Stage::Sink as usize] = now_ns();
+            m.header.stage_end_ns[Stage::Sink as usize] = now_ns();
+            got.entry(m.header.sequence).or_insert(m);
+            new = true;
+        }
+        if new {
+            write_timings(&out.join("timings.csv"), got.values())?;
+        }
+    }
+    let frame = EnuFrame::new(ctx.db.manifest.origin);
+    let by_index: BTreeMap<usize, &PoseMsg> = got
+        .values()
+        .map(|m| (m.header.image_index as usize, m))
+        .collect();
+    let rows: Vec<Row> = (0..qs.images.len())
+        .map(|i| row(&ctx, &frame, &qs, i, by_index.get(&i).copied()))
+        .collect();
+    write_timings(&out.join("timings.csv"), got.values())?;
+    write_outputs(&ctx.db, &qs, &out, &[ctx.cfg.pipeline.top_n], &[rows])?;
+    crate::profile::write_trace(&out.join("timings.csv"), &out.join("trace.json"))?;
+    Ok(())
+}

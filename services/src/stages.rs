@@ -1,0 +1,569 @@
+//! The stage loops. Each stage is `open` (set-up: database, models, services) then a loop of
+//! wait -> receive -> process -> publish, until a termination request. The processing is the shared
+//! library's (`geoloc_core::localize`); these loops only move data between processes.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use geoloc_core::db::Database;
+use geoloc_core::features::{Descriptors, LocalFeatures};
+use geoloc_core::image::RgbImage;
+use geoloc_core::localize::{
+    choose, retrieve, solve_candidate, views_near, CandidateMatcher, Correspondences,
+    LocalizerConfig, QueryEncoder, QueryPreparer, StageTimes,
+};
+use geoloc_core::queryset::QuerySet;
+use geoloc_ipc_types::{
+    reject_code, ErrorCode, FeaturesMeta, FrameMeta, MatchesMeta, PoseMsg, ServiceNames, Stage,
+    MAX_CANDIDATES, MAX_KEYPOINTS,
+};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+
+use crate::config::PipelineConfig;
+use crate::ipc::{event_service, now_ns, pose_service, Attrs, In, IpcError, Out, Svc};
+
+/// A stage failure.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    #[error("config: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    #[error(transparent)]
+    Core(#[from] geoloc_core::Error),
+    #[error("I/O: {0}")]
+    Io(String),
+}
+
+const WAIT: Duration = Duration::from_millis(100);
+
+/// What every stage has: config, database, services' names and attributes, node, heartbeat.
+pub struct Ctx {
+    pub cfg: PipelineConfig,
+    pub db: Database,
+    pub names: ServiceNames,
+    pub attrs: Attrs,
+    pub node: Node<Svc>,
+    pub stage: Stage,
+    heartbeat: Notifier<Svc>,
+    last_beat: Instant,
+    poll: bool,
+}
+
+impl Ctx {
+    /// Opens the database and the node of a stage.
+    pub fn open(cfg: PipelineConfig, stage: Stage) -> Result<Self, StageError> {
+        let db = Database::open(&cfg.resolve(&cfg.pipeline.db))?;
+        let m = &db.manifest;
+        let f = &m.features;
+        let attrs = Attrs {
+            db_id: m.db_id.clone(),
+            image: format!("{}x{}", m.camera.width, m.camera.height),
+            descriptors: format!("{:?}/{}/{}", f.desc_encoding, f.desc_dim, f.global_dim),
+        };
+        let names = ServiceNames::new(&cfg.pipeline.instance);
+        let node = crate::ipc::node(
+            &cfg.pipeline.instance,
+            stage.name().replace('-', "_").as_str(),
+        )?;
+        let heartbeat = event_service(&node, &names.heartbeat)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| IpcError {
+                what: "heartbeat notifier".into(),
+                msg: format!("{e:?}"),
+            })?;
+        let poll = cfg.pipeline.wakeup == "poll";
+        Ok(Self {
+            cfg,
+            db,
+            names,
+            attrs,
+            node,
+            stage,
+            heartbeat,
+            last_beat: Instant::now() - Duration::from_secs(1),
+            poll,
+        })
+    }
+
+    /// Tells the launcher this stage is alive (at most every 200 ms).
+    pub fn beat(&mut self) {
+        if self.last_beat.elapsed() >= Duration::from_millis(200) {
+            let _ = self
+                .heartbeat
+                .notify_with_custom_event_id(EventId::new(self.stage as usize));
+            self.last_beat = Instant::now();
+        }
+    }
+
+    fn localizer_config(&self) -> LocalizerConfig {
+        LocalizerConfig {
+            top_n: self.cfg.pipeline.top_n,
+            models_dir: self
+                .cfg
+                .pipeline
+                .models_dir
+                .as_ref()
+                .map(|p| self.cfg.resolve(p)),
+            threads: self.cfg.stages.get(self.stage).threads,
+            ..LocalizerConfig::default()
+        }
+    }
+
+    fn realtime(&self) -> bool {
+        self.cfg.pipeline.mode == "realtime"
+    }
+
+    pub(crate) fn query_set(&self) -> Result<QuerySet, StageError> {
+        Ok(QuerySet::open(
+            &self.cfg.resolve(&self.cfg.pipeline.source),
+        )?)
+    }
+
+    pub(crate) fn out_dir(&self) -> PathBuf {
+        self.cfg.resolve(&self.cfg.pipeline.out)
+    }
+}
+
+/// Runs a stage until shutdown.
+pub fn run(ctx: Ctx) -> Result<(), StageError> {
+    match ctx.stage {
+        Stage::Capture => capture(ctx),
+        Stage::GlobalEncode => encode(ctx),
+        Stage::Retrieve => retrieve_stage(ctx),
+        Stage::LocalMatch => local_match(ctx),
+        Stage::Pnp => pnp(ctx),
+        Stage::Sink => crate::sink::sink(ctx),
+    }
+}
+
+fn stamp_start(h: &mut geoloc_ipc_types::FrameHeader, s: Stage) {
+    h.stage_start_ns[s as usize] = now_ns();
+}
+
+fn stamp_end(h: &mut geoloc_ipc_types::FrameHeader, s: Stage) {
+    h.stage_end_ns[s as usize] = now_ns();
+}
+
+/// Receives what is waiting: everything in order (fast mode) or only the newest (realtime mode:
+/// older frames are dropped and counted).
+fn take<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static>(
+    input: &In<H>,
+    latest_only: bool,
+    dropped: &mut u64,
+) -> Result<Vec<iceoryx2::sample::Sample<Svc, [u8], H>>, StageError> {
+    let mut v = Vec::new();
+    while let Some(s) = input.subscriber.receive().map_err(|e| IpcError {
+        what: "receive".into(),
+        msg: format!("{e:?}"),
+    })? {
+        if latest_only && !v.is_empty() {
+            *dropped += v.len() as u64;
+            v.clear();
+        }
+        v.push(s);
+        if !latest_only && v.len() >= 2 {
+            break; // stay within the borrowed-sample limit; the rest waits in the buffer
+        }
+    }
+    Ok(v)
+}
+
+fn capture(mut ctx: Ctx) -> Result<(), StageError> {
+    let qs = ctx.query_set()?;
+    let cam = ctx.db.manifest.camera;
+    let prep = QueryPreparer::new(qs.camera, cam)?;
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let out: Out<FrameMeta> = Out::open(&ctx.node, &ctx.names.frames, &ctx.attrs, w * h * 3)?;
+    let poses = pose_service(&ctx.node, &ctx.names.poses, &ctx.attrs)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| IpcError {
+            what: "pose subscriber".into(),
+            msg: format!("{e:?}"),
+        })?;
+    // Resume after a restart from the progress file (the launcher removes it for a fresh run).
+    let outdir = ctx.out_dir();
+    std::fs::create_dir_all(&outdir).map_err(|e| StageError::Io(e.to_string()))?;
+    let progress = outdir.join("capture.progress");
+    let start: usize = std::fs::read_to_string(&progress)
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or(0);
+    let n = qs.images.len();
+    let timeout = Duration::from_secs_f64(ctx.cfg.pipeline.frame_timeout_s);
+    let mut in_flight: BTreeMap<u64, Instant> = BTreeMap::new();
+    let t0 = Instant::now();
+    let period = Duration::from_secs_f64(1.0 / ctx.cfg.pipeline.rate_hz);
+    let drain = |in_flight: &mut BTreeMap<u64, Instant>| -> Result<(), StageError> {
+        while let Some(p) = poses.receive().map_err(|e| IpcError {
+            what: "receive pose".into(),
+            msg: format!("{e:?}"),
+        })? {
+            in_flight.remove(&p.header.sequence);
+        }
+        in_flight.retain(|_, t| t.elapsed() < timeout);
+        Ok(())
+    };
+    for i in start..n {
+        if ctx.node.wait(Duration::ZERO).is_err() {
+            return Ok(());
+        }
+        if ctx.realtime() {
+            let due = t0 + period * (i - start) as u32;
+            while Instant::now() < due {
+                if ctx.node.wait(Duration::from_millis(2)).is_err() {
+                    return Ok(());
+                }
+                ctx.beat();
+            }
+        } else {
+            loop {
+                drain(&mut in_flight)?;
+                if in_flight.len() < ctx.cfg.pipeline.max_in_flight {
+                    break;
+                }
+                ctx.beat();
+                if ctx.node.wait(Duration::from_millis(1)).is_err() {
+                    return Ok(());
+                }
+            }
+        }
+        let mut meta = FrameMeta {
+            width: w as u32,
+            height: h as u32,
+            ..Default::default()
+        };
+        let hd = &mut meta.header;
+        hd.sequence = i as u64 + 1;
+        hd.capture_ns = now_ns();
+        hd.image_index = i as u32;
+        hd.total_frames = n as u32;
+        stamp_start(hd, Stage::Capture);
+        let prepared = RgbImage::read(&qs.images[i])
+            .map_err(|_| ErrorCode::Unreadable)
+            .and_then(|img| prep.prepare(&img).map_err(|_| ErrorCode::WrongSize));
+        stamp_end(&mut meta.header, Stage::Capture);
+        match prepared {
+            Ok(p) => out.send(meta, &p.data)?,
+            Err(code) => {
+                meta.header.error = code as u32;
+                out.send(meta, &[])?
+            }
+        }
+        in_flight.insert(i as u64 + 1, Instant::now());
+        std::fs::write(&progress, (i + 1).to_string())
+            .map_err(|e| StageError::Io(e.to_string()))?;
+        ctx.beat();
+    }
+    // Wait for the frames still in the pipeline (or their timeout), then finish.
+    while !in_flight.is_empty() {
+        drain(&mut in_flight)?;
+        ctx.beat();
+        if ctx.node.wait(Duration::from_millis(5)).is_err() {
+            break;
+        }
+    }
+    Ok(())
+}
+
+fn serialize_features(f: &LocalFeatures, g: &[f32]) -> (u32, u32, u32, Vec<u8>) {
+    let n = f.keypoints.len().min(MAX_KEYPOINTS);
+    let mut b = Vec::new();
+    b.extend_from_slice(bytemuck::cast_slice(&f.keypoints[..n]));
+    let (dim, binary) = match &f.descriptors {
+        Descriptors::Float { dim, data } => {
+            b.extend_from_slice(bytemuck::cast_slice(&data[..n * dim]));
+            (*dim as u32, 0)
+        }
+        Descriptors::Binary { bytes, data } => {
+            b.extend_from_slice(&data[..n * bytes]);
+            (*bytes as u32, 1)
+        }
+    };
+    b.extend_from_slice(bytemuck::cast_slice(g));
+    (n as u32, dim, binary, b)
+}
+
+/// Query features and global descriptor from a features payload.
+fn parse_features(m: &FeaturesMeta, p: &[u8]) -> Option<(Vec<[f32; 2]>, Descriptors, Vec<f32>)> {
+    if p.len() != m.payload_len() {
+        return None;
+    }
+    let n = m.n as usize;
+    let kp: Vec<[f32; 2]> = bytemuck::pod_collect_to_vec(&p[..n * 8]);
+    let db = m.desc_bytes();
+    let d = &p[n * 8..n * 8 + n * db];
+    let desc = if m.binary == 1 {
+        Descriptors::Binary {
+            bytes: m.dim as usize,
+            data: d.to_vec(),
+        }
+    } else {
+        Descriptors::Float {
+            dim: m.dim as usize,
+            data: bytemuck::pod_collect_to_vec(d),
+        }
+    };
+    let g: Vec<f32> = bytemuck::pod_collect_to_vec(&p[n * 8 + n * db..]);
+    Some((kp, desc, g))
+}
+
+fn features_capacity(db: &Database) -> usize {
+    let f = &db.manifest.features;
+    MAX_KEYPOINTS * (8 + f.desc_dim * 4) + f.global_dim * 4
+}
+
+fn encode(mut ctx: Ctx) -> Result<(), StageError> {
+    let qs = ctx.query_set()?;
+    let cam = ctx.db.manifest.camera;
+    let prep = QueryPreparer::new(qs.camera, cam)?;
+    let mut encoder = QueryEncoder::new(&ctx.db, &ctx.localizer_config())?;
+    let input: In<FrameMeta> = In::open(&ctx.node, &ctx.names.frames, &ctx.attrs)?;
+    let out: Out<FeaturesMeta> = Out::open(
+        &ctx.node,
+        &ctx.names.features,
+        &ctx.attrs,
+        features_capacity(&ctx.db),
+    )?;
+    let mut dropped = 0;
+    while input.wait(&ctx.node, WAIT, ctx.poll) {
+        ctx.beat();
+        for s in take(&input, ctx.realtime(), &mut dropped)? {
+            let fm = *s.user_header();
+            let mut meta = FeaturesMeta {
+                header: fm.header,
+                ..Default::default()
+            };
+            stamp_start(&mut meta.header, Stage::GlobalEncode);
+            if fm.header.error != 0
+                || s.payload().len() != fm.width as usize * fm.height as usize * 3
+            {
+                if meta.header.error == 0 {
+                    meta.header.error = ErrorCode::WrongSize as u32;
+                }
+                stamp_end(&mut meta.header, Stage::GlobalEncode);
+                out.send(meta, &[])?;
+                continue;
+            }
+            let img = RgbImage::new(fm.width as usize, fm.height as usize, s.payload().to_vec())?;
+            drop(s);
+            let mut t = StageTimes::default();
+            let (f, g) = encoder.encode(&img, Some(prep.mask()), &mut t)?;
+            let (n, dim, binary, payload) = serialize_features(&f, &g);
+            meta.n = n;
+            meta.dim = dim;
+            meta.binary = binary;
+            meta.global_dim = g.len() as u32;
+            stamp_end(&mut meta.header, Stage::GlobalEncode);
+            out.send(meta, &payload)?;
+        }
+    }
+    tracing::info!(stage = "global-encode", dropped, "shutdown");
+    Ok(())
+}
+
+fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
+    let input: In<FeaturesMeta> = In::open(&ctx.node, &ctx.names.features, &ctx.attrs)?;
+    let out: Out<FeaturesMeta> = Out::open(
+        &ctx.node,
+        &ctx.names.candidates,
+        &ctx.attrs,
+        features_capacity(&ctx.db),
+    )?;
+    let poses = pose_service(&ctx.node, &ctx.names.poses, &ctx.attrs)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| IpcError {
+            what: "pose subscriber".into(),
+            msg: format!("{e:?}"),
+        })?;
+    let lcfg = ctx.localizer_config();
+    let top_n = ctx.cfg.pipeline.top_n.min(MAX_CANDIDATES);
+    let mut prior: Option<(u64, [f64; 3])> = None;
+    let mut dropped = 0;
+    while input.wait(&ctx.node, WAIT, ctx.poll) {
+        ctx.beat();
+        // The newest fix is the tracking prior; a failed frame clears it (bootstrap again).
+        while let Some(p) = poses.receive().map_err(|e| IpcError {
+            what: "receive pose".into(),
+            msg: format!("{e:?}"),
+        })? {
+            if prior.is_none_or(|(seq, _)| p.header.sequence > seq) {
+                prior = (p.ok == 1).then_some((p.header.sequence, p.enu));
+            }
+        }
+        for s in take(&input, ctx.realtime(), &mut dropped)? {
+            let mut meta = *s.user_header();
+            stamp_start(&mut meta.header, Stage::Retrieve);
+            if meta.header.error == 0 {
+                let Some((_, _, g)) = parse_features(&meta, s.payload()) else {
+                    meta.header.error = ErrorCode::Internal as u32;
+                    stamp_end(&mut meta.header, Stage::Retrieve);
+                    out.send(meta, &[])?;
+                    continue;
+                };
+                let near = prior
+                    .filter(|_| ctx.cfg.pipeline.tracking)
+                    .map(|(_, p)| views_near(&ctx.db, p, lcfg.prior_radius_m));
+                let mut cands = match near.as_deref() {
+                    Some(v) if !v.is_empty() => retrieve(&ctx.db, &g, top_n, Some(v)),
+                    _ => Vec::new(),
+                };
+                meta.from_prior = u32::from(!cands.is_empty());
+                if cands.is_empty() {
+                    cands = retrieve(&ctx.db, &g, top_n, None);
+                }
+                meta.n_candidates = cands.len() as u32;
+                for (k, (v, _)) in cands.iter().enumerate() {
+                    meta.candidates[k] = *v as u32;
+                }
+            }
+            stamp_end(&mut meta.header, Stage::Retrieve);
+            out.send(
+                meta,
+                if meta.header.error == 0 {
+                    s.payload()
+                } else {
+                    &[]
+                },
+            )?;
+        }
+    }
+    tracing::info!(stage = "retrieve", dropped, "shutdown");
+    Ok(())
+}
+
+fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
+    let input: In<FeaturesMeta> = In::open(&ctx.node, &ctx.names.candidates, &ctx.attrs)?;
+    let top_n = ctx.cfg.pipeline.top_n.min(MAX_CANDIDATES);
+    let out: Out<MatchesMeta> =
+        Out::open(&ctx.node, &ctx.names.matches, &ctx.attrs, top_n * 2048 * 40)?;
+    let mut matcher = CandidateMatcher::new(&ctx.db, &ctx.localizer_config())?;
+    let mut dropped = 0;
+    while input.wait(&ctx.node, WAIT, ctx.poll) {
+        ctx.beat();
+        for s in take(&input, ctx.realtime(), &mut dropped)? {
+            let fm = *s.user_header();
+            let mut meta = MatchesMeta {
+                header: fm.header,
+                ..Default::default()
+            };
+            stamp_start(&mut meta.header, Stage::LocalMatch);
+            let mut rows: Vec<f64> = Vec::new();
+            if fm.header.error == 0 {
+                if let Some((kp, desc, _)) = parse_features(&fm, s.payload()) {
+                    let n = (fm.n_candidates as usize).min(MAX_CANDIDATES);
+                    meta.n_candidates = n as u32;
+                    for k in 0..n {
+                        let view = fm.candidates[k] as usize;
+                        if view >= ctx.db.len() {
+                            continue;
+                        }
+                        let c = matcher.match_view(&ctx.db, &kp, &desc, view)?;
+                        meta.candidates[k] = view as u32;
+                        meta.counts[k] = c.pts2.len() as u32;
+                        meta.match_ms[k] = c.match_ms as f32;
+                        for (p2, p3) in c.pts2.iter().zip(&c.pts3) {
+                            rows.extend_from_slice(&[p2[0], p2[1], p3[0], p3[1], p3[2]]);
+                        }
+                    }
+                } else {
+                    meta.header.error = ErrorCode::Internal as u32;
+                }
+            }
+            drop(s);
+            stamp_end(&mut meta.header, Stage::LocalMatch);
+            out.send(meta, bytemuck::cast_slice(&rows))?;
+        }
+    }
+    tracing::info!(stage = "local-match", dropped, "shutdown");
+    Ok(())
+}
+
+fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
+    let input: In<MatchesMeta> = In::open(&ctx.node, &ctx.names.matches, &ctx.attrs)?;
+    let publisher = pose_service(&ctx.node, &ctx.names.poses, &ctx.attrs)?
+        .publisher_builder()
+        .max_loaned_samples(2)
+        .create()
+        .map_err(|e| IpcError {
+            what: "pose publisher".into(),
+            msg: format!("{e:?}"),
+        })?;
+    let notifier = event_service(&ctx.node, &ServiceNames::event_of(&ctx.names.poses))?
+        .notifier_builder()
+        .create()
+        .map_err(|e| IpcError {
+            what: "pose notifier".into(),
+            msg: format!("{e:?}"),
+        })?;
+    let lcfg = ctx.localizer_config();
+    let frame = geoloc_core::geodesy::EnuFrame::new(ctx.db.manifest.origin);
+    let mut dropped = 0;
+    while input.wait(&ctx.node, WAIT, ctx.poll) {
+        ctx.beat();
+        for s in take(&input, ctx.realtime(), &mut dropped)? {
+            let mm = *s.user_header();
+            let mut msg = PoseMsg {
+                header: mm.header,
+                ..Default::default()
+            };
+            stamp_start(&mut msg.header, Stage::Pnp);
+            if mm.header.error == 0 {
+                let rows: Vec<f64> = bytemuck::pod_collect_to_vec(s.payload());
+                let mut at = 0;
+                let mut results = Vec::new();
+                for k in 0..(mm.n_candidates as usize).min(MAX_CANDIDATES) {
+                    let cnt = mm.counts[k] as usize;
+                    let Some(chunk) = rows.get(at * 5..(at + cnt) * 5) else {
+                        break;
+                    };
+                    at += cnt;
+                    let c = Correspondences {
+                        view: mm.candidates[k] as usize,
+                        pts2: chunk.chunks_exact(5).map(|r| [r[0], r[1]]).collect(),
+                        pts3: chunk.chunks_exact(5).map(|r| [r[2], r[3], r[4]]).collect(),
+                        match_ms: mm.match_ms[k] as f64,
+                    };
+                    if c.view < ctx.db.len() {
+                        results.push(solve_candidate(&ctx.db, &lcfg, &c)?);
+                    }
+                }
+                let fix = choose(&ctx.db, &frame, results, StageTimes::default());
+                if let (true, Some(p), Some(g)) = (fix.status == "ok", fix.pose, fix.geodetic) {
+                    msg.ok = 1;
+                    msg.lat_deg = g.lat_deg;
+                    msg.lon_deg = g.lon_deg;
+                    msg.alt_m = g.alt_m;
+                    msg.heading_deg = p.heading_deg;
+                    msg.tilt_deg = p.tilt_deg;
+                    msg.roll_deg = p.roll_deg;
+                    msg.quaternion = p.quaternion_wxyz();
+                    msg.enu = p.position;
+                    msg.sigma_h_m = fix.sigma_h_m.unwrap_or(f64::NAN);
+                    msg.sigma_v_m = fix.sigma_v_m.unwrap_or(f64::NAN);
+                    msg.candidate = fix.candidate.unwrap_or(0) as u32;
+                } else {
+                    msg.reason = reject_code(&fix.status);
+                }
+                msg.inliers = fix.inliers as u32;
+            }
+            drop(s);
+            stamp_end(&mut msg.header, Stage::Pnp);
+            publisher.send_copy(msg).map_err(|e| IpcError {
+                what: "send pose".into(),
+                msg: format!("{e:?}"),
+            })?;
+            notifier.notify().map_err(|e| IpcError {
+                what: "notify pose".into(),
+                msg: format!("{e:?}"),
+            })?;
+        }
+    }
+    tracing::info!(stage = "pnp", dropped, "shutdown");
+    Ok(())
+}
