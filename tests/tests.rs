@@ -5,3 +5,4 @@ mod cli;
 mod localize;
 mod maps;
 mod models;
+mod pipeline;

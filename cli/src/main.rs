@@ -246,6 +246,8 @@ fn main() -> ExitCode {
                     .is_some_and(|b| !matches!(b, BuildError::Core(geoloc_core::Error::Io { .. })))
                     || c.downcast_ref::<geoloc_core::Error>()
                         .is_some_and(|g| !matches!(g, geoloc_core::Error::Io { .. }))
+                    || c.downcast_ref::<geoloc_launch::LaunchError>()
+                        .is_some_and(|l| matches!(l, geoloc_launch::LaunchError::Config(_)))
             });
             ExitCode::from(if input { 2 } else { 1 })
         }

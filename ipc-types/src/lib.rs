@@ -71,7 +71,9 @@ pub const MAX_LOANS: usize = 2;
 /// Per-frame header: sequence number, capture time and a start/end stamp per stage (monotonic
 /// nanoseconds, 0 = not passed). Plain data: no heap, no pointers.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[type_name("geoloc.FrameHeader.v1")]
 pub struct FrameHeader {
     pub sequence: u64,
@@ -211,7 +213,9 @@ impl Default for MatchesMeta {
 
 /// pnp -> sink and any other program: the fix (a fixed-size message, no payload slice).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[type_name("geoloc.PoseMsg.v1")]
 pub struct PoseMsg {
     pub header: FrameHeader,

@@ -116,6 +116,7 @@ pub fn launch(
         .map_err(|e| LaunchError::Runtime(format!("{}: {e}", out.display())))?;
     let _ = std::fs::remove_file(out.join("capture.progress"));
     let _ = std::fs::remove_file(out.join("timings.csv"));
+    let _ = std::fs::remove_file(out.join("sink.state"));
 
     let node = geoloc_services::ipc::node(&instance, "launcher")
         .map_err(|e| LaunchError::Runtime(e.to_string()))?;

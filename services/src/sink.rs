@@ -131,7 +131,21 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
         })?;
     let out = ctx.out_dir();
     std::fs::create_dir_all(&out).map_err(|e| StageError::Io(e.to_string()))?;
+    // Poses survive a restart of the sink: each one is appended to sink.state (removed by the
+    // launcher for a fresh run) and read back here.
+    let state = out.join("sink.state");
     let mut got: BTreeMap<u64, PoseMsg> = BTreeMap::new();
+    if let Ok(b) = std::fs::read(&state) {
+        for c in b.chunks_exact(std::mem::size_of::<PoseMsg>()) {
+            let m: PoseMsg = bytemuck::pod_read_unaligned(c);
+            got.insert(m.header.sequence, m);
+        }
+    }
+    let mut state_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&state)
+        .map_err(|e| StageError::Io(format!("{}: {e}", state.display())))?;
     loop {
         if ctx.node.wait(Duration::ZERO).is_err()
             || listener
@@ -149,8 +163,12 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
             let mut m = *p;
             m.header.stage_start_ns[Stage::Sink as usize] = now_ns();
             m.header.stage_end_ns[Stage::Sink as usize] = now_ns();
-            got.entry(m.header.sequence).or_insert(m);
-            new = true;
+            if let std::collections::btree_map::Entry::Vacant(v) = got.entry(m.header.sequence) {
+                v.insert(m);
+                std::io::Write::write_all(&mut state_file, bytemuck::bytes_of(&m))
+                    .map_err(|e| StageError::Io(format!("{}: {e}", state.display())))?;
+                new = true;
+            }
         }
         if new {
             write_timings(&out.join("timings.csv"), got.values())?;

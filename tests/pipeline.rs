@@ -1,0 +1,340 @@
+//! The multi-process pipeline through real processes and real shared memory: same poses as one
+//! process, recovery from kill -9 of each stage, hang detection, and config errors before start.
+//! Each test uses its own iceoryx2 instance (prefix and service names), so they run in parallel.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use geoloc_db_builder::simulate::{simulate_flight, FlightOptions};
+use geoloc_db_builder::{build, AreaConfig, BuildOptions};
+use geoloc_tests::*;
+
+struct Setup {
+    _tmp: tempfile::TempDir,
+    dir: PathBuf,
+}
+
+fn setup(frames: usize) -> Setup {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let dir = tmp.path().to_path_buf();
+    let cfg = AreaConfig::from_str(&small_synthetic_config("sift", ""), &dir).expect("config");
+    build(
+        &cfg,
+        &BuildOptions {
+            out: dir.join("db"),
+            ..Default::default()
+        },
+    )
+    .expect("build");
+    simulate_flight(
+        &cfg,
+        &dir.join("flight"),
+        &FlightOptions {
+            frames,
+            ..Default::default()
+        },
+    )
+    .expect("flight");
+    Setup { _tmp: tmp, dir }
+}
+
+fn pipeline_config(dir: &Path, instance: &str, extra_pipeline: &str, stage_extra: &str) -> PathBuf {
+    let mut s = format!("[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{instance}\"\n{extra_pipeline}\n");
+    for st in [
+        "capture",
+        "global-encode",
+        "retrieve",
+        "local-match",
+        "pnp",
+        "sink",
+    ] {
+        s.push_str(&format!("[stages.{st}]\nbackoff_ms = 100\n{stage_extra}\n"));
+    }
+    let p = dir.join("pipeline.toml");
+    std::fs::write(&p, s).expect("write");
+    p
+}
+
+fn instance(tag: &str) -> String {
+    format!("t{}_{tag}", std::process::id())
+}
+
+/// CSV rows by image name: (status, lat, lon, alt).
+fn poses(path: &Path) -> Vec<(String, String, f64, f64, f64)> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let num = |i: usize| f.get(i).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
+            (f[0].to_string(), f[1].to_string(), num(2), num(3), num(4))
+        })
+        .collect()
+}
+
+fn shm_leftovers(instance: &str) -> Vec<String> {
+    let mut left = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            for e in rd.flatten() {
+                let n = e.file_name().to_string_lossy().to_string();
+                // The prefix's 16-byte global management segment is iceoryx2's own, shared by all
+                // nodes of the prefix by design; everything else must be gone.
+                if n.contains(&format!("geoloc_{instance}_")) && !n.ends_with("global_mgmt") {
+                    left.push(format!("{dir}/{n}"));
+                }
+            }
+        }
+    }
+    left
+}
+
+#[test]
+fn pipeline_gives_the_same_poses_as_one_process() {
+    let s = setup(6);
+    let inst = instance("same");
+    let cfg = pipeline_config(&s.dir, &inst, "", "");
+    let d = |p: &str| s.dir.join(p).to_string_lossy().to_string();
+    let o = geoloc(&[
+        "localize",
+        "--db",
+        &d("db"),
+        "--queries",
+        &d("flight"),
+        "--out",
+        &d("single"),
+        "--no-tracking",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = geoloc(&["launch", "--config", cfg.to_str().expect("utf8")]);
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let a = poses(&s.dir.join("single/poses.csv"));
+    let b = poses(&s.dir.join("out/poses.csv"));
+    assert_eq!(a.len(), 6);
+    assert_eq!(a.len(), b.len());
+    let mut ok = 0;
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.0, y.0, "same image order");
+        assert_eq!(x.1, y.1, "{}: status", x.0);
+        if x.1 == "ok" {
+            ok += 1;
+            assert!(
+                (x.2 - y.2).abs() < 1e-8 && (x.3 - y.3).abs() < 1e-8 && (x.4 - y.4).abs() < 1e-3,
+                "{}: {x:?} vs {y:?}",
+                x.0
+            );
+        }
+    }
+    assert!(ok >= 5, "only {ok} fixes");
+    assert!(s.dir.join("out/trace.json").exists() && s.dir.join("out/summary.json").exists());
+    assert!(
+        shm_leftovers(&inst).is_empty(),
+        "left behind: {:?}",
+        shm_leftovers(&inst)
+    );
+}
+
+fn pid_of(binary: &str, cfg: &Path) -> Option<i32> {
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if cmd.contains(binary) && cmd.contains(cfg.to_string_lossy().as_ref()) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+fn poses_so_far(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("out/timings.csv"))
+        .map(|t| t.lines().count().saturating_sub(1))
+        .unwrap_or(0)
+}
+
+fn start_launch(cfg: &Path) -> Child {
+    Command::new(geoloc_bin())
+        .args(["launch", "--config", cfg.to_str().expect("utf8")])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn launch")
+}
+
+fn finish(child: Child) -> (bool, String) {
+    let o = child.wait_with_output().expect("wait");
+    (
+        o.status.success(),
+        format!(
+            "{}\n{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        ),
+    )
+}
+
+/// Truth positions by image (lat, lon).
+fn truth(dir: &Path) -> std::collections::HashMap<String, (f64, f64)> {
+    let t = geoloc_core::queryset::read_truth(&dir.join("flight/truth.csv")).expect("truth");
+    t.into_iter().map(|(k, v)| (k, (v.lat, v.lon))).collect()
+}
+
+#[test]
+fn killing_each_stage_mid_flight_recovers_without_mixing_frames() {
+    let s = setup(12);
+    let tr = truth(&s.dir);
+    for (k, (stage, binary)) in [
+        ("global-encode", "geoloc-encode"),
+        ("retrieve", "geoloc-retrieve"),
+        ("local-match", "geoloc-match"),
+        ("pnp", "geoloc-pnp"),
+        ("sink", "geoloc-sink"),
+        ("capture", "geoloc-capture"),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let inst = instance(&format!("kill{k}"));
+        let cfg = pipeline_config(
+            &s.dir,
+            &inst,
+            "frame_timeout_s = 4.0\nmax_in_flight = 2",
+            "",
+        );
+        let _ = std::fs::remove_dir_all(s.dir.join("out"));
+        let child = start_launch(&cfg);
+        // Kill the stage once a few frames went through.
+        let t0 = Instant::now();
+        while (poses_so_far(&s.dir) < 3 || pid_of(binary, &cfg).is_none())
+            && t0.elapsed() < Duration::from_secs(60)
+        {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let pid = pid_of(binary, &cfg).unwrap_or_else(|| panic!("{stage} is not running"));
+        nix::sys::signal::kill(
+            nix::unistd::Pid::from_raw(pid),
+            nix::sys::signal::Signal::SIGKILL,
+        )
+        .expect("kill");
+        let (ok, log) = finish(child);
+        assert!(ok, "{stage}: launch failed:\n{log}");
+        assert!(
+            log.contains(&format!("restarted {stage}")),
+            "{stage} was not restarted:\n{log}"
+        );
+        let rows = poses(&s.dir.join("out/poses.csv"));
+        assert_eq!(rows.len(), 12, "{stage}: every frame has a row");
+        let mut fixes = 0;
+        for r in &rows {
+            if r.1 == "ok" {
+                fixes += 1;
+                let (la, lo) = tr[&r.0];
+                let dn = (r.2 - la) * 111_195.0;
+                let de = (r.3 - lo) * 111_195.0 * la.to_radians().cos();
+                // Consecutive frames are about 20 m apart: a pose of another frame would be far off.
+                assert!(
+                    (dn * dn + de * de).sqrt() < 5.0,
+                    "{stage}: {} got a pose {:.1} m from its truth",
+                    r.0,
+                    (dn * dn + de * de).sqrt()
+                );
+            } else {
+                assert!(
+                    r.1 == "dropped" || r.1.starts_with("too_few") || r.1 == "correction_too_large",
+                    "{stage}: status {}",
+                    r.1
+                );
+            }
+        }
+        assert!(
+            fixes >= 8,
+            "{stage}: only {fixes} fixes after the restart:\n{log}"
+        );
+        assert!(
+            shm_leftovers(&inst).is_empty(),
+            "{stage}: left behind {:?}",
+            shm_leftovers(&inst)
+        );
+    }
+}
+
+#[test]
+fn a_hung_stage_is_detected_and_restarted() {
+    let s = setup(8);
+    let inst = instance("hang");
+    let cfg = pipeline_config(
+        &s.dir,
+        &inst,
+        "frame_timeout_s = 4.0",
+        "hang_timeout_s = 2.0",
+    );
+    let _ = std::fs::remove_dir_all(s.dir.join("out"));
+    let child = start_launch(&cfg);
+    let t0 = Instant::now();
+    while poses_so_far(&s.dir) < 2 && t0.elapsed() < Duration::from_secs(60) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let pid = pid_of("geoloc-retrieve", &cfg).expect("retrieve runs");
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(pid),
+        nix::sys::signal::Signal::SIGSTOP,
+    )
+    .expect("stop");
+    let (ok, log) = finish(child);
+    assert!(ok, "{log}");
+    assert!(log.contains("retrieve hung"), "{log}");
+    assert!(log.contains("restarted retrieve"), "{log}");
+    let rows = poses(&s.dir.join("out/poses.csv"));
+    assert!(rows.iter().filter(|r| r.1 == "ok").count() >= 5, "{rows:?}");
+}
+
+#[test]
+fn bad_pipeline_configs_fail_before_anything_starts() {
+    let s = setup(1);
+    let inst = instance("bad");
+    let good = std::fs::read_to_string(pipeline_config(&s.dir, &inst, "", "")).expect("cfg");
+    let cases = [
+        (
+            good.replace("[pipeline]\n", "[pipeline]\ncolour = 1\n"),
+            "unknown field",
+        ),
+        (
+            good.replace("[stages.pnp]\nbackoff_ms = 100\n", ""),
+            "missing field `pnp`",
+        ),
+        (
+            good.replace("[stages.retrieve]\n", "[stages.retrieve]\ncores = [999]\n"),
+            "core 999 does not exist",
+        ),
+        (
+            good.replace(
+                "[stages.global-encode]\n",
+                "[stages.global-encode]\nexecution_provider = \"tensorrt\"\n",
+            ),
+            "not available",
+        ),
+        (good.replace("db = \"db\"", "db = \"nowhere\""), "nowhere"),
+    ];
+    for (i, (text, want)) in cases.iter().enumerate() {
+        let p = s.dir.join(format!("bad{i}.toml"));
+        std::fs::write(&p, text).expect("write");
+        let o = geoloc(&["launch", "--config", p.to_str().expect("utf8")]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "case {i}: {err}");
+        assert!(err.contains(want), "case {i}: expected '{want}' in {err}");
+        assert!(
+            !err.contains("started"),
+            "case {i}: something started: {err}"
+        );
+    }
+}
