@@ -319,9 +319,9 @@ fn bad_pipeline_configs_fail_before_anything_starts() {
         (
             good.replace(
                 "[stages.global-encode]\n",
-                "[stages.global-encode]\nexecution_provider = \"tensorrt\"\n",
+                "[stages.global-encode]\nexecution_provider = \"npu\"\n",
             ),
-            "not available",
+            "execution_provider must be",
         ),
         (good.replace("db = \"db\"", "db = \"nowhere\""), "nowhere"),
     ];
@@ -337,4 +337,58 @@ fn bad_pipeline_configs_fail_before_anything_starts() {
             "case {i}: something started: {err}"
         );
     }
+}
+
+/// A requested execution provider that does not load is an error, not a silent CPU fallback (this
+/// machine's ONNX Runtime is the CPU-only wheel; on a CUDA machine the stage would run on the GPU).
+#[test]
+fn an_unavailable_execution_provider_is_an_error() {
+    let Some(shared) = shared() else {
+        eprintln!("../shared is absent: skipped");
+        return;
+    };
+    let tmp = tempfile::tempdir().expect("tmp");
+    let dir = tmp.path();
+    let models = format!("models_dir = \"{}\"", shared.join("models").display());
+    let text =
+        small_synthetic_config("xfeat", &models).replace("spacing_m = 30.0", "spacing_m = 60.0");
+    let cfg = AreaConfig::from_str(&text, dir).expect("config");
+    build(
+        &cfg,
+        &BuildOptions {
+            out: dir.join("db"),
+            ..Default::default()
+        },
+    )
+    .expect("build");
+    simulate_flight(
+        &cfg,
+        &dir.join("flight"),
+        &FlightOptions {
+            frames: 1,
+            ..Default::default()
+        },
+    )
+    .expect("flight");
+    let inst = instance("ep");
+    let text = std::fs::read_to_string(pipeline_config(dir, &inst, &models, ""))
+        .expect("cfg")
+        .replace(
+            "[stages.global-encode]\n",
+            "[stages.global-encode]\nexecution_provider = \"cuda\"\n",
+        );
+    let p = dir.join("ep.toml");
+    std::fs::write(&p, text).expect("write");
+    let o = geoloc(&["launch", "--config", p.to_str().expect("utf8")]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("execution provider cuda did not load"),
+        "{err}"
+    );
+    assert!(
+        shm_leftovers(&inst).is_empty(),
+        "left behind: {:?}",
+        shm_leftovers(&inst)
+    );
 }

@@ -20,6 +20,22 @@ use crate::image::RgbImage;
 use crate::Error;
 
 static CONFIGURED: Mutex<Option<PathBuf>> = Mutex::new(None);
+static PROVIDER: Mutex<Option<(String, Option<PathBuf>)>> = Mutex::new(None);
+
+/// Selects the ONNX Runtime execution provider of this process: "cpu" (default), "cuda", or
+/// "tensorrt" (with its engine cache in `trt_cache`). A provider that does not load makes model
+/// loading fail; there is no silent CPU fallback.
+pub fn set_execution_provider(name: &str, trt_cache: Option<PathBuf>) -> Result<(), Error> {
+    if !matches!(name, "cpu" | "cuda" | "tensorrt") {
+        return Err(Error::Config(format!(
+            "unknown execution provider '{name}' (cpu, cuda, tensorrt)"
+        )));
+    }
+    if let Ok(mut g) = PROVIDER.lock() {
+        *g = Some((name.to_string(), trt_cache));
+    }
+    Ok(())
+}
 static INIT: OnceLock<Result<(PathBuf, ort::environment::Environment), String>> = OnceLock::new();
 
 /// Sets the ONNX Runtime library path from configuration (used when `ORT_DYLIB_PATH` is not set).
@@ -139,9 +155,37 @@ pub(crate) fn open_session(
         return Err(model_err(path, "file does not exist"));
     }
     let (_, env) = ensure_runtime()?;
+    let provider = PROVIDER.lock().ok().and_then(|g| g.clone());
+    let eps: Vec<ort::ep::ExecutionProviderDispatch> =
+        match provider.as_ref().map(|(n, c)| (n.as_str(), c)) {
+            Some(("cuda", _)) => vec![ort::ep::CUDA::default().build().error_on_failure()],
+            Some(("tensorrt", cache)) => {
+                let mut trt = ort::ep::TensorRT::default().with_engine_cache(true);
+                if let Some(c) = cache {
+                    trt = trt.with_engine_cache_path(c.display());
+                }
+                vec![
+                    trt.build().error_on_failure(),
+                    ort::ep::CUDA::default().build().error_on_failure(),
+                ]
+            }
+            _ => Vec::new(),
+        };
+    let ep_name = provider.map(|p| p.0).unwrap_or_else(|| "cpu".into());
     let session = Session::builder(env)
         .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::Level3)?))
         .and_then(|b| Ok(b.with_intra_threads(threads.max(1))?))
+        .and_then(|b| {
+            if eps.is_empty() {
+                Ok(b)
+            } else {
+                b.with_execution_providers(eps).map_err(|e| {
+                    ort::Error::new(format!(
+                        "execution provider {ep_name} did not load (no fallback to CPU): {e}"
+                    ))
+                })
+            }
+        })
         .and_then(|mut b| b.commit_from_file(path))
         .map_err(|e| model_err(path, format!("ONNX Runtime cannot load it: {e}")))?;
     let have_in: Vec<String> = session

@@ -154,6 +154,7 @@ pub fn launch(
     let ready_deadline = Instant::now() + Duration::from_secs(120);
     let mut capture_started = false;
     let mut failure: Option<String> = None;
+    let mut refused = false;
     let mut finished = false;
     while !finished {
         if node.wait(Duration::ZERO).is_err() {
@@ -254,9 +255,10 @@ pub fn launch(
             };
             if status.code() == Some(2) {
                 failure = Some(format!(
-                    "{} refused to run (bad config or database): see its error above",
+                    "{} refused to run (bad config, database, model or execution provider): see its error above",
                     r.stage.name()
                 ));
+                refused = true;
             } else if restart && r.report.restarts < st.max_restarts {
                 let backoff = Duration::from_millis(
                     st.backoff_ms.saturating_mul(1 << r.report.restarts.min(5)),
@@ -321,6 +323,7 @@ pub fn launch(
         dead_nodes_cleaned: cleaned + cleaned_end,
     };
     match failure {
+        Some(f) if refused => Err(LaunchError::Config(f)),
         Some(f) => Err(LaunchError::Runtime(f)),
         None => Ok(report),
     }

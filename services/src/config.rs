@@ -99,10 +99,13 @@ pub struct StageSection {
     /// A stage silent (no heartbeat) this long is considered hung and restarted.
     #[serde(default = "default_hang")]
     pub hang_timeout_s: f64,
-    /// ONNX Runtime execution provider for stages with networks: `cpu` (this build), `cuda` and
-    /// `tensorrt` need a build with those providers; a provider that does not load is an error.
+    /// ONNX Runtime execution provider for the stages with networks (global-encode, local-match):
+    /// `cpu`, `cuda` or `tensorrt`. A provider that does not load (e.g. a CPU-only ONNX Runtime) is an
+    /// error when the stage starts, never a silent fallback to the CPU.
     #[serde(default = "default_ep")]
     pub execution_provider: String,
+    /// TensorRT engine cache folder (relative to the config); engines are built once and reused.
+    pub trt_cache_dir: Option<PathBuf>,
     /// Threads for the stage's compute (ONNX Runtime intra-op threads).
     pub threads: Option<usize>,
 }
@@ -132,6 +135,7 @@ impl Default for StageSection {
             backoff_ms: default_backoff(),
             hang_timeout_s: default_hang(),
             execution_provider: default_ep(),
+            trt_cache_dir: None,
             threads: None,
         }
     }
@@ -231,14 +235,6 @@ impl PipelineConfig {
                 return Err(format!(
                     "[stages.{}] execution_provider must be cpu, cuda or tensorrt",
                     s.name()
-                ));
-            }
-            if st.execution_provider != "cpu" {
-                return Err(format!(
-                    "[stages.{}] execution_provider '{}' is not available in this build (CPU only); build geoloc with ONNX Runtime's {} provider",
-                    s.name(),
-                    st.execution_provider,
-                    st.execution_provider
                 ));
             }
         }

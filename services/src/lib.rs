@@ -55,7 +55,13 @@ pub fn stage_main(stage: Stage) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    if let Err(e) = pin_to_cores(&cfg.stages.get(stage).cores) {
+    let st = cfg.stages.get(stage);
+    if let Err(e) = pin_to_cores(&st.cores) {
+        eprintln!("{}: error: {e}", stage.name());
+        return ExitCode::from(2);
+    }
+    let cache = st.trt_cache_dir.as_ref().map(|p| cfg.resolve(p));
+    if let Err(e) = geoloc_core::onnx::set_execution_provider(&st.execution_provider, cache) {
         eprintln!("{}: error: {e}", stage.name());
         return ExitCode::from(2);
     }
@@ -70,7 +76,17 @@ pub fn stage_main(stage: Stage) -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("{}: error: {e}", stage.name());
-            ExitCode::from(1)
+            // A model, database or config that cannot be used will not work after a restart either.
+            let refused = matches!(
+                e,
+                stages::StageError::Config(_)
+                    | stages::StageError::Core(
+                        geoloc_core::Error::Model { .. }
+                            | geoloc_core::Error::Config(_)
+                            | geoloc_core::Error::Database { .. }
+                    )
+            );
+            ExitCode::from(if refused { 2 } else { 1 })
         }
     }
 }
