@@ -392,3 +392,53 @@ fn an_unavailable_execution_provider_is_an_error() {
         shm_leftovers(&inst)
     );
 }
+
+/// A video file as the capture source (OpenCV videoio, MJPEG AVI): every frame gets a row, most a fix.
+#[test]
+fn a_video_file_source_localizes() {
+    use opencv::prelude::*;
+    let s = setup(6);
+    let qs = geoloc_core::queryset::QuerySet::open(&s.dir.join("flight")).expect("flight");
+    let video = s.dir.join("flight.avi");
+    let c = qs.camera.camera;
+    let fourcc = opencv::videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').expect("fourcc");
+    let mut w = opencv::videoio::VideoWriter::new(
+        video.to_str().expect("utf8"),
+        fourcc,
+        2.0,
+        opencv::core::Size::new(c.width as i32, c.height as i32),
+        true,
+    )
+    .expect("writer");
+    assert!(
+        w.is_opened().expect("opened"),
+        "OpenCV cannot write MJPEG AVI here"
+    );
+    for p in &qs.images {
+        let m =
+            opencv::imgcodecs::imread(p.to_str().expect("utf8"), opencv::imgcodecs::IMREAD_COLOR)
+                .expect("read");
+        w.write(&m).expect("write frame");
+    }
+    drop(w);
+    let inst = instance("video");
+    let text = std::fs::read_to_string(pipeline_config(&s.dir, &inst, "", ""))
+        .expect("cfg")
+        .replace(
+            "source = \"flight\"",
+            "source = \"flight.avi\"\nsource_kind = \"video\"\ncamera = \"flight/camera.toml\"",
+        );
+    let p = s.dir.join("video.toml");
+    std::fs::write(&p, text).expect("write");
+    let o = geoloc(&["launch", "--config", p.to_str().expect("utf8")]);
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let rows = poses(&s.dir.join("out/poses.csv"));
+    assert_eq!(rows.len(), 6, "{rows:?}");
+    assert_eq!(rows[0].0, "frame_000000");
+    assert!(rows.iter().filter(|r| r.1 == "ok").count() >= 4, "{rows:?}");
+}

@@ -95,8 +95,13 @@ pub fn launch(
     }
     geoloc_core::db::Database::open(&cfg.resolve(&cfg.pipeline.db))
         .map_err(|e| LaunchError::Config(e.to_string()))?;
-    geoloc_core::queryset::QuerySet::open(&cfg.resolve(&cfg.pipeline.source))
-        .map_err(|e| LaunchError::Config(e.to_string()))?;
+    geoloc_services::source::source_set(&cfg).map_err(|e| LaunchError::Config(e.to_string()))?;
+    if cfg.pipeline.source_kind == "video" && !cfg.resolve(&cfg.pipeline.source).is_file() {
+        return Err(LaunchError::Config(format!(
+            "video {} does not exist",
+            cfg.resolve(&cfg.pipeline.source).display()
+        )));
+    }
     let instance = cfg.pipeline.instance.clone();
     let cleaned = cleanup_dead_nodes(&instance).map_err(|e| LaunchError::Runtime(e.to_string()))?;
     if cleaned > 0 {

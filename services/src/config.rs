@@ -22,8 +22,16 @@ pub struct PipelineConfig {
 pub struct PipelineSection {
     /// The database directory.
     pub db: PathBuf,
-    /// Capture source: a query-set directory (camera.toml, images/, optional truth.csv).
+    /// Capture source: a query-set directory (camera.toml, images/, optional truth.csv), a video file,
+    /// or a V4L2 device (`/dev/video0` or an index), per `source_kind`.
     pub source: PathBuf,
+    /// `dir` (default), `video` or `v4l2`.
+    #[serde(default = "default_source_kind")]
+    pub source_kind: String,
+    /// Calibration (a camera.toml) for `video` and `v4l2` sources.
+    pub camera: Option<PathBuf>,
+    /// Stop after this many frames.
+    pub max_frames: Option<usize>,
     /// `fast`: as fast as the pipeline goes, at most `max_in_flight` frames in the pipeline, none
     /// dropped; `realtime`: frames at `rate_hz`, a stage that falls behind drops the oldest.
     #[serde(default = "default_mode")]
@@ -51,6 +59,9 @@ pub struct PipelineSection {
     pub wakeup: String,
 }
 
+fn default_source_kind() -> String {
+    "dir".into()
+}
 fn default_mode() -> String {
     "fast".into()
 }
@@ -188,6 +199,12 @@ impl PipelineConfig {
             return Err(format!(
                 "[pipeline] mode must be fast or realtime, not '{}'",
                 p.mode
+            ));
+        }
+        if !matches!(p.source_kind.as_str(), "dir" | "video" | "v4l2") {
+            return Err(format!(
+                "[pipeline] source_kind must be dir, video or v4l2, not '{}'",
+                p.source_kind
             ));
         }
         if p.wakeup != "event" && p.wakeup != "poll" {

@@ -6,6 +6,7 @@ pub mod config;
 pub mod ipc;
 pub mod profile;
 pub mod sink;
+pub mod source;
 pub mod stages;
 
 use std::process::ExitCode;

@@ -27,7 +27,7 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
         .get(index)
         .and_then(|p| p.file_name())
         .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
+        .unwrap_or_else(|| crate::source::stream_frame_name(index));
     let truth_enu = qs.truth.get(&name).map(|t| {
         frame.to_enu(Geodetic {
             lat_deg: t.lat,
@@ -114,7 +114,7 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
 
 /// Runs the sink until shutdown, then writes the final outputs.
 pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
-    let qs = ctx.query_set()?;
+    let qs = crate::source::source_set(&ctx.cfg)?;
     let sub = pose_service(&ctx.node, &ctx.names.poses, &ctx.attrs)?
         .subscriber_builder()
         .create()
@@ -179,7 +179,16 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
         .values()
         .map(|m| (m.header.image_index as usize, m))
         .collect();
-    let rows: Vec<Row> = (0..qs.images.len())
+    // A folder has a known frame count; a stream as many frames as it delivered.
+    let n = if qs.images.is_empty() {
+        got.values()
+            .map(|m| m.header.total_frames.max(m.header.image_index + 1) as usize)
+            .max()
+            .unwrap_or(0)
+    } else {
+        qs.images.len()
+    };
+    let rows: Vec<Row> = (0..n)
         .map(|i| row(&ctx, &frame, &qs, i, by_index.get(&i).copied()))
         .collect();
     write_timings(&out.join("timings.csv"), got.values())?;

@@ -13,7 +13,6 @@ use geoloc_core::localize::{
     choose, retrieve, solve_candidate, views_near, CandidateMatcher, Correspondences,
     LocalizerConfig, QueryEncoder, QueryPreparer, StageTimes,
 };
-use geoloc_core::queryset::QuerySet;
 use geoloc_ipc_types::{
     reject_code, ErrorCode, FeaturesMeta, FrameMeta, MatchesMeta, PoseMsg, ServiceNames, Stage,
     MAX_CANDIDATES, MAX_KEYPOINTS,
@@ -117,12 +116,6 @@ impl Ctx {
         self.cfg.pipeline.mode == "realtime"
     }
 
-    pub(crate) fn query_set(&self) -> Result<QuerySet, StageError> {
-        Ok(QuerySet::open(
-            &self.cfg.resolve(&self.cfg.pipeline.source),
-        )?)
-    }
-
     pub(crate) fn out_dir(&self) -> PathBuf {
         self.cfg.resolve(&self.cfg.pipeline.out)
     }
@@ -173,9 +166,9 @@ fn take<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static>(
 }
 
 fn capture(mut ctx: Ctx) -> Result<(), StageError> {
-    let qs = ctx.query_set()?;
     let cam = ctx.db.manifest.camera;
-    let prep = QueryPreparer::new(qs.camera, cam)?;
+    let prep = QueryPreparer::new(crate::source::source_camera(&ctx.cfg)?, cam)?;
+    let mut src = crate::source::Source::open(&ctx.cfg)?;
     let (w, h) = (cam.width as usize, cam.height as usize);
     let out: Out<FrameMeta> = Out::open(&ctx.node, &ctx.names.frames, &ctx.attrs, w * h * 3)?;
     let poses = pose_service(&ctx.node, &ctx.names.poses, &ctx.attrs)?
@@ -193,7 +186,8 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
         .ok()
         .and_then(|s| s.trim().parse().ok())
         .unwrap_or(0);
-    let n = qs.images.len();
+    src.seek(start)?;
+    let total = src.total();
     let timeout = Duration::from_secs_f64(ctx.cfg.pipeline.frame_timeout_s);
     let mut in_flight: BTreeMap<u64, Instant> = BTreeMap::new();
     let t0 = Instant::now();
@@ -208,9 +202,9 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
         in_flight.retain(|_, t| t.elapsed() < timeout);
         Ok(())
     };
-    for i in start..n {
-        if ctx.node.wait(Duration::ZERO).is_err() {
-            return Ok(());
+    for i in start.. {
+        if total.is_some_and(|t| i >= t) || ctx.node.wait(Duration::ZERO).is_err() {
+            break;
         }
         if ctx.realtime() {
             let due = t0 + period * (i - start) as u32;
@@ -241,9 +235,10 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
         hd.sequence = i as u64 + 1;
         hd.capture_ns = now_ns();
         hd.image_index = i as u32;
-        hd.total_frames = n as u32;
+        hd.total_frames = total.unwrap_or(0) as u32;
         stamp_start(hd, Stage::Capture);
-        let prepared = RgbImage::read(&qs.images[i])
+        let Some(frame) = src.read(i) else { break };
+        let prepared = frame
             .map_err(|_| ErrorCode::Unreadable)
             .and_then(|img| prep.prepare(&img).map_err(|_| ErrorCode::WrongSize));
         stamp_end(&mut meta.header, Stage::Capture);
@@ -318,9 +313,8 @@ fn features_capacity(db: &Database) -> usize {
 }
 
 fn encode(mut ctx: Ctx) -> Result<(), StageError> {
-    let qs = ctx.query_set()?;
     let cam = ctx.db.manifest.camera;
-    let prep = QueryPreparer::new(qs.camera, cam)?;
+    let prep = QueryPreparer::new(crate::source::source_camera(&ctx.cfg)?, cam)?;
     let mut encoder = QueryEncoder::new(&ctx.db, &ctx.localizer_config())?;
     let input: In<FrameMeta> = In::open(&ctx.node, &ctx.names.frames, &ctx.attrs)?;
     let out: Out<FeaturesMeta> = Out::open(
