@@ -107,6 +107,27 @@ fn clean(s: &str) -> String {
     s.replace([',', '\n', '\r'], ";")
 }
 
+/// 3D and horizontal distance (m) of an estimated pose from the truth, when both exist.
+pub fn position_errors(
+    pose: Option<crate::camera::Pose>,
+    truth_enu: Option<[f64; 3]>,
+) -> (Option<f64>, Option<f64>) {
+    match (pose, truth_enu) {
+        (Some(p), Some(t)) => {
+            let d = [
+                p.position[0] - t[0],
+                p.position[1] - t[1],
+                p.position[2] - t[2],
+            ];
+            (
+                Some((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()),
+                Some((d[0] * d[0] + d[1] * d[1]).sqrt()),
+            )
+        }
+        _ => (None, None),
+    }
+}
+
 /// Picks the fix for the first `n` candidates of each retrieval pass.
 fn fix_for(loc: &Localizer, passes: &[Vec<CandidateResult>], n: usize, base: StageTimes) -> Fix {
     let mut fix = None;
@@ -224,20 +245,7 @@ pub fn run_query_set(
             if n == max_n && fix.status == "ok" {
                 prior = fix.pose.map(|p| p.position);
             }
-            let (e3, e2) = match (fix.pose, truth_enu) {
-                (Some(p), Some(t)) if fix.status == "ok" => {
-                    let d = [
-                        p.position[0] - t[0],
-                        p.position[1] - t[1],
-                        p.position[2] - t[2],
-                    ];
-                    (
-                        Some((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()),
-                        Some((d[0] * d[0] + d[1] * d[1]).sqrt()),
-                    )
-                }
-                _ => (None, None),
-            };
+            let (e3, e2) = position_errors(fix.pose.filter(|_| fix.status == "ok"), truth_enu);
             out[slot].push(Row {
                 image: name.clone(),
                 status: fix.status.clone(),

@@ -87,20 +87,7 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
         times,
         candidates: Vec::new(),
     };
-    let (e3, e2) = match (pose, truth_enu) {
-        (Some(p), Some(t)) => {
-            let d = [
-                p.position[0] - t[0],
-                p.position[1] - t[1],
-                p.position[2] - t[2],
-            ];
-            (
-                Some((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()),
-                Some((d[0] * d[0] + d[1] * d[1]).sqrt()),
-            )
-        }
-        _ => (None, None),
-    };
+    let (e3, e2) = geoloc_core::eval::position_errors(pose, truth_enu);
     Row {
         image: name,
         fix: Some(fix),
