@@ -117,6 +117,9 @@ pub struct StageSection {
     pub execution_provider: String,
     /// TensorRT engine cache folder (relative to the config); engines are built once and reused.
     pub trt_cache_dir: Option<PathBuf>,
+    /// SCHED_FIFO priority (1..=99) where the system permits it (CAP_SYS_NICE or an rtprio limit);
+    /// without permission the stage warns and runs with normal scheduling.
+    pub realtime_priority: Option<i32>,
     /// Threads for the stage's compute (ONNX Runtime intra-op threads).
     pub threads: Option<usize>,
 }
@@ -147,6 +150,7 @@ impl Default for StageSection {
             hang_timeout_s: default_hang(),
             execution_provider: default_ep(),
             trt_cache_dir: None,
+            realtime_priority: None,
             threads: None,
         }
     }
@@ -246,6 +250,12 @@ impl PipelineConfig {
                     "[stages.{}] core {bad} does not exist (this machine has cores 0..{})",
                     s.name(),
                     ncpu - 1
+                ));
+            }
+            if st.realtime_priority.is_some_and(|p| !(1..=99).contains(&p)) {
+                return Err(format!(
+                    "[stages.{}] realtime_priority must be in 1..=99",
+                    s.name()
                 ));
             }
             if !matches!(st.execution_provider.as_str(), "cpu" | "cuda" | "tensorrt") {

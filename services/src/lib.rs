@@ -28,6 +28,21 @@ pub fn pin_to_cores(cores: &[usize]) -> Result<(), String> {
         .map_err(|e| format!("pinning to cores {cores:?}: {e}"))
 }
 
+/// Asks for SCHED_FIFO at `priority`; `Err` with the reason when the system does not permit it.
+pub fn set_realtime_priority(priority: i32) -> Result<(), String> {
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: sched_setscheduler reads the parameter struct passed by reference and changes only
+    // the scheduling of the calling process (pid 0); it has no memory effects on our side.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    }
+}
+
 /// The `main` of a stage binary: `geoloc-<stage> --config PIPELINE.toml`.
 /// Exit codes: 0 after a termination request, 2 bad config or database, 1 runtime failure.
 pub fn stage_main(stage: Stage) -> ExitCode {
@@ -60,6 +75,11 @@ pub fn stage_main(stage: Stage) -> ExitCode {
     if let Err(e) = pin_to_cores(&st.cores) {
         eprintln!("{}: error: {e}", stage.name());
         return ExitCode::from(2);
+    }
+    if let Some(p) = st.realtime_priority {
+        if let Err(e) = set_realtime_priority(p) {
+            eprintln!("{}: warning: real-time priority {p} not permitted ({e}); running with normal scheduling", stage.name());
+        }
     }
     let cache = st.trt_cache_dir.as_ref().map(|p| cfg.resolve(p));
     if let Err(e) = geoloc_core::onnx::set_execution_provider(&st.execution_provider, cache) {

@@ -121,6 +121,13 @@ impl Ctx {
     }
 }
 
+/// Frames a stage dropped in realtime mode (it took the newest and skipped older ones).
+fn report_drops(stage: &str, dropped: u64) {
+    if dropped > 0 {
+        eprintln!("{stage}: dropped {dropped} frames to keep up (latest wins)");
+    }
+}
+
 /// Runs a stage until shutdown.
 pub fn run(ctx: Ctx) -> Result<(), StageError> {
     match ctx.stage {
@@ -356,7 +363,7 @@ fn encode(mut ctx: Ctx) -> Result<(), StageError> {
             out.send(meta, &payload)?;
         }
     }
-    tracing::info!(stage = "global-encode", dropped, "shutdown");
+    report_drops("global-encode", dropped);
     Ok(())
 }
 
@@ -427,7 +434,7 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
             )?;
         }
     }
-    tracing::info!(stage = "retrieve", dropped, "shutdown");
+    report_drops("retrieve", dropped);
     Ok(())
 }
 
@@ -474,7 +481,7 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
             out.send(meta, bytemuck::cast_slice(&rows))?;
         }
     }
-    tracing::info!(stage = "local-match", dropped, "shutdown");
+    report_drops("local-match", dropped);
     Ok(())
 }
 
@@ -558,6 +565,6 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
             })?;
         }
     }
-    tracing::info!(stage = "pnp", dropped, "shutdown");
+    report_drops("pnp", dropped);
     Ok(())
 }
