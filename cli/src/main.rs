@@ -708,7 +708,7 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool) -> Result<()> {
     );
     if pipeline {
         let cfg = format!(
-            "[pipeline]\ndb = \"demo.db\"\nsource = \"flight\"\nout = \"localization\"\ninstance = \"demo_{}\"\n\n\
+            "[pipeline]\ndb = \"demo.db\"\nsource = \"flight\"\nout = \"localization\"\ninstance = \"demo_{}\"\ntracking = true\n\n\
              [stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n",
             std::process::id()
         );
