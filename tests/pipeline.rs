@@ -442,3 +442,31 @@ fn a_video_file_source_localizes() {
     assert_eq!(rows[0].0, "frame_000000");
     assert!(rows.iter().filter(|r| r.1 == "ok").count() >= 4, "{rows:?}");
 }
+
+/// A stage started against another database than the running pipeline's refuses to connect (the
+/// services' attributes differ) with a clear message, instead of producing wrong poses.
+#[test]
+fn a_stage_of_another_database_refuses_to_connect() {
+    let s = setup(1);
+    let inst = instance("attr");
+    // The running pipeline: a publisher on the frames service with the attributes of another database.
+    let node = geoloc_services::ipc::node(&inst, "other").expect("node");
+    let names = geoloc_ipc_types::ServiceNames::new(&inst);
+    let other = geoloc_services::ipc::Attrs {
+        db_id: "0123456789abcdef".into(),
+        image: "320x240".into(),
+        descriptors: "U8/128/4096".into(),
+    };
+    let _out: geoloc_services::ipc::Out<geoloc_ipc_types::FrameMeta> =
+        geoloc_services::ipc::Out::open(&node, &names.frames, &other, 320 * 240 * 3)
+            .expect("publisher");
+    let cfg = pipeline_config(&s.dir, &inst, "", "");
+    let bin = geoloc_bin().with_file_name("geoloc-encode");
+    let o = Command::new(&bin)
+        .args(["--config", cfg.to_str().expect("utf8")])
+        .output()
+        .expect("run stage");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("another database"), "{err}");
+}

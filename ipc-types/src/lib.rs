@@ -274,6 +274,8 @@ pub struct ServiceNames {
     pub candidates: String,
     pub matches: String,
     pub poses: String,
+    /// The sink's republication of every fix, for other programs (flight controller bridges).
+    pub fixes: String,
     pub heartbeat: String,
 }
 
@@ -287,6 +289,7 @@ impl ServiceNames {
             candidates: n("candidates"),
             matches: n("matches"),
             poses: n("poses"),
+            fixes: n("fixes"),
             heartbeat: n("heartbeat"),
         }
     }

@@ -98,15 +98,19 @@ pub fn stage_main(stage: Stage) -> ExitCode {
         Err(e) => {
             eprintln!("{}: error: {e}", stage.name());
             // A model, database or config that cannot be used will not work after a restart either.
-            let refused = matches!(
-                e,
-                stages::StageError::Config(_)
-                    | stages::StageError::Core(
-                        geoloc_core::Error::Model { .. }
-                            | geoloc_core::Error::Config(_)
-                            | geoloc_core::Error::Database { .. }
-                    )
-            );
+            // So is a service whose attributes (database, camera, descriptors) differ from ours.
+            let service_mismatch =
+                matches!(&e, stages::StageError::Ipc(i) if i.what.starts_with("service "));
+            let refused = service_mismatch
+                || matches!(
+                    e,
+                    stages::StageError::Config(_)
+                        | stages::StageError::Core(
+                            geoloc_core::Error::Model { .. }
+                                | geoloc_core::Error::Config(_)
+                                | geoloc_core::Error::Database { .. }
+                        )
+                );
             ExitCode::from(if refused { 2 } else { 1 })
         }
     }
