@@ -3,5 +3,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
-cargo build --release -p geoloc
+cargo build --release -p geoloc -p geoloc-services
 ./target/release/geoloc demo "$@"
