@@ -225,7 +225,9 @@ pub fn pose_service(
         .publish_subscribe::<geoloc_ipc_types::PoseMsg>()
         .enable_safe_overflow(true)
         .subscriber_max_buffer_size(64)
-        .history_size(0)
+        // A (re)starting subscriber (a restarted sink) first receives the newest 32 poses, so a
+        // sink crash loses no fix that was published while it was down.
+        .history_size(32)
         .subscriber_max_borrowed_samples(2)
         .max_subscribers(MAX_SUBSCRIBERS + 2)
         .max_publishers(MAX_PUBLISHERS)
