@@ -236,6 +236,40 @@ pub fn pose_service(
         .map_err(|e| err(format!("service {name}"), e))
 }
 
+/// A publisher of fixed-size pose messages that wakes its subscribers.
+pub struct PoseOut {
+    publisher: Publisher<Svc, geoloc_ipc_types::PoseMsg, ()>,
+    notifier: Notifier<Svc>,
+}
+
+impl PoseOut {
+    /// Publisher on the pose service `name`.
+    pub fn open(node: &Node<Svc>, name: &str, attrs: &Attrs) -> Result<Self, IpcError> {
+        let publisher = pose_service(node, name, attrs)?
+            .publisher_builder()
+            .max_loaned_samples(MAX_LOANS)
+            .create()
+            .map_err(|e| err(format!("publisher on {name}"), e))?;
+        let notifier = event_service(node, &ServiceNames::event_of(name))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| err(format!("notifier on {name}"), e))?;
+        Ok(Self {
+            publisher,
+            notifier,
+        })
+    }
+
+    /// Sends one pose and wakes the subscribers.
+    pub fn send(&self, msg: geoloc_ipc_types::PoseMsg) -> Result<(), IpcError> {
+        self.publisher
+            .send_copy(msg)
+            .map_err(|e| err("send pose", e))?;
+        self.notifier.notify().map_err(|e| err("notify pose", e))?;
+        Ok(())
+    }
+}
+
 /// Removes the resources of dead nodes of an instance with iceoryx2's own mechanism (never by
 /// deleting files). Returns how many dead nodes were cleaned.
 pub fn cleanup_dead_nodes(instance: &str) -> Result<usize, IpcError> {

@@ -117,21 +117,7 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
             msg: format!("{e:?}"),
         })?;
     // Every fix is republished on the sink's own service for other programs.
-    let fixes = pose_service(&ctx.node, &ctx.names.fixes, &ctx.attrs)?
-        .publisher_builder()
-        .max_loaned_samples(2)
-        .create()
-        .map_err(|e| IpcError {
-            what: "fix publisher".into(),
-            msg: format!("{e:?}"),
-        })?;
-    let fix_event = event_service(&ctx.node, &ServiceNames::event_of(&ctx.names.fixes))?
-        .notifier_builder()
-        .create()
-        .map_err(|e| IpcError {
-            what: "fix notifier".into(),
-            msg: format!("{e:?}"),
-        })?;
+    let fixes = crate::ipc::PoseOut::open(&ctx.node, &ctx.names.fixes, &ctx.attrs)?;
     let out = ctx.out_dir();
     std::fs::create_dir_all(&out).map_err(|e| StageError::Io(e.to_string()))?;
     // Poses survive a restart of the sink: each one is appended to sink.state (removed by the
@@ -168,14 +154,7 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
             m.header.stage_end_ns[Stage::Sink as usize] = now_ns();
             if let std::collections::btree_map::Entry::Vacant(v) = got.entry(m.header.sequence) {
                 v.insert(m);
-                fixes.send_copy(m).map_err(|e| IpcError {
-                    what: "send fix".into(),
-                    msg: format!("{e:?}"),
-                })?;
-                fix_event.notify().map_err(|e| IpcError {
-                    what: "notify fix".into(),
-                    msg: format!("{e:?}"),
-                })?;
+                fixes.send(m)?;
                 std::io::Write::write_all(&mut state_file, bytemuck::bytes_of(&m))
                     .map_err(|e| StageError::Io(format!("{}: {e}", state.display())))?;
                 new = true;

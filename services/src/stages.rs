@@ -487,21 +487,7 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
 
 fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
     let input: In<MatchesMeta> = In::open(&ctx.node, &ctx.names.matches, &ctx.attrs)?;
-    let publisher = pose_service(&ctx.node, &ctx.names.poses, &ctx.attrs)?
-        .publisher_builder()
-        .max_loaned_samples(2)
-        .create()
-        .map_err(|e| IpcError {
-            what: "pose publisher".into(),
-            msg: format!("{e:?}"),
-        })?;
-    let notifier = event_service(&ctx.node, &ServiceNames::event_of(&ctx.names.poses))?
-        .notifier_builder()
-        .create()
-        .map_err(|e| IpcError {
-            what: "pose notifier".into(),
-            msg: format!("{e:?}"),
-        })?;
+    let poses = crate::ipc::PoseOut::open(&ctx.node, &ctx.names.poses, &ctx.attrs)?;
     let lcfg = ctx.localizer_config();
     let frame = geoloc_core::geodesy::EnuFrame::new(ctx.db.manifest.origin);
     let mut dropped = 0;
@@ -555,14 +541,7 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
             }
             drop(s);
             stamp_end(&mut msg.header, Stage::Pnp);
-            publisher.send_copy(msg).map_err(|e| IpcError {
-                what: "send pose".into(),
-                msg: format!("{e:?}"),
-            })?;
-            notifier.notify().map_err(|e| IpcError {
-                what: "notify pose".into(),
-                msg: format!("{e:?}"),
-            })?;
+            poses.send(msg)?;
         }
     }
     report_drops("pnp", dropped);
