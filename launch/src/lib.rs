@@ -288,6 +288,28 @@ pub fn launch(
             break;
         }
     }
+    // A stage still starting up has not installed iceoryx2's signal handling yet: a SIGTERM then would
+    // kill it half-way through creating its node. Let starting stages reach their first heartbeat
+    // (or exit) first, for at most 5 s.
+    let wait_ready = Instant::now();
+    while wait_ready.elapsed() < Duration::from_secs(5) {
+        let starting = run.iter_mut().any(|r| {
+            let alive = r
+                .child
+                .as_mut()
+                .is_some_and(|c| matches!(c.try_wait(), Ok(None)));
+            alive && !beats.contains_key(&(r.stage as usize))
+        });
+        if !starting {
+            break;
+        }
+        let _ = listener.timed_wait(
+            |e| {
+                beats.insert(e.id.as_value(), Instant::now());
+            },
+            Duration::from_millis(20),
+        );
+    }
     // Orderly shutdown in data-flow order; the sink last so that it writes everything it received.
     for r in run.iter_mut() {
         let Some(child) = r.child.as_mut() else {
@@ -321,7 +343,16 @@ pub fn launch(
     }
     drop(listener);
     drop(node);
-    let cleaned_end = cleanup_dead_nodes(&instance).unwrap_or(0);
+    // Dead nodes can take a moment to be recognised as dead: clean until none is left.
+    let mut cleaned_end = 0;
+    for _ in 0..20 {
+        let n = cleanup_dead_nodes(&instance).unwrap_or(0);
+        cleaned_end += n;
+        if n == 0 && geoloc_services::ipc::alive_nodes(&instance).unwrap_or(0) == 0 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let report = LaunchReport {
         stages: run.into_iter().map(|r| r.report).collect(),
         out,
