@@ -40,6 +40,7 @@ enum Cmd {
     /// footprint at the lowest altitude (23.6 m for an 84 deg 640x480 camera at 70 m; the paper itself
     /// flew 10 m there, so set it explicitly for a denser grid). Keep at least 50 % overlap of the
     /// horizontal FOV between headings (30 deg for 84 deg).
+    #[command(allow_negative_numbers = true)]
     BuildDb {
         /// Area config (TOML). See README.md for the keys.
         #[arg(long)]
@@ -55,6 +56,7 @@ enum Cmd {
         shard: Option<(usize, usize)>,
     },
     /// Join shard databases built with `--shard I/N` into one database.
+    #[command(allow_negative_numbers = true)]
     MergeDb {
         #[arg(long)]
         out: PathBuf,
@@ -63,6 +65,7 @@ enum Cmd {
         shards: Vec<PathBuf>,
     },
     /// Show what a database holds (counts, size, bytes per view, backend, area) and verify its checksums.
+    #[command(allow_negative_numbers = true)]
     DbInfo {
         dir: PathBuf,
         /// Machine-readable output.
@@ -73,6 +76,7 @@ enum Cmd {
         no_verify: bool,
     },
     /// Render one view of an area config's map: colour PNG and depth OpenEXR (camera-frame z, metres).
+    #[command(allow_negative_numbers = true)]
     Render {
         /// Area config (TOML); `--demo` uses the built-in synthetic area instead.
         #[arg(long, required_unless_present = "demo")]
@@ -105,6 +109,7 @@ enum Cmd {
     /// A query set is a folder with camera.toml (width, height, fx, fy, cx, cy, optional k1 k2 p1 p2
     /// k3), images/ (PNG or JPEG) and optionally truth.csv
     /// (image,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg).
+    #[command(allow_negative_numbers = true)]
     Localize {
         #[arg(long)]
         db: PathBuf,
@@ -115,6 +120,11 @@ enum Cmd {
         /// Candidates per frame; a list (e.g. 1,3,10,20,30,50) evaluates each (the first is the main result).
         #[arg(long, default_value = "3", value_delimiter = ',')]
         top_n: Vec<usize>,
+        /// Re-rank this many retrieved views by a cheap geometric check (mutual nearest neighbours on
+        /// the stored keypoints + RANSAC PnP) before the learned matcher runs on the best top-n;
+        /// 0 = the published rule (top-n by global similarity).
+        #[arg(long, default_value_t = 40)]
+        rerank: usize,
         /// Do not search near the previous fix first (every frame bootstraps from the whole database).
         #[arg(long)]
         no_tracking: bool,
@@ -137,12 +147,22 @@ enum Cmd {
         /// (default: try all top-n and keep the most inliers, as the published method).
         #[arg(long)]
         early_accept: Option<usize>,
-        /// Reject fixes farther than this from their candidate (m; default twice the grid spacing).
+        /// Acceptance rule: `geometric` (inlier evidence, footprint overlap, flight envelope of the
+        /// database, uncertainty, ambiguity; see ARCHITECTURE.md) or `published` (most inliers with a
+        /// correction of at most twice the grid spacing, the published method's rule).
+        #[arg(long, default_value = "geometric", value_parser = ["geometric", "published"])]
+        acceptance: String,
+        /// Reject fixes farther than this from their candidate (m). The published rule's gate
+        /// (default there: twice the grid spacing); with `geometric` only applied when given.
         #[arg(long)]
         max_correction_m: Option<f64>,
         /// Keypoints extracted per query (default: the database's per-view count).
         #[arg(long)]
         query_keypoints: Option<usize>,
+        /// Do not blur the query to the effective resolution of the database's renders (which come
+        /// from an ortho of `map_resolution_m`, usually coarser than a drone photo).
+        #[arg(long)]
+        no_resolution_match: bool,
         /// Threads for ONNX Runtime (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
@@ -150,6 +170,7 @@ enum Cmd {
     /// Make a query set from a map: a simulated flight over the config's search area with off-grid
     /// positions and headings, varying altitude, tilt and roll, and real-camera effects (exposure,
     /// gamma, colour cast, blur, noise, vignetting, JPEG, lens distortion in the images and camera.toml).
+    #[command(allow_negative_numbers = true)]
     SimulateFlight {
         #[arg(long, required_unless_present = "demo")]
         config: Option<PathBuf>,
@@ -168,10 +189,16 @@ enum Cmd {
         /// Relative altitude swing about the nominal.
         #[arg(long, default_value_t = 0.2)]
         altitude_swing: f64,
-        #[arg(long, default_value_t = 30.0)]
-        tilt_min: f64,
-        #[arg(long, default_value_t = 60.0)]
-        tilt_max: f64,
+        /// Tilt range (deg below the horizon); default 30..60, or with --off-nominal 20 deg below the
+        /// config's lowest tilt to 20 deg above its highest (at most 90).
+        #[arg(long)]
+        tilt_min: Option<f64>,
+        #[arg(long)]
+        tilt_max: Option<f64>,
+        /// Fly away from the database's nominal set-up, as real flights do: altitude between 0.7x and
+        /// 1.5x the nominal (instead of the swing) and tilts +-20 deg beyond the config's tilts.
+        #[arg(long)]
+        off_nominal: bool,
         /// Clean pinhole renders: no distortion, no photometric changes.
         #[arg(long)]
         clean: bool,
@@ -179,17 +206,20 @@ enum Cmd {
     /// Run the multi-process pipeline (capture, global-encode, retrieve, local-match, pnp, sink over
     /// iceoryx2 shared memory) from a pipeline config, supervise it, and print a per-stage summary
     /// and latency profile on exit. See launch/README.md for the config.
+    #[command(allow_negative_numbers = true)]
     Launch {
         #[arg(long)]
         config: PathBuf,
     },
     /// Per-stage latency percentiles, queueing, throughput and drops of a pipeline run (its output
     /// folder); writes trace.json (Chrome/Perfetto, one track per stage).
+    #[command(allow_negative_numbers = true)]
     Profile {
         /// The pipeline's output folder (holding timings.csv).
         dir: PathBuf,
     },
     /// Run the built-in demo: synthetic area, database, simulated flight, localization, report.
+    #[command(allow_negative_numbers = true)]
     Demo {
         /// Output folder.
         #[arg(long, default_value = "demo-out")]
@@ -329,6 +359,7 @@ fn run(cli: Cli) -> Result<()> {
             queries,
             out,
             top_n,
+            rerank,
             no_tracking,
             models_dir,
             ransac_px,
@@ -336,19 +367,24 @@ fn run(cli: Cli) -> Result<()> {
             min_inliers,
             pnp,
             early_accept,
+            acceptance,
             max_correction_m,
             query_keypoints,
+            no_resolution_match,
             threads,
         } => {
             let cfg = LocalizerConfig {
                 top_n: top_n.first().copied().unwrap_or(3),
+                rerank_pool: rerank,
                 ransac_reproj_px: ransac_px,
                 ransac_iterations: ransac_iters,
                 min_inliers,
                 pnp_method: pnp,
                 early_accept_inliers: early_accept,
+                acceptance,
                 max_correction_m,
                 query_max_keypoints: query_keypoints,
+                match_resolution: !no_resolution_match,
                 models_dir,
                 threads,
                 ..LocalizerConfig::default()
@@ -365,6 +401,7 @@ fn run(cli: Cli) -> Result<()> {
             altitude_swing,
             tilt_min,
             tilt_max,
+            off_nominal,
             clean,
         } => {
             let cfg = match (demo, config) {
@@ -372,13 +409,22 @@ fn run(cli: Cli) -> Result<()> {
                 (false, Some(p)) => AreaConfig::from_file(&p)?,
                 (false, None) => bail!("give --config or --demo"),
             };
+            let t = &cfg.grid.tilts_deg;
+            let (t_lo, t_hi) = if off_nominal {
+                let lo = t.iter().copied().fold(90.0, f64::min);
+                let hi = t.iter().copied().fold(0.0, f64::max);
+                ((lo - 20.0).max(5.0), (hi + 20.0).min(90.0))
+            } else {
+                (30.0, 60.0)
+            };
             let opts = FlightOptions {
                 frames,
                 seed,
                 altitude_agl_m: altitude,
                 altitude_swing,
-                tilt_min_deg: tilt_min,
-                tilt_max_deg: tilt_max,
+                altitude_factors: off_nominal.then_some([0.7, 1.5]),
+                tilt_min_deg: tilt_min.unwrap_or(t_lo),
+                tilt_max_deg: tilt_max.unwrap_or(t_hi),
                 realistic: !clean,
                 ..FlightOptions::default()
             };
@@ -408,6 +454,15 @@ fn print_build(r: &geoloc_db_builder::BuildReport) {
         bytes as f64 / m.views.max(1) as f64 / 1e3,
         m.db_id
     );
+    if let Some(r) = &m.retrieval {
+        println!(
+            "retrieval: {} of {} views left out (less than {:.0} % of the view on the map or fewer than {} keypoints)",
+            r.excluded_views,
+            m.views,
+            r.min_valid_fraction * 100.0,
+            r.min_keypoints
+        );
+    }
 }
 
 fn db_info(dir: &Path, json: bool, verify: bool) -> Result<()> {
@@ -446,6 +501,9 @@ fn db_info(dir: &Path, json: bool, verify: bool) -> Result<()> {
             "map_source": m.map_source,
             "verified": verify,
             "open_ms": open_ms,
+            "retrieval_rule": db.retrieval_rule(),
+            "retrievable_views": db.retrievable().len(),
+            "excluded_views": m.views - db.retrievable().len(),
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
@@ -461,6 +519,14 @@ fn db_info(dir: &Path, json: bool, verify: bool) -> Result<()> {
         m.views,
         m.keypoints,
         m.keypoints as f64 / m.views.max(1) as f64
+    );
+    let rule = db.retrieval_rule();
+    println!(
+        "retrieval  {} views retrievable, {} left out (< {:.0} % of the view on the map, < {} keypoints, or a degenerate global vector)",
+        db.retrievable().len(),
+        m.views - db.retrievable().len(),
+        rule.min_valid_fraction * 100.0,
+        rule.min_keypoints
     );
     println!(
         "size       {:.2} MB, {:.1} KB per view",
@@ -600,19 +666,45 @@ fn localize(
     let s = write_outputs(&loc.db, &qs, out, top_n, &rows)?;
     let f = |v: Option<f64>| v.map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into());
     println!("localized {} frames -> {}", qs.images.len(), out.display());
-    println!("  top-n  accepted  recall@5m  rmse3d  rmse2d  median3d  p90_3d  latency_ms");
+    println!("  top-n  accepted  <=5m  5-10m  FALSE>10m  rejected  recall@5m  rmse3d  rmse2d  median3d  p90_3d  latency_ms");
     for m in &s.per_top_n {
         println!(
-            "  {:>5}  {:>4}/{:<4} {:>8.1}%  {:>6}  {:>6}  {:>8}  {:>6}  {:>9.1}",
+            "  {:>5}  {:>4}/{:<4} {:>4}  {:>5}  {:>9}  {:>8} {:>9.1}%  {:>6}  {:>6}  {:>8}  {:>6}  {:>9.1}",
             m.top_n,
             m.accepted,
             m.queries,
+            m.correct_accepts,
+            m.marginal_accepts,
+            m.false_accepts,
+            m.rejected,
             m.recall_5m * 100.0,
             f(m.rmse_3d_m),
             f(m.rmse_2d_m),
             f(m.median_err_3d_m),
             f(m.p90_err_3d_m),
             m.mean_latency_ms
+        );
+    }
+    if !s.main.reject_reasons.is_empty() {
+        let r: Vec<String> = s
+            .main
+            .reject_reasons
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect();
+        println!("  not accepted (top-{}): {}", s.main.top_n, r.join(", "));
+    }
+    if s.retrieval.frames > 0 {
+        let r: Vec<String> = s
+            .retrieval
+            .recall_at
+            .iter()
+            .map(|(k, v)| format!("@{k} {:.0}%", v * 100.0))
+            .collect();
+        println!(
+            "  retrieval recall (a view the truth camera sees, {} frames): {}",
+            s.retrieval.frames,
+            r.join("  ")
         );
     }
     let t = &s.main.mean_stage_ms;

@@ -120,13 +120,59 @@ pub struct Manifest {
     pub views: usize,
     pub keypoints: usize,
     pub map_source: String,
+    /// Ground resolution of the orthophoto the views were rendered from (m per pixel); the vehicle
+    /// brings its query to this effective resolution. `None` in databases built before it existed.
+    #[serde(default)]
+    pub map_resolution_m: Option<f64>,
     /// A small picture of the map for plots (`overview.png`), with its ENU extent.
     #[serde(default)]
     pub overview: Option<OverviewInfo>,
     pub files: std::collections::BTreeMap<String, FileEntry>,
+    /// Which views retrieval may return (database hygiene); `None` in databases built before it
+    /// existed, which are then filtered with [`RetrievalRule::default`] and full coverage.
+    #[serde(default)]
+    pub retrieval: Option<RetrievalRule>,
     /// SHA-256 of the manifest serialised without this field.
     #[serde(default)]
     pub checksum: String,
+}
+
+/// Database hygiene: a view is a retrieval candidate only if it sees enough map and has enough
+/// keypoints. A view at the map's edge that sees little or nothing has few or no keypoints and a
+/// degenerate global vector; it can never be localized against, and must not take a place in the
+/// top-n. The thresholds are stored so that the vehicle applies the builder's rule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RetrievalRule {
+    /// Fewest fraction of the view's pixels that see the map.
+    pub min_valid_fraction: f64,
+    /// Fewest stored keypoints (with 3D points).
+    pub min_keypoints: usize,
+    /// Views left out of retrieval by this rule (filled in by the writer).
+    #[serde(default)]
+    pub excluded_views: usize,
+}
+
+impl Default for RetrievalRule {
+    fn default() -> Self {
+        Self {
+            min_valid_fraction: 0.3,
+            min_keypoints: 50,
+            excluded_views: 0,
+        }
+    }
+}
+
+impl RetrievalRule {
+    /// Whether a view with this coverage, keypoint count and global descriptor may be retrieved.
+    /// A global vector whose norm is far from 1 (all-zero VLAD of an empty view) never is.
+    pub fn admits(&self, coverage: f32, keypoints: usize, global: &[f32]) -> bool {
+        let norm2: f32 = global.iter().map(|x| x * x).sum();
+        f64::from(coverage) >= self.min_valid_fraction
+            && keypoints >= self.min_keypoints
+            && norm2.is_finite()
+            && norm2 > 0.25
+    }
 }
 
 fn db_err(path: &Path, msg: impl std::fmt::Display) -> Error {
@@ -199,6 +245,8 @@ pub struct ViewRecord {
     pub keypoints: Vec<KeypointRecord>,
     /// Encoded descriptors, `keypoints.len() * desc_bytes`.
     pub descriptors: Vec<u8>,
+    /// Fraction of the view's pixels that see the map (0..1).
+    pub coverage: f32,
 }
 
 struct HashedFile {
@@ -257,6 +305,8 @@ pub struct DbWriter {
     global_dim: usize,
     desc_bytes: usize,
     extra: Vec<(&'static str, Vec<u8>)>,
+    /// Per view: coverage, keypoint count, whether the global vector is usable (|g|^2 > 0.25).
+    hygiene: Vec<(f32, usize, bool)>,
 }
 
 impl DbWriter {
@@ -290,6 +340,7 @@ impl DbWriter {
             global_dim,
             desc_bytes,
             extra: Vec::new(),
+            hygiene: Vec::new(),
         };
         let t = w.tmp.clone();
         w.offsets.write(&t, &0u64.to_le_bytes())?;
@@ -327,6 +378,13 @@ impl DbWriter {
         self.keypoints += v.keypoints.len() as u64;
         self.offsets.write(&t, &self.keypoints.to_le_bytes())?;
         self.views += 1;
+        let usable = RetrievalRule {
+            min_valid_fraction: 0.0,
+            min_keypoints: 0,
+            excluded_views: 0,
+        }
+        .admits(1.0, 0, &v.global);
+        self.hygiene.push((v.coverage, v.keypoints.len(), usable));
         Ok(())
     }
 
@@ -343,7 +401,21 @@ impl DbWriter {
         codebook: Option<&Codebook>,
     ) -> Result<Manifest, Error> {
         let t = self.tmp.clone();
+        let mut rule = manifest.retrieval.clone().unwrap_or_default();
+        rule.excluded_views = self
+            .hygiene
+            .iter()
+            .filter(|&&(c, k, usable)| {
+                !usable || f64::from(c) < rule.min_valid_fraction || k < rule.min_keypoints
+            })
+            .count();
+        manifest.retrieval = Some(rule);
+        let coverage: Vec<f32> = self.hygiene.iter().map(|h| h.0).collect();
+        let mut f = HashedFile::create(&t, "coverage.bin")?;
+        f.write(&t, bytemuck::cast_slice(&coverage))?;
+        let (n, e) = f.finish(&t)?;
         let mut files = std::collections::BTreeMap::new();
+        files.insert(n.to_string(), e);
         for f in [self.poses, self.global, self.offsets, self.kps, self.desc] {
             let (n, e) = f.finish(&t)?;
             files.insert(n.to_string(), e);
@@ -396,6 +468,10 @@ pub struct Database {
     kps: Mmap,
     desc: Mmap,
     codebook: Option<Codebook>,
+    /// Per view: fraction of pixels that see the map (1.0 where the database does not record it).
+    coverage: Vec<f32>,
+    /// Views that retrieval may return ([`RetrievalRule`]), ascending.
+    retrievable: Vec<usize>,
 }
 
 fn map_file(dir: &Path, name: &str, entry: Option<&FileEntry>) -> Result<Mmap, Error> {
@@ -499,7 +575,22 @@ impl Database {
             }
             None => None,
         };
-        let this = Self {
+        let coverage: Vec<f32> = match f.get("coverage.bin") {
+            Some(e) => {
+                let m = map_file(dir, "coverage.bin", Some(e))?;
+                if m.len() != n * 4 {
+                    return Err(db_err(
+                        dir,
+                        format!("coverage.bin has {} bytes, {} expected", m.len(), n * 4),
+                    ));
+                }
+                m.chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect()
+            }
+            None => vec![1.0; n],
+        };
+        let mut this = Self {
             dir: dir.to_path_buf(),
             manifest,
             poses,
@@ -508,6 +599,8 @@ impl Database {
             kps,
             desc,
             codebook,
+            coverage,
+            retrievable: Vec::new(),
         };
         let offs = this.offsets();
         if offs.first() != Some(&0)
@@ -516,7 +609,39 @@ impl Database {
         {
             return Err(db_err(dir, "keypoint offsets are inconsistent"));
         }
+        let rule = this.retrieval_rule();
+        let g = this.manifest.features.global_dim;
+        this.retrievable = (0..n)
+            .filter(|&i| {
+                let kp = (offs[i + 1] - offs[i]) as usize;
+                rule.admits(
+                    this.coverage[i],
+                    kp,
+                    &this.global_matrix()[i * g..(i + 1) * g],
+                )
+            })
+            .collect();
         Ok(this)
+    }
+
+    /// The hygiene rule retrieval applies (the manifest's, or the default for older databases).
+    pub fn retrieval_rule(&self) -> RetrievalRule {
+        self.manifest.retrieval.clone().unwrap_or_default()
+    }
+
+    /// Views that retrieval may return, ascending.
+    pub fn retrievable(&self) -> &[usize] {
+        &self.retrievable
+    }
+
+    /// Whether view `i` may be a retrieval candidate.
+    pub fn is_retrievable(&self, i: usize) -> bool {
+        self.retrievable.binary_search(&i).is_ok()
+    }
+
+    /// Fraction of view `i`'s pixels that see the map.
+    pub fn coverage(&self, i: usize) -> f32 {
+        self.coverage.get(i).copied().unwrap_or(0.0)
     }
 
     /// Recomputes every file's SHA-256 against the manifest.

@@ -28,7 +28,18 @@ pub struct Row {
     pub truth_enu: Option<[f64; 3]>,
     pub err_3d_m: Option<f64>,
     pub err_2d_m: Option<f64>,
+    /// With a truth attitude: 1-based rank, in the whole-database retrieval list (the first
+    /// [`DIAG_RANKS`] views), of the first view whose ground footprint the truth camera sees
+    /// (at least [`DIAG_OVERLAP`] of its 3D points in the truth image); `Some(0)` = none in the list.
+    pub truth_rank: Option<usize>,
 }
+
+/// Length of the retrieval list the evaluation inspects for the truth's footprint.
+pub const DIAG_RANKS: usize = 50;
+/// Share of a view's 3D points inside the truth camera's image for it to count as "seeing" it.
+pub const DIAG_OVERLAP: f64 = 0.3;
+/// The k of the retrieval recall@k curve in `summary.json`.
+pub const RECALL_KS: [usize; 8] = [1, 3, 5, 10, 20, 30, 40, 50];
 
 /// Aggregate metrics for one top-n.
 #[derive(Debug, Clone, Serialize)]
@@ -44,6 +55,39 @@ pub struct Metrics {
     pub p90_err_3d_m: Option<f64>,
     pub mean_latency_ms: f64,
     pub mean_stage_ms: StageTimes,
+    /// Accept/reject as a classifier, over the frames with truth: accepted within 5 m, accepted
+    /// 5-10 m off, accepted more than 10 m off (false accepts: the number that crashes an
+    /// autopilot), and not accepted.
+    pub correct_accepts: usize,
+    pub marginal_accepts: usize,
+    pub false_accepts: usize,
+    pub rejected: usize,
+    /// Why frames were not accepted (status -> frames).
+    pub reject_reasons: std::collections::BTreeMap<String, usize>,
+}
+
+/// Retrieval diagnostics: share of frames with a truth attitude whose footprint-seeing view is
+/// within the first k of the retrieval list.
+#[derive(Debug, Clone, Serialize)]
+pub struct RetrievalRecall {
+    pub frames: usize,
+    pub recall_at: std::collections::BTreeMap<usize, f64>,
+}
+
+/// Retrieval recall@k over rows.
+pub fn retrieval_recall(rows: &[Row]) -> RetrievalRecall {
+    let ranks: Vec<usize> = rows.iter().filter_map(|r| r.truth_rank).collect();
+    let n = ranks.len();
+    RetrievalRecall {
+        frames: n,
+        recall_at: RECALL_KS
+            .iter()
+            .map(|&k| {
+                let hit = ranks.iter().filter(|&&r| r >= 1 && r <= k).count();
+                (k, hit as f64 / n.max(1) as f64)
+            })
+            .collect(),
+    }
 }
 
 fn percentile(v: &[f64], p: f64) -> Option<f64> {
@@ -78,7 +122,23 @@ pub fn metrics(top_n: usize, rows: &[Row]) -> Metrics {
         st.match_ms += t.match_ms / n;
         st.pnp_ms += t.pnp_ms / n;
     }
+    let truthed: Vec<&Row> = rows.iter().filter(|r| r.truth_enu.is_some()).collect();
+    let ok_err = |lo: f64, hi: f64| {
+        truthed
+            .iter()
+            .filter(|r| r.status == "ok" && r.err_3d_m.is_some_and(|e| e > lo && e <= hi))
+            .count()
+    };
+    let mut reject_reasons = std::collections::BTreeMap::new();
+    for r in rows.iter().filter(|r| r.status != "ok") {
+        *reject_reasons.entry(r.status.clone()).or_insert(0) += 1;
+    }
     Metrics {
+        correct_accepts: ok_err(-1.0, 5.0),
+        marginal_accepts: ok_err(5.0, 10.0),
+        false_accepts: ok_err(10.0, f64::INFINITY),
+        rejected: truthed.iter().filter(|r| r.status != "ok").count(),
+        reject_reasons,
         top_n,
         queries: rows.len(),
         accepted: acc.len(),
@@ -99,6 +159,8 @@ pub struct Summary {
     #[serde(flatten)]
     pub main: Metrics,
     pub per_top_n: Vec<Metrics>,
+    /// Where frames are lost before matching: the rank of the truth's view in retrieval.
+    pub retrieval: RetrievalRecall,
     pub database: String,
     pub query_set: String,
 }
@@ -154,7 +216,7 @@ pub fn run_query_set(
     tracking: bool,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Vec<Vec<Row>>, Error> {
-    let prep = QueryPreparer::new(qs.camera, loc.camera())?;
+    let prep = QueryPreparer::for_database(qs.camera, &loc.db.manifest, loc.cfg.match_resolution)?;
     let max_n = top_ns.iter().copied().max().unwrap_or(3).max(1);
     let mut out: Vec<Vec<Row>> = vec![Vec::new(); top_ns.len()];
     let mut prior: Option<[f64; 3]> = None;
@@ -179,6 +241,7 @@ pub fn run_query_set(
             truth_enu,
             err_3d_m: None,
             err_2d_m: None,
+            truth_rank: None,
         };
         let t0 = Instant::now();
         let img = match RgbImage::read(path) {
@@ -203,6 +266,23 @@ pub fn run_query_set(
         };
         let (f, g): (LocalFeatures, Vec<f32>) =
             loc.describe(&prepared, Some(prep.mask()), &mut base)?;
+        // Diagnostics: where in the whole-database retrieval list is a view the truth camera sees?
+        let truth_pose = qs.truth.get(&name).and_then(|t| {
+            Some(crate::camera::Pose {
+                position: truth_enu?,
+                heading_deg: t.heading_deg?,
+                tilt_deg: t.tilt_deg?,
+                roll_deg: t.roll_deg?,
+            })
+        });
+        let truth_rank = truth_pose.map(|tp| {
+            crate::localize::retrieve(&loc.db, &g, DIAG_RANKS, None)
+                .iter()
+                .position(|&(v, _)| {
+                    crate::localize::footprint_overlap(&loc.db, v, &tp) >= DIAG_OVERLAP
+                })
+                .map_or(0, |i| i + 1)
+        });
         // Pass 1: near the prior (tracking); pass 2: the whole database.
         let mut passes = Vec::new();
         let near: Option<Vec<usize>> = prior.filter(|_| tracking).map(|p| {
@@ -221,7 +301,15 @@ pub fn run_query_set(
         };
         for subset in subsets {
             let s = Instant::now();
-            let cands = crate::localize::retrieve(&loc.db, &g, max_n, subset);
+            let cands = crate::localize::retrieve_candidates(
+                &loc.db,
+                &loc.cfg,
+                &f.keypoints,
+                &f.descriptors,
+                &g,
+                max_n,
+                subset,
+            )?;
             retrieve_ms += s.elapsed().as_secs_f64() * 1e3;
             let mut res = Vec::new();
             for &(v, _) in &cands {
@@ -254,6 +342,7 @@ pub fn run_query_set(
                 truth_enu,
                 err_3d_m: e3,
                 err_2d_m: e2,
+                truth_rank,
             });
         }
     }
@@ -338,7 +427,47 @@ pub fn write_poses(path: &Path, rows: &[Row]) -> Result<(), Error> {
     }
     std::fs::write(path, s).map_err(|e| Error::io(path, e))?;
     let dp = path.with_file_name("details.csv");
-    std::fs::write(&dp, d).map_err(|e| Error::io(&dp, e))
+    std::fs::write(&dp, d).map_err(|e| Error::io(&dp, e))?;
+    write_candidates(&path.with_file_name("candidates.csv"), rows)
+}
+
+/// Writes `candidates.csv`: per frame and candidate tried, the matches, inliers, the evidence of
+/// the acceptance rule, the candidate's distance from the truth, and why it was rejected.
+fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
+    let mut s = String::from(
+        "image,truth_rank,order,view,matches,inliers,inlier_ratio,spread,overlap,height_agl_m,correction_m,err_3d_m,reject\n",
+    );
+    let o = |v: f64| {
+        if v.is_finite() {
+            format!("{v:.3}")
+        } else {
+            String::new()
+        }
+    };
+    for r in rows {
+        let Some(f) = &r.fix else { continue };
+        let rank = r.truth_rank.map(|k| k.to_string()).unwrap_or_default();
+        for (k, c) in f.candidates.iter().enumerate() {
+            let (e3, _) = position_errors(c.pose, r.truth_enu);
+            s.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                r.image,
+                rank,
+                k,
+                c.view,
+                c.matches,
+                c.inliers,
+                o(c.inlier_ratio),
+                o(c.spread),
+                o(c.overlap),
+                o(c.height_above_ground_m),
+                o(c.correction_m),
+                e3.map(o).unwrap_or_default(),
+                c.reject.unwrap_or("accepted")
+            ));
+        }
+    }
+    std::fs::write(path, s).map_err(|e| Error::io(path, e))
 }
 
 /// Writes `poses.csv`, `details.csv`, `summary.json` and the plots into `out`.
@@ -362,6 +491,7 @@ pub fn write_outputs(
     let summary = Summary {
         main: per[0].clone(),
         per_top_n: per,
+        retrieval: retrieval_recall(&rows[0]),
         database: db.dir.display().to_string(),
         query_set: qs.dir.display().to_string(),
     };

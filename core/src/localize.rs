@@ -40,6 +40,40 @@ pub struct QueryPreparer {
     map1: Mat,
     map2: Mat,
     mask: Vec<bool>,
+    /// Gaussian sigma (query pixels) applied before resampling: anti-aliasing when the query
+    /// camera has finer pixels than the database camera.
+    pre_sigma: f64,
+    /// Gaussian sigma (database-camera pixels) applied after resampling: resolution matching.
+    post_sigma: f64,
+}
+
+/// Blur (database-camera pixels) that brings a sharp query to the detail of the database's renders.
+/// A view rendered at height `h` and tilt `t` from an ortho of `r` m per pixel shows a texel as
+/// `rho = r * f * sin(t) / h` pixels; bilinear texture lookup blurs it to a sigma of about
+/// `0.41 rho` (a triangle kernel of width `rho`). A real photo has about 0.5 px of blur, so the query
+/// gets the difference. `rho` is the median over the database's altitudes and tilts (the vehicle's
+/// height is not known before the fix). 0 where the renders are sharper than their pixels.
+pub fn resolution_match_sigma(db: &crate::db::Manifest) -> f64 {
+    let Some(r) = db.map_resolution_m.filter(|r| *r > 0.0) else {
+        return 0.0;
+    };
+    let f = db.camera.fx.min(db.camera.fy);
+    let mut rho: Vec<f64> = db
+        .grid
+        .altitudes_agl_m
+        .iter()
+        .flat_map(|&h| {
+            db.grid
+                .tilts_deg
+                .iter()
+                .map(move |&t| r * f * t.to_radians().sin().max(0.1) / h.max(1.0))
+        })
+        .collect();
+    rho.sort_by(f64::total_cmp);
+    let Some(&m) = rho.get(rho.len() / 2) else {
+        return 0.0;
+    };
+    ((0.41 * m).powi(2) - 0.25).max(0.0).sqrt()
 }
 
 fn k_mat(c: &Camera) -> Result<Mat, Error> {
@@ -91,13 +125,41 @@ impl QueryPreparer {
                 target.hfov_deg()
             )));
         }
+        // Anti-aliasing: a query pixel pitch finer than the target's by s needs sigma 0.5 sqrt(s^2 - 1).
+        let s = (query.camera.fx / target.fx).min(query.camera.fy / target.fy);
+        let pre_sigma = if s > 1.05 {
+            0.5 * (s * s - 1.0).sqrt()
+        } else {
+            0.0
+        };
         Ok(Self {
             query,
             target,
             map1,
             map2,
             mask,
+            pre_sigma,
+            post_sigma: 0.0,
         })
+    }
+
+    /// The preparer for a database: anti-aliasing, and with `match_resolution` the query is also
+    /// brought to the detail of the database's renders ([`resolution_match_sigma`]).
+    pub fn for_database(
+        query: QueryCamera,
+        db: &crate::db::Manifest,
+        match_resolution: bool,
+    ) -> Result<Self, Error> {
+        let mut p = Self::new(query, db.camera)?;
+        if match_resolution {
+            p.post_sigma = resolution_match_sigma(db);
+        }
+        Ok(p)
+    }
+
+    /// Blur after resampling (database-camera pixels; 0 = none).
+    pub fn resolution_sigma(&self) -> f64 {
+        self.post_sigma
     }
 
     /// The database camera.
@@ -119,7 +181,12 @@ impl QueryPreparer {
                 img.width, img.height, c.width, c.height
             )));
         }
-        let src = img.to_mat_rgb()?;
+        let mut src = img.to_mat_rgb()?;
+        if self.pre_sigma > 0.0 {
+            let mut b = Mat::default();
+            imgproc::gaussian_blur_def(&src, &mut b, Size::new(0, 0), self.pre_sigma)?;
+            src = b;
+        }
         let mut dst = Mat::default();
         imgproc::remap(
             &src,
@@ -130,6 +197,11 @@ impl QueryPreparer {
             opencv::core::BORDER_CONSTANT,
             Scalar::all(0.0),
         )?;
+        if self.post_sigma > 0.0 {
+            let mut b = Mat::default();
+            imgproc::gaussian_blur_def(&dst, &mut b, Size::new(0, 0), self.post_sigma)?;
+            dst = b;
+        }
         RgbImage::new(
             self.target.width as usize,
             self.target.height as usize,
@@ -138,8 +210,12 @@ impl QueryPreparer {
     }
 }
 
-/// Top-`n` views by L2 distance of (L2-normalised) global descriptors, nearest first. `subset`
-/// restricts the search to some views. A partial selection, not a full sort.
+/// Top-`n` views by inner product of the (L2-normalised) global descriptors, most similar first,
+/// as `(view, similarity)`. Only the database's retrievable views take part (see
+/// [`crate::db::RetrievalRule`]): a view that sees no map has a degenerate vector whose L2 distance
+/// to any query (1.0) would beat every real view less than 0.5 similar, the normal case for a real
+/// photo against a render; by inner product such a vector scores 0 and is left out anyway.
+/// `subset` restricts the search to some views. A partial selection, not a full sort.
 pub fn retrieve(
     db: &Database,
     query: &[f32],
@@ -151,31 +227,233 @@ pub fn retrieve(
         return Vec::new();
     }
     let m = db.global_matrix();
-    let dist = |i: usize| {
+    let sim = |i: usize| {
         let row = &m[i * g..(i + 1) * g];
-        row.iter()
-            .zip(query)
-            .map(|(a, b)| (a - b) * (a - b))
-            .sum::<f32>()
+        let s = row.iter().zip(query).map(|(a, b)| a * b).sum::<f32>();
+        if s.is_nan() {
+            f32::NEG_INFINITY
+        } else {
+            s
+        }
     };
     let mut d: Vec<(usize, f32)> = match subset {
-        Some(s) => s.par_iter().map(|&i| (i, dist(i))).collect(),
-        None => (0..db.len())
-            .into_par_iter()
+        Some(s) => s
+            .par_iter()
+            .filter(|&&i| db.is_retrievable(i))
+            .map(|&i| (i, sim(i)))
+            .collect(),
+        None => db
+            .retrievable()
+            .par_iter()
             .with_min_len(256)
-            .map(|i| (i, dist(i)))
+            .map(|&i| (i, sim(i)))
             .collect(),
     };
+    // Most similar first (NaN was mapped to -inf, so this is a total order).
+    let order = |a: &(usize, f32), b: &(usize, f32)| b.1.total_cmp(&a.1);
     let k = n.min(d.len());
     if k == 0 {
         return Vec::new();
     }
     if k < d.len() {
-        d.select_nth_unstable_by(k - 1, |a, b| a.1.total_cmp(&b.1));
+        d.select_nth_unstable_by(k - 1, order);
         d.truncate(k);
     }
-    d.sort_by(|a, b| a.1.total_cmp(&b.1));
+    d.sort_by(order);
     d
+}
+
+/// Cheap re-ranking of a long retrieval list: for each view, mutual nearest neighbours (ratio 0.9)
+/// between an even subsample of the query's keypoints and the view's strongest stored keypoints,
+/// then a RANSAC PnP on their stored 3D points; views are ordered by that inlier count (ties by
+/// retrieval similarity) and the first `keep` returned. Global descriptors of a real photo and a
+/// render are only loosely similar, so the right view is often in the top 30-50 but not the top 3;
+/// geometry sorts it to the front at a fraction of the learned matcher's cost.
+pub fn rerank(
+    db: &Database,
+    cfg: &LocalizerConfig,
+    keypoints: &[[f32; 2]],
+    descriptors: &features::Descriptors,
+    cands: &[(usize, f32)],
+    keep: usize,
+) -> Result<Vec<(usize, f32)>, Error> {
+    let nq = keypoints.len();
+    let k = cfg.rerank_keypoints.max(16);
+    let qi: Vec<usize> = if nq <= k {
+        (0..nq).collect()
+    } else {
+        (0..k).map(|i| i * nq / k).collect()
+    };
+    let qd = descriptors.select(&qi);
+    let cam = db.manifest.camera;
+    // Tier 1 (every view): mutual nearest neighbours.
+    let mut tier1: Vec<Tier1> = cands
+        .par_iter()
+        .map(|&(view, sim)| -> Result<_, Error> {
+            let kps = db.keypoints(view);
+            let mut vi: Vec<usize> = (0..kps.len()).collect();
+            vi.sort_by(|&a, &b| kps[b].score.total_cmp(&kps[a].score));
+            vi.truncate(k);
+            let vd = db.descriptors(view).select(&vi);
+            let pairs = mutual_nn(&qd, &vd, 0.9)?;
+            let o = db.pose(view).position;
+            let p3 = pairs
+                .iter()
+                .map(|&(_, j)| {
+                    let r = &kps[vi[j]];
+                    [r.x as f64 - o[0], r.y as f64 - o[1], r.z as f64 - o[2]]
+                })
+                .collect();
+            let p2 = pairs
+                .iter()
+                .map(|&(i, _)| {
+                    let q = keypoints[qi[i]];
+                    [q[0] as f64, q[1] as f64]
+                })
+                .collect();
+            Ok((view, sim, p3, p2))
+        })
+        .collect::<Result<_, _>>()?;
+    tier1.sort_by(|a, b| b.2.len().cmp(&a.2.len()).then(b.1.total_cmp(&a.1)));
+    // Tier 2 (the views with most mutual matches): RANSAC PnP inliers on their 3D points.
+    let verify = (3 * keep).max(10).min(tier1.len());
+    let mut scored: Vec<(usize, f32, usize, usize)> = tier1[..verify]
+        .par_iter()
+        .map(|(view, sim, p3, p2)| -> Result<_, Error> {
+            let inl = ransac_inliers(&cam, p3, p2, cfg.ransac_reproj_px, 100)?;
+            Ok((*view, *sim, inl, p3.len()))
+        })
+        .collect::<Result<_, _>>()?;
+    scored.sort_by(|a, b| b.2.cmp(&a.2).then(b.3.cmp(&a.3)).then(b.1.total_cmp(&a.1)));
+    Ok(scored
+        .into_iter()
+        .map(|(v, s, _, _)| (v, s))
+        .chain(tier1[verify..].iter().map(|t| (t.0, t.1)))
+        .take(keep)
+        .collect())
+}
+
+/// A view's mutual matches in re-ranking: view, similarity, 3D points (relative to the view's
+/// camera), query pixels.
+type Tier1 = (usize, f32, Vec<[f64; 3]>, Vec<[f64; 2]>);
+
+/// Inliers of a plain RANSAC PnP (EPnP, no refinement): the cheap geometric score of re-ranking.
+fn ransac_inliers(
+    cam: &Camera,
+    p3: &[[f64; 3]],
+    p2: &[[f64; 2]],
+    px: f64,
+    iterations: i32,
+) -> Result<usize, Error> {
+    if p3.len() < 6 || p3.len() != p2.len() {
+        return Ok(0);
+    }
+    let obj: Vector<Point3f> = p3
+        .iter()
+        .map(|p| Point3f::new(p[0] as f32, p[1] as f32, p[2] as f32))
+        .collect();
+    let img: Vector<Point2f> = p2
+        .iter()
+        .map(|p| Point2f::new(p[0] as f32, p[1] as f32))
+        .collect();
+    let (mut rvec, mut tvec, mut inl) = (Mat::default(), Mat::default(), Mat::default());
+    let ok = calib3d::solve_pnp_ransac(
+        &obj,
+        &img,
+        &k_mat(cam)?,
+        &Mat::default(),
+        &mut rvec,
+        &mut tvec,
+        false,
+        iterations,
+        px as f32,
+        0.99,
+        &mut inl,
+        calib3d::SOLVEPNP_EPNP,
+    )?;
+    Ok(if ok { inl.rows().max(0) as usize } else { 0 })
+}
+
+/// Mutual nearest neighbours with a ratio test. Float descriptors go through one matrix product
+/// (squared L2 = |a|^2 + |b|^2 - 2 a.b), binary ones through the Hamming matcher.
+fn mutual_nn(
+    a: &features::Descriptors,
+    b: &features::Descriptors,
+    ratio: f32,
+) -> Result<Vec<(usize, usize)>, Error> {
+    use features::Descriptors::Float;
+    let (
+        Float { dim, data: da },
+        Float {
+            dim: db_,
+            data: dbb,
+        },
+    ) = (a, b)
+    else {
+        let empty: [[f32; 2]; 0] = [];
+        let side = |d| MatchSide {
+            keypoints: &empty,
+            descriptors: d,
+            width: 0,
+            height: 0,
+        };
+        return crate::matcher::NearestNeighbourMatcher { ratio }.match_pair(side(a), side(b));
+    };
+    let (m, n) = (a.len(), b.len());
+    if *dim != *db_ || m == 0 || n == 0 {
+        return Ok(Vec::new());
+    }
+    let ma = nalgebra::DMatrix::from_row_slice(m, *dim, da);
+    let mb = nalgebra::DMatrix::from_row_slice(n, *dim, dbb);
+    let dots = &ma * mb.transpose();
+    let na: Vec<f32> = ma.row_iter().map(|r| r.norm_squared()).collect();
+    let nb: Vec<f32> = mb.row_iter().map(|r| r.norm_squared()).collect();
+    let d = |i: usize, j: usize| na[i] + nb[j] - 2.0 * dots[(i, j)];
+    let r2 = ratio * ratio;
+    let mut best_b = vec![(f32::MAX, 0usize); n];
+    let mut fwd = Vec::with_capacity(m);
+    for i in 0..m {
+        let (mut b1, mut b2, mut bj) = (f32::MAX, f32::MAX, 0);
+        for j in 0..n {
+            let x = d(i, j);
+            if x < b1 {
+                b2 = b1;
+                b1 = x;
+                bj = j;
+            } else if x < b2 {
+                b2 = x;
+            }
+            if x < best_b[j].0 {
+                best_b[j] = (x, i);
+            }
+        }
+        fwd.push((bj, b1, b2));
+    }
+    Ok(fwd
+        .iter()
+        .enumerate()
+        .filter(|(i, (j, b1, b2))| best_b[*j].1 == *i && *b1 <= r2 * *b2)
+        .map(|(i, (j, _, _))| (i, *j))
+        .collect())
+}
+
+/// Retrieval as the localizer runs it: the top `n` by global similarity, or with re-ranking
+/// (`cfg.rerank_pool > n`) the best `n` of the top `rerank_pool` after [`rerank`].
+pub fn retrieve_candidates(
+    db: &Database,
+    cfg: &LocalizerConfig,
+    keypoints: &[[f32; 2]],
+    descriptors: &features::Descriptors,
+    global: &[f32],
+    n: usize,
+    subset: Option<&[usize]>,
+) -> Result<Vec<(usize, f32)>, Error> {
+    if cfg.rerank_pool > n {
+        let pool = retrieve(db, global, cfg.rerank_pool, subset);
+        rerank(db, cfg, keypoints, descriptors, &pool, n)
+    } else {
+        Ok(retrieve(db, global, n, subset))
+    }
 }
 
 /// Settings of the localizer; every default is the published method's or stated here.
@@ -184,6 +462,11 @@ pub fn retrieve(
 pub struct LocalizerConfig {
     /// Candidates from retrieval (published: 3).
     pub top_n: usize,
+    /// Re-rank this many retrieved views by a cheap geometric check ([`rerank`]) and keep the best
+    /// `top_n`; 0 (or not more than `top_n`) = the published top-n by global similarity.
+    pub rerank_pool: usize,
+    /// Keypoints per side in the re-ranking check.
+    pub rerank_keypoints: usize,
     /// RANSAC reprojection threshold in pixels (published: 1.0; 3.0 measured faster and more accurate
     /// with XFeat on the Autzen flight, see perf/results).
     pub ransac_reproj_px: f64,
@@ -196,12 +479,21 @@ pub struct LocalizerConfig {
     /// Stop trying further candidates once one is accepted with at least this many inliers
     /// (latency option; `None` = try all top-n as the published method does).
     pub early_accept_inliers: Option<usize>,
-    /// Reject a fix farther than this from its candidate's pose (m); default twice the grid spacing.
+    /// Acceptance rule: "geometric" (default: evidence and flight envelope, see [`Acceptance`]) or
+    /// "published" (most inliers with a correction of at most twice the grid spacing).
+    pub acceptance: String,
+    /// Reject a fix farther than this from its candidate's pose (m). The published rule's gate
+    /// (default there: twice the grid spacing); the geometric rule applies it only when set.
     pub max_correction_m: Option<f64>,
+    /// The geometric rule's thresholds.
+    pub accept: Acceptance,
     /// With a prior fix, first search views within this horizontal radius (m) of it.
     pub prior_radius_m: f64,
     /// Keypoints extracted from the query (default: the database's per-view count).
     pub query_max_keypoints: Option<usize>,
+    /// Bring the query to the effective resolution of the database's renders before extracting
+    /// features ([`resolution_match_sigma`]).
+    pub match_resolution: bool,
     /// Folder with the ONNX models (default: where the database's models were).
     pub models_dir: Option<PathBuf>,
     /// ONNX Runtime threads (default: all cores).
@@ -212,16 +504,63 @@ impl Default for LocalizerConfig {
     fn default() -> Self {
         Self {
             top_n: 3,
+            rerank_pool: 40,
+            rerank_keypoints: 256,
             ransac_reproj_px: 3.0,
             ransac_iterations: 1000,
             min_inliers: 15,
             pnp_method: "epnp".into(),
             early_accept_inliers: None,
+            acceptance: "geometric".into(),
             max_correction_m: None,
+            accept: Acceptance::default(),
             prior_radius_m: 150.0,
             query_max_keypoints: None,
+            match_resolution: true,
             models_dir: None,
             threads: None,
+        }
+    }
+}
+
+/// Thresholds of the geometric acceptance rule. A PnP solution is a fix only if every check holds;
+/// none depends on the grid spacing, and the flight envelope comes from the database's own manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Acceptance {
+    /// Fewest inliers / matches. Matches of a wrong view are mostly inconsistent, so RANSAC keeps a
+    /// small share of them; a right view keeps most.
+    pub min_inlier_ratio: f64,
+    /// Fewest share of the image covered by the convex hull of the inliers. Inliers bunched in a
+    /// corner constrain the pose badly (and are how a local repeated pattern fakes a solution).
+    pub min_inlier_spread: f64,
+    /// Fewest share of the candidate view's stored 3D points that the solved camera sees in its
+    /// image: the solved pose's ground footprint must overlap the view it was matched with.
+    pub min_footprint_overlap: f64,
+    /// Solved height above the ground it sees (camera height minus the median inlier height), as a
+    /// factor range of the database's altitudes: [lo x lowest, hi x highest].
+    pub height_factor: [f64; 2],
+    /// Solved tilt at most this far below the database's lowest tilt (deg; tilt is at most 90).
+    pub max_tilt_below_db_deg: f64,
+    /// Largest 1-sigma horizontal uncertainty from the PnP Jacobian (m).
+    pub max_sigma_h_m: f64,
+    /// Two accepted candidates farther apart than this (m) with inlier counts within
+    /// `ambiguity_ratio` of each other make the frame ambiguous: no fix.
+    pub ambiguity_m: f64,
+    pub ambiguity_ratio: f64,
+}
+
+impl Default for Acceptance {
+    fn default() -> Self {
+        Self {
+            min_inlier_ratio: 0.2,
+            min_inlier_spread: 0.03,
+            min_footprint_overlap: 0.15,
+            height_factor: [0.4, 2.5],
+            max_tilt_below_db_deg: 30.0,
+            max_sigma_h_m: 5.0,
+            ambiguity_m: 10.0,
+            ambiguity_ratio: 0.8,
         }
     }
 }
@@ -258,6 +597,13 @@ pub struct CandidateResult {
     pub pose: Option<Pose>,
     /// Distance of the refined pose from the candidate's (m).
     pub correction_m: f64,
+    /// Evidence for the acceptance rule (NaN where there is no pose): inliers / matches, convex-hull
+    /// share of the image covered by the inliers, share of the candidate's 3D points the solved
+    /// camera sees, solved height above the median inlier point (m).
+    pub inlier_ratio: f64,
+    pub spread: f64,
+    pub overlap: f64,
+    pub height_above_ground_m: f64,
     /// 3x3 covariance of the camera position (ENU m^2) from the PnP Jacobian.
     pub position_cov: Option<Matrix3<f64>>,
     pub match_ms: f64,
@@ -506,6 +852,10 @@ pub fn solve_candidate(
         inliers: 0,
         pose: None,
         correction_m: f64::NAN,
+        inlier_ratio: f64::NAN,
+        spread: f64::NAN,
+        overlap: f64::NAN,
+        height_above_ground_m: f64::NAN,
         position_cov: None,
         match_ms: c.match_ms,
         pnp_ms: 0.0,
@@ -521,9 +871,15 @@ pub fn solve_candidate(
         "sqpnp" => calib3d::SOLVEPNP_SQPNP,
         _ => calib3d::SOLVEPNP_EPNP,
     };
-    let max_correction = cfg
-        .max_correction_m
-        .unwrap_or(2.0 * db.manifest.grid.spacing_m);
+    let published = cfg.acceptance == "published";
+    let max_correction = if published {
+        Some(
+            cfg.max_correction_m
+                .unwrap_or(2.0 * db.manifest.grid.spacing_m),
+        )
+    } else {
+        cfg.max_correction_m
+    };
     match solve_pnp(
         &cam,
         &pts3,
@@ -536,26 +892,139 @@ pub fn solve_candidate(
         Some(p) => {
             res.inliers = p.inliers;
             let centre = p.centre + origin;
-            res.pose = Some(Pose::from_rotation(
-                [centre.x, centre.y, centre.z],
-                &p.r_world_from_cam,
-            ));
+            let pose = Pose::from_rotation([centre.x, centre.y, centre.z], &p.r_world_from_cam);
+            res.pose = Some(pose);
             res.correction_m = (centre - origin).norm();
             res.position_cov = p.cov;
-            if p.inliers < cfg.min_inliers {
-                res.reject = Some("too_few_inliers");
-            } else if res.correction_m > max_correction {
-                res.reject = Some("correction_too_large");
-            }
+            evidence(db, &cam, c, &p, origin, &mut res)?;
+            res.reject = if p.inliers < cfg.min_inliers {
+                Some("too_few_inliers")
+            } else if max_correction.is_some_and(|m| res.correction_m > m) {
+                Some("correction_too_large")
+            } else if published {
+                None
+            } else {
+                geometric_reject(db, &cfg.accept, &pose, &res)
+            };
         }
     }
     res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
     Ok(res)
 }
 
-/// Picks the accepted candidate with the most inliers and converts it to WGS84.
+/// Fills the evidence fields of a candidate with a PnP solution.
+fn evidence(
+    db: &Database,
+    cam: &Camera,
+    c: &Correspondences,
+    p: &PnpSolution,
+    origin: Vector3<f64>,
+    res: &mut CandidateResult,
+) -> Result<(), Error> {
+    res.inlier_ratio = p.inliers as f64 / c.pts2.len().max(1) as f64;
+    // Convex hull of the inlier pixels.
+    let hull_in: Vector<Point2f> = p
+        .inlier_idx
+        .iter()
+        .map(|&i| Point2f::new(c.pts2[i][0] as f32, c.pts2[i][1] as f32))
+        .collect();
+    res.spread = if hull_in.len() >= 3 {
+        let mut hull = Vector::<Point2f>::new();
+        imgproc::convex_hull(&hull_in, &mut hull, false, true)?;
+        imgproc::contour_area(&hull, false)? / (cam.width as f64 * cam.height as f64)
+    } else {
+        0.0
+    };
+    res.overlap = footprint_overlap(
+        db,
+        c.view,
+        &Pose::from_rotation(
+            [
+                p.centre.x + origin.x,
+                p.centre.y + origin.y,
+                p.centre.z + origin.z,
+            ],
+            &p.r_world_from_cam,
+        ),
+    );
+    let mut zs: Vec<f64> = p.inlier_idx.iter().map(|&i| c.pts3[i][2]).collect();
+    zs.sort_by(f64::total_cmp);
+    if let Some(&zm) = zs.get(zs.len() / 2) {
+        res.height_above_ground_m = p.centre.z + origin.z - zm;
+    }
+    Ok(())
+}
+
+/// Share of view `view`'s stored 3D points that a database-camera at `pose` sees inside its image:
+/// how much of the view's ground footprint the pose's own footprint covers (used by the acceptance
+/// rule for a solved pose, and by the evaluation for the truth pose).
+pub fn footprint_overlap(db: &Database, view: usize, pose: &Pose) -> f64 {
+    let cam = db.manifest.camera;
+    let r_cw = pose.r_world_from_cam().transpose();
+    let c = Vector3::from(pose.position);
+    let kps = db.keypoints(view);
+    let (w, h) = (cam.width as f64 - 0.5, cam.height as f64 - 0.5);
+    let seen = kps
+        .iter()
+        .filter(|k| {
+            let q = r_cw * (Vector3::new(k.x as f64, k.y as f64, k.z as f64) - c);
+            cam.project(&q)
+                .is_some_and(|(u, v)| u >= -0.5 && v >= -0.5 && u <= w && v <= h)
+        })
+        .count();
+    seen as f64 / kps.len().max(1) as f64
+}
+
+/// `x >= min`, false for NaN (evidence that could not be measured never passes).
+fn at_least(x: f64, min: f64) -> bool {
+    x >= min
+}
+
+/// The geometric acceptance rule's verdict on a candidate with a pose (`None` = accepted).
+fn geometric_reject(
+    db: &Database,
+    a: &Acceptance,
+    pose: &Pose,
+    r: &CandidateResult,
+) -> Option<&'static str> {
+    let g = &db.manifest.grid;
+    let lo_alt = g
+        .altitudes_agl_m
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min);
+    let hi_alt = g.altitudes_agl_m.iter().copied().fold(0.0, f64::max);
+    let lo_tilt = g.tilts_deg.iter().copied().fold(90.0, f64::min);
+    let sigma_h = r
+        .position_cov
+        .map(|c| (c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt());
+    let agl = r.height_above_ground_m;
+    if !at_least(r.inlier_ratio, a.min_inlier_ratio) {
+        Some("low_inlier_ratio")
+    } else if !at_least(r.spread, a.min_inlier_spread) {
+        Some("inliers_clustered")
+    } else if !at_least(r.overlap, a.min_footprint_overlap) {
+        Some("footprint_mismatch")
+    } else if !at_least(agl, f64::MIN_POSITIVE)
+        || (lo_alt.is_finite() && agl < a.height_factor[0] * lo_alt)
+        || (hi_alt > 0.0 && agl > a.height_factor[1] * hi_alt)
+    {
+        Some("height_outside_envelope")
+    } else if pose.tilt_deg < lo_tilt - a.max_tilt_below_db_deg {
+        Some("tilt_outside_envelope")
+    } else if sigma_h.is_none_or(|s| !at_least(a.max_sigma_h_m, s)) {
+        Some("uncertain")
+    } else {
+        None
+    }
+}
+
+/// Picks the accepted candidate with the most inliers and converts it to WGS84. Under the
+/// geometric rule, a second accepted candidate with nearly as many inliers somewhere else makes
+/// the frame ambiguous (no fix): two places explain the image about equally well.
 pub fn choose(
     db: &Database,
+    cfg: &LocalizerConfig,
     frame: &EnuFrame,
     results: Vec<CandidateResult>,
     times: StageTimes,
@@ -566,6 +1035,19 @@ pub fn choose(
         .filter(|(_, r)| r.reject.is_none())
         .max_by_key(|(_, r)| r.inliers)
         .map(|(i, _)| i);
+    let ambiguous = best.is_some_and(|b| {
+        cfg.acceptance != "published"
+            && results.iter().enumerate().any(|(j, r)| {
+                let (Some(p), Some(q)) = (r.pose, results[b].pose) else {
+                    return false;
+                };
+                j != b
+                    && r.reject.is_none()
+                    && r.inliers as f64 >= cfg.accept.ambiguity_ratio * results[b].inliers as f64
+                    && dist3(p.position, q.position) > cfg.accept.ambiguity_m
+            })
+    });
+    let best = if ambiguous { None } else { best };
     let mut fix = Fix {
         status: String::new(),
         pose: None,
@@ -595,6 +1077,8 @@ pub fn choose(
         None => {
             fix.status = if results.is_empty() {
                 "no_candidates".into()
+            } else if ambiguous {
+                "ambiguous".into()
             } else {
                 // The reason of the candidate that came closest.
                 results
@@ -609,6 +1093,10 @@ pub fn choose(
     }
     fix.candidates = results;
     fix
+}
+
+fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
 /// Views within `radius` (horizontal m) of `p`.
@@ -706,7 +1194,15 @@ impl Localizer {
         mut times: StageTimes,
     ) -> Result<Fix, Error> {
         let s = Instant::now();
-        let cands = retrieve(&self.db, g, top_n, subset);
+        let cands = retrieve_candidates(
+            &self.db,
+            &self.cfg,
+            &f.keypoints,
+            &f.descriptors,
+            g,
+            top_n,
+            subset,
+        )?;
         times.retrieve_ms = s.elapsed().as_secs_f64() * 1e3;
         let mut results = Vec::with_capacity(cands.len());
         for &(view, _) in &cands {
@@ -728,7 +1224,7 @@ impl Localizer {
 
     /// Picks the accepted candidate with the most inliers.
     pub fn choose(&self, results: Vec<CandidateResult>, times: StageTimes) -> Fix {
-        choose(&self.db, &self.frame, results, times)
+        choose(&self.db, &self.cfg, &self.frame, results, times)
     }
 
     /// Matches the query against one view and solves PnP.
@@ -750,6 +1246,8 @@ pub struct PnpSolution {
     pub centre: Vector3<f64>,
     pub r_world_from_cam: Matrix3<f64>,
     pub inliers: usize,
+    /// Indices (into the input points) of the inliers after refinement.
+    pub inlier_idx: Vec<usize>,
     pub cov: Option<Matrix3<f64>>,
 }
 
@@ -893,6 +1391,7 @@ pub fn solve_pnp(
         r_world_from_cam: rcw.transpose(),
         inliers: inliers.len(),
         cov: cov.flatten(),
+        inlier_idx: inliers,
     }))
 }
 

@@ -182,6 +182,46 @@ pub struct MapData {
 }
 
 impl MapData {
+    /// Area-averages the texture to about `res` metres (an integer factor of its resolution; a
+    /// texture already that coarse is kept). Only pixels with alpha count; a block without any
+    /// stays transparent.
+    pub fn coarsen_texture(&mut self, res: f64) {
+        let t = &self.texture;
+        let k = (res / t.res).round() as usize;
+        if k < 2 {
+            return;
+        }
+        let (w, h) = (t.width / k, t.height / k);
+        let mut out = Grid::new(t.x0, t.y0, t.res * k as f64, w.max(1), h.max(1), [0u8; 4]);
+        for r in 0..out.height {
+            for c in 0..out.width {
+                let mut acc = [0u32; 3];
+                let mut n = 0u32;
+                for rr in r * k..((r + 1) * k).min(t.height) {
+                    for cc in c * k..((c + 1) * k).min(t.width) {
+                        let p = t.data[rr * t.width + cc];
+                        if p[3] > 0 {
+                            for i in 0..3 {
+                                acc[i] += u32::from(p[i]);
+                            }
+                            n += 1;
+                        }
+                    }
+                }
+                if n * 2 >= (k * k) as u32 {
+                    let v = |i: usize| ((acc[i] + n / 2) / n) as u8;
+                    out.data[r * out.width + c] = [v(0), v(1), v(2), 255];
+                }
+            }
+        }
+        self.texture = out;
+    }
+
+    /// Ground resolution of the texture (m per pixel).
+    pub fn texture_resolution_m(&self) -> f64 {
+        self.texture.res
+    }
+
     /// ENU extent covered by both terrain and texture.
     pub fn extent(&self) -> (f64, f64, f64, f64) {
         let a = self.terrain.extent();

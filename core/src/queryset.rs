@@ -119,7 +119,7 @@ impl QuerySet {
         images.sort();
         let tp = dir.join("truth.csv");
         let truth = if tp.exists() {
-            read_truth(&tp)?
+            match_truth(&tp, read_truth(&tp)?, &images)?
         } else {
             BTreeMap::new()
         };
@@ -130,6 +130,51 @@ impl QuerySet {
             truth,
         })
     }
+}
+
+/// Keys truth rows by image file name, matching a row by the file name or by its stem
+/// (`IMG_0001` or `IMG_0001.png` for `images/IMG_0001.jpg`). A truth file none of whose rows names
+/// an image is an error, not an evaluation without truth.
+fn match_truth(
+    path: &Path,
+    rows: BTreeMap<String, Truth>,
+    images: &[PathBuf],
+) -> Result<BTreeMap<String, Truth>, Error> {
+    let stem = |s: &str| {
+        Path::new(s)
+            .file_stem()
+            .map(|x| x.to_string_lossy().to_string())
+            .unwrap_or_default()
+    };
+    let mut by_name: BTreeMap<String, String> = BTreeMap::new();
+    for p in images {
+        if let Some(n) = p.file_name().map(|n| n.to_string_lossy().to_string()) {
+            by_name.insert(n.clone(), n.clone());
+            by_name.entry(stem(&n)).or_insert(n);
+        }
+    }
+    let total = rows.len();
+    let mut out = BTreeMap::new();
+    for (k, t) in rows {
+        let hit = by_name.get(&k).or_else(|| by_name.get(&stem(&k)));
+        if let Some(n) = hit {
+            out.insert(n.clone(), t);
+        }
+    }
+    if total > 0 && out.is_empty() && !images.is_empty() {
+        return Err(qerr(
+            path,
+            format!(
+                "none of its {total} rows names an image in images/ (by file name or stem, e.g. {}): check the image column",
+                images
+                    .first()
+                    .and_then(|p| p.file_name())
+                    .map(|n| n.to_string_lossy().to_string())
+                    .unwrap_or_default()
+            ),
+        ));
+    }
+    Ok(out)
 }
 
 fn opt(s: &str) -> Result<Option<f64>, String> {

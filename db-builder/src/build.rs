@@ -55,6 +55,14 @@ pub struct BuildReport {
 /// Loads the map of a config: the synthetic area, or the GDAL rasters cropped to the search area plus
 /// the distance a camera of the grid can see.
 pub fn load_map(cfg: &AreaConfig, cam: &Camera) -> Result<MapData, BuildError> {
+    let mut map = load_map_full(cfg, cam)?;
+    if let Some(r) = cfg.map.ortho_resolution_m {
+        map.coarsen_texture(r);
+    }
+    Ok(map)
+}
+
+fn load_map_full(cfg: &AreaConfig, cam: &Camera) -> Result<MapData, BuildError> {
     if let Some(s) = &cfg.map.synthetic {
         return Ok(generate(&SynthParams {
             seed: s.seed,
@@ -541,6 +549,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 global,
                 keypoints: kps,
                 descriptors: db::encode_descriptors(&f.descriptors, enc)?,
+                coverage: r.valid_fraction() as f32,
             });
         }
         t_feat += t.elapsed().as_secs_f64();
@@ -606,6 +615,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
         views: 0,
         keypoints: 0,
         map_source: map.source.clone(),
+        map_resolution_m: Some(map.texture_resolution_m()),
         overview: Some(db::OverviewInfo {
             min_x: ob.0,
             min_y: ob.1,
@@ -613,6 +623,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
             max_y: ob.3,
         }),
         files: Default::default(),
+        retrieval: Some(cfg.retrieval.clone()),
         checksum: String::new(),
     };
     let manifest = w.finish(manifest, codebook.as_ref())?;

@@ -10,7 +10,7 @@ use sha2::{Digest, Sha256};
 use crate::BuildError;
 
 const MAGIC: &[u8; 4] = b"GLCK";
-const VERSION: u32 = 1;
+const VERSION: u32 = 2;
 
 fn put_u32(b: &mut Vec<u8>, v: usize) {
     b.extend_from_slice(&(v as u32).to_le_bytes());
@@ -40,6 +40,7 @@ pub fn write_chunk(path: &Path, views: &[ViewRecord]) -> Result<(), BuildError> 
         b.extend_from_slice(bytemuck::cast_slice(&v.keypoints));
         put_u32(&mut b, v.descriptors.len());
         b.extend_from_slice(&v.descriptors);
+        b.extend_from_slice(&v.coverage.to_le_bytes());
     }
     let h = Sha256::digest(&b);
     b.extend_from_slice(&h);
@@ -101,6 +102,8 @@ pub fn read_chunk(path: &Path) -> Option<Vec<ViewRecord>> {
         let keypoints: Vec<KeypointRecord> = bytemuck::pod_collect_to_vec(kb);
         let d = r.u32()?;
         let descriptors = r.take(d)?.to_vec();
+        let c = r.take(4)?;
+        let coverage = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
         out.push(ViewRecord {
             pose: Pose {
                 position: [p[0], p[1], p[2]],
@@ -111,6 +114,7 @@ pub fn read_chunk(path: &Path) -> Option<Vec<ViewRecord>> {
             global,
             keypoints,
             descriptors,
+            coverage,
         });
     }
     Some(out)

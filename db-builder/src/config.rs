@@ -21,6 +21,9 @@ pub struct AreaConfig {
     pub features: FeaturesSection,
     #[serde(default)]
     pub render: RenderSection,
+    /// `[retrieval]`: which views may be retrieval candidates (`min_valid_fraction`, `min_keypoints`).
+    #[serde(default)]
+    pub retrieval: geoloc_core::db::RetrievalRule,
     /// Directory of the config file (paths are resolved against it); not read from the file.
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -33,6 +36,10 @@ pub struct MapSection {
     pub ortho: Option<PathBuf>,
     pub dem: Option<PathBuf>,
     pub synthetic: Option<SynthSection>,
+    /// Area-average the orthophoto to this ground resolution (m) after loading, e.g. to see how a
+    /// database from a satellite-grade ortho behaves when only a finer one is at hand.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ortho_resolution_m: Option<f64>,
 }
 
 /// `[map.synthetic]`: the built-in demo area.
@@ -170,7 +177,11 @@ impl AreaConfig {
     pub fn from_file(path: &Path) -> Result<Self, BuildError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| BuildError::Config(format!("cannot read {}: {e}", path.display())))?;
-        let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        // A bare file name has an empty parent, which `absolute` refuses: that is the working directory.
+        let base = match path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
         // Absolute, so that paths recorded in a database stay valid from any working directory.
         let base = std::path::absolute(&base).unwrap_or(base);
         Self::from_str(&text, &base).map_err(|e| match e {
@@ -206,6 +217,20 @@ impl AreaConfig {
                     "[map] needs either both `ortho` and `dem`, or `synthetic`".into(),
                 ))
             }
+        }
+        if let Some(r) = m.ortho_resolution_m {
+            if !(r > 0.0 && r.is_finite()) {
+                return Err(BuildError::Config(format!(
+                    "[map] ortho_resolution_m must be a positive number of metres, not {r}"
+                )));
+            }
+        }
+        let r = &self.retrieval;
+        if !(0.0..=1.0).contains(&r.min_valid_fraction) {
+            return Err(BuildError::Config(format!(
+                "[retrieval] min_valid_fraction must be within 0..1, not {}",
+                r.min_valid_fraction
+            )));
         }
         let g = &self.grid;
         if g.area.is_some() == g.polygon.is_some() {
@@ -374,6 +399,7 @@ pub fn demo_config(local: LocalKind) -> AreaConfig {
                 size_m: 700.0,
                 origin,
             }),
+            ortho_resolution_m: None,
         },
         camera: CameraSection {
             width: 640,
@@ -402,6 +428,7 @@ pub fn demo_config(local: LocalKind) -> AreaConfig {
             ..FeaturesSection::default()
         },
         render: RenderSection { max_range_m: 600.0 },
+        retrieval: Default::default(),
         base_dir: PathBuf::from("."),
     }
 }

@@ -73,6 +73,7 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest, BuildError> {
                 global: d.global_matrix()[i * g..(i + 1) * g].to_vec(),
                 keypoints: d.keypoints(i).to_vec(),
                 descriptors: d.descriptor_bytes(i).to_vec(),
+                coverage: d.coverage(i),
             })?;
         }
     }

@@ -29,6 +29,9 @@ pub struct FlightOptions {
     pub altitude_agl_m: Option<f64>,
     /// Relative altitude swing (0.2 = +-20 %).
     pub altitude_swing: f64,
+    /// Instead of the swing: the altitude moves between these factors of the nominal (e.g.
+    /// `[0.7, 1.5]` for an off-nominal flight).
+    pub altitude_factors: Option<[f64; 2]>,
     pub tilt_min_deg: f64,
     pub tilt_max_deg: f64,
     pub max_roll_deg: f64,
@@ -45,6 +48,7 @@ impl Default for FlightOptions {
             seed: 1,
             altitude_agl_m: None,
             altitude_swing: 0.2,
+            altitude_factors: None,
             tilt_min_deg: 30.0,
             tilt_max_deg: 60.0,
             max_roll_deg: 3.0,
@@ -256,6 +260,13 @@ pub fn simulate_flight(
             "tilts must satisfy 0 < min <= max <= 90".into(),
         ));
     }
+    if let Some([lo, hi]) = opts.altitude_factors {
+        if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
+            return Err(BuildError::Config(format!(
+                "altitude factors must satisfy 0 < low <= high, not {lo}..{hi}"
+            )));
+        }
+    }
     let db_cam = cfg.camera()?;
     let mut flight_cfg = cfg.clone();
     flight_cfg.grid.tilts_deg = vec![opts.tilt_min_deg, opts.tilt_max_deg];
@@ -299,8 +310,11 @@ pub fn simulate_flight(
         let ta = (opts.tilt_max_deg - opts.tilt_min_deg) / 2.0;
         let tilt = tm + ta * (std::f64::consts::TAU * 2.0 * s + ph4).sin();
         let roll = opts.max_roll_deg * (std::f64::consts::TAU * 5.0 * s).sin();
-        let alt =
-            alt0 * (1.0 + opts.altitude_swing * (std::f64::consts::TAU * 1.5 * s + ph2).sin());
+        let wave = (std::f64::consts::TAU * 1.5 * s + ph2).sin();
+        let alt = match opts.altitude_factors {
+            Some([lo, hi]) => alt0 * (lo + (hi - lo) * 0.5 * (1.0 + wave)),
+            None => alt0 * (1.0 + opts.altitude_swing * wave),
+        };
         let ground = map
             .ground_height(x, y, (alt * 0.5).max(5.0))
             .ok_or_else(|| {

@@ -240,13 +240,21 @@ pub struct PoseMsg {
 }
 
 /// Reject reasons carried by [`PoseMsg::reason`], in the order of their codes (code = index + 1).
-pub const REJECT_REASONS: [&str; 6] = [
+/// Codes are never reordered: new reasons are appended.
+pub const REJECT_REASONS: [&str; 13] = [
     "no_candidates",
     "too_few_matches",
     "pnp_failed",
     "too_few_inliers",
     "correction_too_large",
     "rejected",
+    "low_inlier_ratio",
+    "inliers_clustered",
+    "footprint_mismatch",
+    "height_outside_envelope",
+    "tilt_outside_envelope",
+    "uncertain",
+    "ambiguous",
 ];
 
 /// The text of a reason code.

@@ -44,6 +44,7 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
             truth_enu,
             err_3d_m: None,
             err_2d_m: None,
+            truth_rank: None,
         };
     };
     let h = &m.header;
@@ -96,6 +97,7 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
         truth_enu,
         err_3d_m: e3,
         err_2d_m: e2,
+        truth_rank: None,
     }
 }
 

@@ -10,7 +10,7 @@ use geoloc_core::db::Database;
 use geoloc_core::features::{Descriptors, LocalFeatures};
 use geoloc_core::image::RgbImage;
 use geoloc_core::localize::{
-    choose, retrieve, solve_candidate, views_near, CandidateMatcher, Correspondences,
+    choose, retrieve_candidates, solve_candidate, views_near, CandidateMatcher, Correspondences,
     LocalizerConfig, QueryEncoder, QueryPreparer, StageTimes,
 };
 use geoloc_ipc_types::{
@@ -174,7 +174,11 @@ fn take<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static>(
 
 fn capture(mut ctx: Ctx) -> Result<(), StageError> {
     let cam = ctx.db.manifest.camera;
-    let prep = QueryPreparer::new(crate::source::source_camera(&ctx.cfg)?, cam)?;
+    let prep = QueryPreparer::for_database(
+        crate::source::source_camera(&ctx.cfg)?,
+        &ctx.db.manifest,
+        ctx.localizer_config().match_resolution,
+    )?;
     let mut src = crate::source::Source::open(&ctx.cfg)?;
     let (w, h) = (cam.width as usize, cam.height as usize);
     let out: Out<FrameMeta> = Out::open(&ctx.node, &ctx.names.frames, &ctx.attrs, w * h * 3)?;
@@ -401,7 +405,7 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
             let mut meta = *s.user_header();
             stamp_start(&mut meta.header, Stage::Retrieve);
             if meta.header.error == 0 {
-                let Some((_, _, g)) = parse_features(&meta, s.payload()) else {
+                let Some((kp, desc, g)) = parse_features(&meta, s.payload()) else {
                     meta.header.error = ErrorCode::Internal as u32;
                     stamp_end(&mut meta.header, Stage::Retrieve);
                     out.send(meta, &[])?;
@@ -411,12 +415,14 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
                     .filter(|_| ctx.cfg.pipeline.tracking)
                     .map(|(_, p)| views_near(&ctx.db, p, lcfg.prior_radius_m));
                 let mut cands = match near.as_deref() {
-                    Some(v) if !v.is_empty() => retrieve(&ctx.db, &g, top_n, Some(v)),
+                    Some(v) if !v.is_empty() => {
+                        retrieve_candidates(&ctx.db, &lcfg, &kp, &desc, &g, top_n, Some(v))?
+                    }
                     _ => Vec::new(),
                 };
                 meta.from_prior = u32::from(!cands.is_empty());
                 if cands.is_empty() {
-                    cands = retrieve(&ctx.db, &g, top_n, None);
+                    cands = retrieve_candidates(&ctx.db, &lcfg, &kp, &desc, &g, top_n, None)?;
                 }
                 meta.n_candidates = cands.len() as u32;
                 for (k, (v, _)) in cands.iter().enumerate() {
@@ -520,7 +526,7 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
                         results.push(solve_candidate(&ctx.db, &lcfg, &c)?);
                     }
                 }
-                let fix = choose(&ctx.db, &frame, results, StageTimes::default());
+                let fix = choose(&ctx.db, &lcfg, &frame, results, StageTimes::default());
                 if let (true, Some(p), Some(g)) = (fix.status == "ok", fix.pose, fix.geodetic) {
                     msg.ok = 1;
                     msg.lat_deg = g.lat_deg;
