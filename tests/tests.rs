@@ -6,3 +6,4 @@ mod localize;
 mod maps;
 mod models;
 mod pipeline;
+mod trust;

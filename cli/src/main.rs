@@ -125,6 +125,9 @@ enum Cmd {
         /// 0 = the published rule (top-n by global similarity).
         #[arg(long, default_value_t = 40)]
         rerank: usize,
+        /// Keypoints per side in the re-ranking check.
+        #[arg(long, default_value_t = 256)]
+        rerank_keypoints: usize,
         /// Do not search near the previous fix first (every frame bootstraps from the whole database).
         #[arg(long)]
         no_tracking: bool,
@@ -360,6 +363,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
             top_n,
             rerank,
+            rerank_keypoints,
             no_tracking,
             models_dir,
             ransac_px,
@@ -376,6 +380,7 @@ fn run(cli: Cli) -> Result<()> {
             let cfg = LocalizerConfig {
                 top_n: top_n.first().copied().unwrap_or(3),
                 rerank_pool: rerank,
+                rerank_keypoints,
                 ransac_reproj_px: ransac_px,
                 ransac_iterations: ransac_iters,
                 min_inliers,

@@ -505,6 +505,9 @@ pub fn write_outputs(
     if rows[0].iter().any(|r| r.truth_enu.is_some()) {
         plot_altitude(&rows[0], &out.join("altitude.png"))?;
     }
+    if summary.retrieval.frames > 0 {
+        plot_recall(&summary.retrieval, &out.join("retrieval_recall.png"))?;
+    }
     Ok(summary)
 }
 
@@ -633,6 +636,64 @@ fn plot_trajectory(db: &crate::db::Database, rows: &[Row], path: &Path) -> Resul
         Point::new(10, 20),
         Scalar::all(255.0),
     )?;
+    let ok = opencv::imgcodecs::imwrite(path.to_string_lossy().as_ref(), &m, &Vector::new())?;
+    if !ok {
+        return Err(Error::Image(format!("cannot write {}", path.display())));
+    }
+    Ok(())
+}
+
+/// Retrieval recall@k: share of frames whose truth-seeing view is within the first k retrieved.
+fn plot_recall(r: &RetrievalRecall, path: &Path) -> Result<(), Error> {
+    let (w, h, margin) = (600usize, 360usize, 50i32);
+    let blank = RgbImage {
+        width: w,
+        height: h,
+        data: vec![255; w * h * 3],
+    };
+    let mut m = to_mat(&blank)?;
+    let (w, h) = (w as i32, h as i32);
+    let kmax = RECALL_KS.iter().copied().max().unwrap_or(50) as f64;
+    let p = |k: f64, y: f64| {
+        Point::new(
+            margin + ((k / kmax) * (w - 2 * margin) as f64) as i32,
+            h - margin - (y * (h - 2 * margin) as f64) as i32,
+        )
+    };
+    let black = Scalar::all(0.0);
+    imgproc::line(&mut m, p(0.0, 0.0), p(kmax, 0.0), black, 1, imgproc::LINE_8, 0)?;
+    imgproc::line(&mut m, p(0.0, 0.0), p(0.0, 1.0), black, 1, imgproc::LINE_8, 0)?;
+    let pts: Vector<Point> = r.recall_at.iter().map(|(&k, &v)| p(k as f64, v)).collect();
+    let mut poly = Vector::<Vector<Point>>::new();
+    poly.push(pts.clone());
+    imgproc::polylines(
+        &mut m,
+        &poly,
+        false,
+        Scalar::new(200.0, 80.0, 0.0, 0.0),
+        2,
+        imgproc::LINE_AA,
+        0,
+    )?;
+    for (&k, &v) in &r.recall_at {
+        imgproc::circle(&mut m, p(k as f64, v), 3, black, -1, imgproc::LINE_AA, 0)?;
+        text(
+            &mut m,
+            &format!("{k}: {:.0}%", v * 100.0),
+            p(k as f64, v) + Point::new(4, -6),
+            Scalar::new(120.0, 40.0, 0.0, 0.0),
+        )?;
+    }
+    text(
+        &mut m,
+        &format!(
+            "retrieval recall@k: a view the truth camera sees in the top k ({} frames)",
+            r.frames
+        ),
+        Point::new(10, 20),
+        black,
+    )?;
+    text(&mut m, "k", p(kmax, 0.0) + Point::new(-10, 25), black)?;
     let ok = opencv::imgcodecs::imwrite(path.to_string_lossy().as_ref(), &m, &Vector::new())?;
     if !ok {
         return Err(Error::Image(format!("cannot write {}", path.display())));

@@ -1,0 +1,298 @@
+//! Trusting the right poses: views that see no map never take a place in retrieval, off-nominal
+//! flights at the published 10 m spacing give no false accepts, real photos (Caliterra) localize
+//! against a satellite-grade ortho, and user input that real data has (negative longitudes, truth
+//! rows without an extension) is understood.
+
+use std::path::Path;
+
+use geoloc_core::db::Database;
+use geoloc_core::localize::retrieve;
+use geoloc_tests::*;
+
+/// A synthetic area whose search grid reaches past the map's edge: the outer views, tilted outwards,
+/// see little or no map.
+fn edge_config() -> String {
+    let (lat, lon): (f64, f64) = (47.3769, 8.5417);
+    let dlat = 95.0 / 111_195.0;
+    let dlon = 95.0 / (111_195.0 * lat.to_radians().cos());
+    format!(
+        r#"
+[map]
+synthetic = {{ seed = 3, size_m = 200.0 }}
+
+[camera]
+width = 320
+height = 240
+hfov_deg = 80.0
+
+[grid]
+area = {{ min_lat = {}, min_lon = {}, max_lat = {}, max_lon = {} }}
+altitudes_agl_m = [60.0]
+tilts_deg = [50.0]
+heading_step_deg = 90.0
+spacing_m = 45.0
+
+[features]
+local = "sift"
+
+[render]
+max_range_m = 300.0
+"#,
+        lat - dlat,
+        lon - dlon,
+        lat + dlat,
+        lon + dlon
+    )
+}
+
+fn run_ok(args: &[&str]) -> String {
+    let o = geoloc(args);
+    assert!(
+        o.status.success(),
+        "geoloc {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).to_string()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf8 path")
+}
+
+#[test]
+fn views_that_see_no_map_are_left_out_of_retrieval() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let cfg = write_config(tmp.path(), &edge_config());
+    let db_dir = tmp.path().join("edge.db");
+    let out = run_ok(&["build-db", "--config", s(&cfg), "--out", s(&db_dir)]);
+    assert!(out.contains("views left out"), "build-db reports: {out}");
+    let db = Database::open(&db_dir).expect("open");
+    let rule = db.retrieval_rule();
+    let g = db.manifest.features.global_dim;
+    let excluded: Vec<usize> = (0..db.len()).filter(|&i| !db.is_retrievable(i)).collect();
+    assert!(
+        !excluded.is_empty() && excluded.len() < db.len() / 2,
+        "the map edge leaves some views out, not most: {} of {}",
+        excluded.len(),
+        db.len()
+    );
+    assert_eq!(
+        db.manifest.retrieval.as_ref().map(|r| r.excluded_views),
+        Some(excluded.len()),
+        "the manifest counts the same views"
+    );
+    for &i in &excluded {
+        let norm2: f32 = db.global_matrix()[i * g..(i + 1) * g]
+            .iter()
+            .map(|x| x * x)
+            .sum();
+        assert!(
+            f64::from(db.coverage(i)) < rule.min_valid_fraction
+                || db.keypoints(i).len() < rule.min_keypoints
+                || norm2 < 0.25,
+            "view {i} was left out without a reason"
+        );
+    }
+    // Every real view as a query: the whole ranked list never holds an excluded view, and the
+    // view itself comes first.
+    for q in (0..db.len()).filter(|&i| db.is_retrievable(i)).step_by(3) {
+        let query = db.global_matrix()[q * g..(q + 1) * g].to_vec();
+        let ranked = retrieve(&db, &query, db.len(), None);
+        assert_eq!(ranked.len(), db.len() - excluded.len());
+        assert_eq!(ranked[0].0, q, "a view retrieves itself first");
+        assert!(
+            ranked.windows(2).all(|w| w[0].1 >= w[1].1),
+            "ranked by similarity"
+        );
+        assert!(ranked.iter().all(|(v, _)| db.is_retrievable(*v)));
+    }
+    let info = run_ok(&["db-info", s(&db_dir), "--json"]);
+    let v: serde_json::Value = serde_json::from_str(&info).expect("json");
+    assert_eq!(v["excluded_views"].as_u64(), Some(excluded.len() as u64));
+}
+
+/// Localizes a query set and returns summary.json.
+fn localize_summary(db: &Path, queries: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "localize",
+        "--db",
+        s(db),
+        "--queries",
+        s(queries),
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    let stdout = run_ok(&args);
+    eprintln!("{stdout}");
+    serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary"))
+        .expect("json")
+}
+
+fn count(v: &serde_json::Value, k: &str) -> u64 {
+    v[k].as_u64()
+        .unwrap_or_else(|| panic!("summary lacks {k}: {v}"))
+}
+
+/// A synthetic area at the published 10 m spacing, flown off-nominal (altitude 0.7-1.5x the
+/// database's, tilt +-20 deg about it): no fix more than 10 m off, and most frames within 5 m.
+#[test]
+fn off_nominal_flight_at_10m_spacing_has_no_false_accepts() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let text = small_synthetic_config("sift", "")
+        .replace("spacing_m = 30.0", "spacing_m = 10.0")
+        .replace("heading_step_deg = 90.0", "heading_step_deg = 45.0");
+    let cfg = write_config(tmp.path(), &text);
+    let db = tmp.path().join("db");
+    run_ok(&["build-db", "--config", s(&cfg), "--out", s(&db)]);
+    let q = tmp.path().join("flight");
+    run_ok(&[
+        "simulate-flight",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&q),
+        "--frames",
+        "16",
+        "--seed",
+        "5",
+        "--off-nominal",
+    ]);
+    // The flight really is off-nominal: heights above the map's ground from 0.7x to 1.5x of 60 m.
+    let truth = std::fs::read_to_string(q.join("truth.csv")).expect("truth");
+    let tilts: Vec<f64> = truth
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(5)?.parse().ok())
+        .collect();
+    let (tmin, tmax) = tilts
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), &t| (a.min(t), b.max(t)));
+    assert!(tmin < 40.0 && tmax > 60.0, "tilts {tmin}..{tmax}");
+    let v = localize_summary(&db, &q, &tmp.path().join("out"), &["--top-n", "3"]);
+    assert_eq!(count(&v, "false_accepts"), 0, "no fix > 10 m off: {v}");
+    let correct = count(&v, "correct_accepts");
+    assert!(correct >= 14, "at least 14 of 16 within 5 m: {correct}");
+    assert_eq!(
+        correct + count(&v, "marginal_accepts") + count(&v, "rejected"),
+        16,
+        "every frame is classified once"
+    );
+}
+
+/// Real drone photos against a map made hard the way real maps are: the ortho averaged to 0.5 m,
+/// the grid to the map's edge, the database at 70 m while the photos are 36-54 m above ground
+/// (`perf/areas/caliterra-hard.toml`). Measured 15/15 within 5 m at top-3 with no false accept
+/// (the published rule: 8/15); this fails below 14/15 or on any false accept.
+#[test]
+fn caliterra_real_photos_localize_against_a_coarse_map() {
+    let shared = shared().expect("../shared (with data/caliterra) must lie beside the repository");
+    let cal = shared.join("data/caliterra");
+    assert!(cal.join("queries/truth.csv").is_file(), "{}", cal.display());
+    let tmp = tempfile::tempdir().expect("tmp");
+    let cfg = repo_root().join("perf/areas/caliterra-hard.toml");
+    let db = tmp.path().join("cal.db");
+    run_ok(&["build-db", "--config", s(&cfg), "--out", s(&db)]);
+    let v = localize_summary(
+        &db,
+        &cal.join("queries"),
+        &tmp.path().join("out"),
+        &["--top-n", "3", "--models-dir", s(&shared.join("models"))],
+    );
+    assert_eq!(count(&v, "false_accepts"), 0, "{v}");
+    let correct = count(&v, "correct_accepts");
+    assert!(correct >= 14, "real photos within 5 m: {correct}/15");
+    let rmse = v["rmse_3d_m"].as_f64().expect("rmse");
+    assert!(rmse <= 2.0, "3D RMSE {rmse} m");
+    // Retrieval diagnostics exist and say where the truth's view ranked.
+    let r = &v["retrieval"];
+    assert_eq!(r["frames"].as_u64(), Some(15), "{r}");
+    assert!(
+        r["recall_at"]["50"].as_f64().expect("recall@50")
+            >= r["recall_at"]["1"].as_f64().expect("recall@1")
+    );
+}
+
+/// Negative coordinates are values, not flags, and a truth.csv naming images without their
+/// extension still matches them (or says clearly that nothing matched).
+#[test]
+fn negative_longitudes_and_truth_rows_by_stem() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let text = small_synthetic_config("sift", "").replace(
+        "synthetic = { seed = 3, size_m = 400.0 }",
+        "synthetic = { seed = 3, size_m = 400.0, origin = [30.1711, -98.0896] }",
+    );
+    // The area must sit about the new origin: rebuild it from the same half-size.
+    let dlat = 31.0 / 111_195.0;
+    let dlon = 31.0 / (111_195.0 * 30.1711f64.to_radians().cos());
+    let area = format!(
+        "area = {{ min_lat = {}, min_lon = {}, max_lat = {}, max_lon = {} }}",
+        30.1711 - dlat,
+        -98.0896 - dlon,
+        30.1711 + dlat,
+        -98.0896 + dlon
+    );
+    let text: String = text
+        .lines()
+        .map(|l| {
+            if l.starts_with("area =") {
+                area.as_str()
+            } else {
+                l
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let cfg = write_config(tmp.path(), &text);
+    let prefix = tmp.path().join("view");
+    run_ok(&[
+        "render",
+        "--config",
+        s(&cfg),
+        "--lat",
+        "30.1711",
+        "--lon",
+        "-98.0896",
+        "--heading",
+        "-30",
+        "--out",
+        s(&prefix),
+    ]);
+    assert!(tmp.path().join("view.png").is_file());
+
+    // Truth by stem: a flight whose truth.csv names `frame_0000` for `frame_0000.jpg`.
+    let db = tmp.path().join("db");
+    run_ok(&["build-db", "--config", s(&cfg), "--out", s(&db)]);
+    let q = tmp.path().join("flight");
+    run_ok(&[
+        "simulate-flight",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&q),
+        "--frames",
+        "3",
+    ]);
+    let t = std::fs::read_to_string(q.join("truth.csv")).expect("truth");
+    std::fs::write(q.join("truth.csv"), t.replace(".jpg,", ",")).expect("write");
+    let v = localize_summary(&db, &q, &tmp.path().join("out"), &[]);
+    assert_eq!(v["with_truth"].as_u64(), Some(3), "{v}");
+    // Rows that name no image at all are an error that says so.
+    std::fs::write(
+        q.join("truth.csv"),
+        "image,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg\nIMG_9999,30.17,-98.08,400,0,90,0\n",
+    )
+    .expect("write");
+    let o = geoloc(&[
+        "localize",
+        "--db",
+        s(&db),
+        "--queries",
+        s(&q),
+        "--out",
+        s(&tmp.path().join("out2")),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("names an image"), "{err}");
+}
