@@ -661,8 +661,24 @@ fn plot_recall(r: &RetrievalRecall, path: &Path) -> Result<(), Error> {
         )
     };
     let black = Scalar::all(0.0);
-    imgproc::line(&mut m, p(0.0, 0.0), p(kmax, 0.0), black, 1, imgproc::LINE_8, 0)?;
-    imgproc::line(&mut m, p(0.0, 0.0), p(0.0, 1.0), black, 1, imgproc::LINE_8, 0)?;
+    imgproc::line(
+        &mut m,
+        p(0.0, 0.0),
+        p(kmax, 0.0),
+        black,
+        1,
+        imgproc::LINE_8,
+        0,
+    )?;
+    imgproc::line(
+        &mut m,
+        p(0.0, 0.0),
+        p(0.0, 1.0),
+        black,
+        1,
+        imgproc::LINE_8,
+        0,
+    )?;
     let pts: Vector<Point> = r.recall_at.iter().map(|(&k, &v)| p(k as f64, v)).collect();
     let mut poly = Vector::<Vector<Point>>::new();
     poly.push(pts.clone());
