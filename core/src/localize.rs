@@ -316,7 +316,7 @@ pub fn rerank(
         .collect::<Result<_, _>>()?;
     tier1.sort_by(|a, b| b.2.len().cmp(&a.2.len()).then(b.1.total_cmp(&a.1)));
     // Tier 2 (the views with most mutual matches): RANSAC PnP inliers on their 3D points.
-    let verify = (3 * keep).max(10).min(tier1.len());
+    let verify = (keep + 3).min(tier1.len());
     let mut scored: Vec<(usize, f32, usize, usize)> = tier1[..verify]
         .par_iter()
         .map(|(view, sim, p3, p2)| -> Result<_, Error> {
@@ -369,7 +369,7 @@ fn ransac_inliers(
         px as f32,
         0.99,
         &mut inl,
-        calib3d::SOLVEPNP_EPNP,
+        calib3d::SOLVEPNP_AP3P,
     )?;
     Ok(if ok { inl.rows().max(0) as usize } else { 0 })
 }
@@ -403,36 +403,42 @@ fn mutual_nn(
     if *dim != *db_ || m == 0 || n == 0 {
         return Ok(Vec::new());
     }
-    let ma = nalgebra::DMatrix::from_row_slice(m, *dim, da);
-    let mb = nalgebra::DMatrix::from_row_slice(n, *dim, dbb);
-    let dots = &ma * mb.transpose();
-    let na: Vec<f32> = ma.row_iter().map(|r| r.norm_squared()).collect();
-    let nb: Vec<f32> = mb.row_iter().map(|r| r.norm_squared()).collect();
-    let d = |i: usize, j: usize| na[i] + nb[j] - 2.0 * dots[(i, j)];
+    // ndarray's dot is matrixmultiply's blocked SGEMM (nalgebra's dynamic product is not blocked).
+    let (Ok(ma), Ok(mb)) = (
+        ndarray::ArrayView2::from_shape((m, *dim), da),
+        ndarray::ArrayView2::from_shape((n, *dim), dbb),
+    ) else {
+        return Ok(Vec::new());
+    };
+    // n x m, row j = view descriptor j against every query row (contiguous).
+    let dots = mb.dot(&ma.t());
+    let na: Vec<f32> = ma.rows().into_iter().map(|r| r.dot(&r)).collect();
+    let nb: Vec<f32> = mb.rows().into_iter().map(|r| r.dot(&r)).collect();
     let r2 = ratio * ratio;
+    // Walk `dots` row by row (view descriptor j), keeping each query row's best two and each view
+    // descriptor's best query row.
+    let (mut b1, mut b2, mut bj) = (vec![f32::MAX; m], vec![f32::MAX; m], vec![0usize; m]);
     let mut best_b = vec![(f32::MAX, 0usize); n];
-    let mut fwd = Vec::with_capacity(m);
-    for i in 0..m {
-        let (mut b1, mut b2, mut bj) = (f32::MAX, f32::MAX, 0);
-        for j in 0..n {
-            let x = d(i, j);
-            if x < b1 {
-                b2 = b1;
-                b1 = x;
-                bj = j;
-            } else if x < b2 {
-                b2 = x;
+    for (j, col) in dots.rows().into_iter().enumerate() {
+        for (i, &dot) in col.iter().enumerate() {
+            let x = na[i] + nb[j] - 2.0 * dot;
+            if x < b1[i] {
+                b2[i] = b1[i];
+                b1[i] = x;
+                bj[i] = j;
+            } else if x < b2[i] {
+                b2[i] = x;
             }
             if x < best_b[j].0 {
                 best_b[j] = (x, i);
             }
         }
-        fwd.push((bj, b1, b2));
     }
+    let fwd: Vec<(usize, f32, f32)> = (0..m).map(|i| (bj[i], b1[i], b2[i])).collect();
     Ok(fwd
         .iter()
         .enumerate()
-        .filter(|(i, (j, b1, b2))| best_b[*j].1 == *i && *b1 <= r2 * *b2)
+        .filter(|(i, (j, b1, b2))| best_b[*j].1 == *i && *b1 < r2 * *b2)
         .map(|(i, (j, _, _))| (i, *j))
         .collect())
 }
@@ -556,7 +562,7 @@ impl Default for Acceptance {
             min_inlier_ratio: 0.2,
             min_inlier_spread: 0.03,
             min_footprint_overlap: 0.15,
-            height_factor: [0.4, 2.5],
+            height_factor: [0.25, 3.0],
             max_tilt_below_db_deg: 30.0,
             max_sigma_h_m: 5.0,
             ambiguity_m: 10.0,
@@ -1398,6 +1404,43 @@ pub fn solve_pnp(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fast_mutual_nn_equals_the_reference_matcher() {
+        let mut s = 99u64;
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 10_000) as f32 / 10_000.0 - 0.5
+        };
+        let dim = 16;
+        let a: Vec<f32> = (0..120 * dim).map(|_| rnd()).collect();
+        // b holds noisy copies of the first 60 rows of a, then unrelated rows.
+        let mut b: Vec<f32> = a[..60 * dim].iter().map(|x| x + 0.05 * rnd()).collect();
+        b.extend((0..40 * dim).map(|_| rnd()));
+        let (da, db) = (
+            features::Descriptors::Float { dim, data: a },
+            features::Descriptors::Float { dim, data: b },
+        );
+        let fast = mutual_nn(&da, &db, 0.9).expect("fast");
+        let empty: [[f32; 2]; 0] = [];
+        let side = |d| MatchSide {
+            keypoints: &empty,
+            descriptors: d,
+            width: 0,
+            height: 0,
+        };
+        let reference = crate::matcher::NearestNeighbourMatcher { ratio: 0.9 }
+            .match_pair(side(&da), side(&db))
+            .expect("reference");
+        assert_eq!(fast, reference);
+        assert!(
+            fast.len() >= 50 && fast.iter().filter(|(i, j)| i == j).count() >= 50,
+            "the noisy copies match back: {} pairs",
+            fast.len()
+        );
+    }
 
     #[test]
     fn pnp_recovers_a_known_pose_with_outliers() {

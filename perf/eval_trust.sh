@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+#! Accept/reject evaluation on data the system was not tuned to: Caliterra real photos (easy and hard
+#! map) and an off-nominal simulated flight over Autzen at the published 10 m density; each set under
+#! the default (geometric rule, re-ranking, resolution matching), ablations, and the published rule.
+# Usage: perf/eval_trust.sh [WORK_DIR] [SHARED_DIR]   (release build of geoloc first)
+# Prints one table row per run (correct <= 5 m, 5-10 m, false accepts > 10 m, rejected, RMSE, latency).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+W="${1:-/tmp/geoloc-eval}"
+SHARED="$(cd "${2:-../shared}" && pwd)"
+G="$PWD/target/release/geoloc"
+M="--models-dir $SHARED/models"
+mkdir -p "$W"
+[ -x "$G" ] || { echo "build first: cargo build --release" >&2; exit 2; }
+
+build() { # config db
+  [ -d "$2" ] || (cd perf/areas && "$G" build-db --config "$1" --out "$2" | tail -2)
+}
+build caliterra.toml "$W/cal.db"
+build caliterra-hard.toml "$W/calh.db"
+build autzen-10m.toml "$W/autzen10.db"
+[ -d "$W/autzen-off" ] || (cd perf/areas && "$G" simulate-flight --config autzen-10m.toml --off-nominal \
+  --frames 48 --seed 7 --out "$W/autzen-off")
+
+run() { # name db queries args...
+  local name=$1 db=$2 q=$3; shift 3
+  "$G" localize --db "$db" --queries "$q" --out "$W/out-$name" --top-n 3 $M "$@" >/dev/null
+  python3 - "$W/out-$name/summary.json" "$name" "$*" <<'EOF'
+import json, sys
+s = json.load(open(sys.argv[1]))
+f = lambda v: "-" if v is None else f"{v:.2f}"
+print(f"| {sys.argv[2]} | `{sys.argv[3] or 'default'}` | {s['correct_accepts']} | {s['marginal_accepts']} | "
+      f"**{s['false_accepts']}** | {s['rejected']} | {s['queries']} | {f(s['rmse_3d_m'])} | "
+      f"{s['retrieval']['recall_at'].get('3', 0)*100:.0f} % | {s['mean_latency_ms']:.0f} ms |")
+EOF
+}
+CQ="$SHARED/data/caliterra/queries"
+echo "| set | options | <= 5 m | 5-10 m | false > 10 m | rejected | frames | RMSE 3D | retrieval@3 | latency |"
+echo "|---|---|---|---|---|---|---|---|---|---|"
+for set in "caliterra:$W/cal.db:$CQ" "caliterra-hard:$W/calh.db:$CQ" "autzen-off-nominal:$W/autzen10.db:$W/autzen-off"; do
+  IFS=: read -r name db q <<<"$set"
+  run "$name" "$db" "$q"
+  run "$name" "$db" "$q" --rerank 0
+  run "$name" "$db" "$q" --no-resolution-match
+  run "$name" "$db" "$q" --acceptance published --rerank 0 --no-resolution-match
+done
