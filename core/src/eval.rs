@@ -645,7 +645,7 @@ fn plot_trajectory(db: &crate::db::Database, rows: &[Row], path: &Path) -> Resul
 
 /// Retrieval recall@k: share of frames whose truth-seeing view is within the first k retrieved.
 fn plot_recall(r: &RetrievalRecall, path: &Path) -> Result<(), Error> {
-    let (w, h, margin) = (600usize, 360usize, 50i32);
+    let (w, h, margin) = (720usize, 380usize, 60i32);
     let blank = RgbImage {
         width: w,
         height: h,
@@ -661,27 +661,33 @@ fn plot_recall(r: &RetrievalRecall, path: &Path) -> Result<(), Error> {
         )
     };
     let black = Scalar::all(0.0);
-    imgproc::line(
-        &mut m,
-        p(0.0, 0.0),
-        p(kmax, 0.0),
-        black,
-        1,
-        imgproc::LINE_8,
-        0,
-    )?;
-    imgproc::line(
-        &mut m,
-        p(0.0, 0.0),
-        p(0.0, 1.0),
-        black,
-        1,
-        imgproc::LINE_8,
-        0,
-    )?;
+    let put = |m: &mut Mat, s: &str, at: Point| {
+        imgproc::put_text(
+            m,
+            s,
+            at,
+            imgproc::FONT_HERSHEY_SIMPLEX,
+            0.42,
+            black,
+            1,
+            imgproc::LINE_AA,
+            false,
+        )
+    };
+    for (a, b) in [((0.0, 0.0), (kmax, 0.0)), ((0.0, 0.0), (0.0, 1.0))] {
+        imgproc::line(
+            &mut m,
+            p(a.0, a.1),
+            p(b.0, b.1),
+            black,
+            1,
+            imgproc::LINE_8,
+            0,
+        )?;
+    }
     let pts: Vector<Point> = r.recall_at.iter().map(|(&k, &v)| p(k as f64, v)).collect();
     let mut poly = Vector::<Vector<Point>>::new();
-    poly.push(pts.clone());
+    poly.push(pts);
     imgproc::polylines(
         &mut m,
         &poly,
@@ -691,25 +697,37 @@ fn plot_recall(r: &RetrievalRecall, path: &Path) -> Result<(), Error> {
         imgproc::LINE_AA,
         0,
     )?;
-    for (&k, &v) in &r.recall_at {
-        imgproc::circle(&mut m, p(k as f64, v), 3, black, -1, imgproc::LINE_AA, 0)?;
-        text(
+    for (n, (&k, &v)) in r.recall_at.iter().enumerate() {
+        let at = p(k as f64, v);
+        imgproc::circle(&mut m, at, 3, black, -1, imgproc::LINE_AA, 0)?;
+        // Labels alternate above and below the curve so that close points stay readable.
+        let dy = if n % 2 == 0 { -10 } else { 18 };
+        put(
             &mut m,
-            &format!("{k}: {:.0}%", v * 100.0),
-            p(k as f64, v) + Point::new(4, -6),
-            Scalar::new(120.0, 40.0, 0.0, 0.0),
+            &format!("{:.0}%", v * 100.0),
+            at + Point::new(-12, dy),
+        )?;
+        put(
+            &mut m,
+            &k.to_string(),
+            p(k as f64, 0.0) + Point::new(-6, 18),
         )?;
     }
-    text(
+    put(&mut m, "100%", p(0.0, 1.0) + Point::new(-45, 4))?;
+    put(&mut m, "0%", p(0.0, 0.0) + Point::new(-30, 4))?;
+    put(
+        &mut m,
+        "k (retrieved views)",
+        p(kmax, 0.0) + Point::new(-120, 36),
+    )?;
+    put(
         &mut m,
         &format!(
-            "retrieval recall@k: a view the truth camera sees in the top k ({} frames)",
+            "retrieval recall@k: share of {} frames with a view the truth camera sees in the top k",
             r.frames
         ),
-        Point::new(10, 20),
-        black,
+        Point::new(10, 22),
     )?;
-    text(&mut m, "k", p(kmax, 0.0) + Point::new(-10, 25), black)?;
     let ok = opencv::imgcodecs::imwrite(path.to_string_lossy().as_ref(), &m, &Vector::new())?;
     if !ok {
         return Err(Error::Image(format!("cannot write {}", path.display())));

@@ -54,9 +54,23 @@ pub struct PipelineSection {
     /// Search near the last fix first.
     #[serde(default)]
     pub tracking: bool,
+    /// Acceptance rule: `geometric` (default) or `published` (see `geoloc localize --help`).
+    #[serde(default = "default_acceptance")]
+    pub acceptance: String,
+    /// Retrieved views re-ranked by the cheap geometric check before matching (0 = off).
+    #[serde(default = "default_rerank")]
+    pub rerank: usize,
     /// Wake-ups: `event` (block on iceoryx2 events) or `poll` (busy polling, lowest latency).
     #[serde(default = "default_wakeup")]
     pub wakeup: String,
+}
+
+fn default_acceptance() -> String {
+    "geometric".into()
+}
+
+fn default_rerank() -> usize {
+    geoloc_core::localize::LocalizerConfig::default().rerank_pool
 }
 
 fn default_source_kind() -> String {
@@ -209,6 +223,12 @@ impl PipelineConfig {
             return Err(format!(
                 "[pipeline] source_kind must be dir, video or v4l2, not '{}'",
                 p.source_kind
+            ));
+        }
+        if p.acceptance != "geometric" && p.acceptance != "published" {
+            return Err(format!(
+                "[pipeline] acceptance must be geometric or published, not '{}'",
+                p.acceptance
             ));
         }
         if p.wakeup != "event" && p.wakeup != "poll" {

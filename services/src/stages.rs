@@ -101,6 +101,8 @@ impl Ctx {
     fn localizer_config(&self) -> LocalizerConfig {
         LocalizerConfig {
             top_n: self.cfg.pipeline.top_n,
+            acceptance: self.cfg.pipeline.acceptance.clone(),
+            rerank_pool: self.cfg.pipeline.rerank,
             models_dir: self
                 .cfg
                 .pipeline
