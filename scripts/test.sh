@@ -8,4 +8,6 @@ cargo fmt --all -- --check
 cargo clippy --workspace --all-targets -- -D warnings
 # The end-to-end tests run the geoloc binary, so build it first.
 cargo build --workspace
-cargo test --workspace
+# One test at a time: the pipeline tests time stages (hang detection, frame timeouts) and must not
+# share the 2 cores with a database build of another test.
+cargo test --workspace -- --test-threads 1
