@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 #! Accept/reject evaluation on data the system was not tuned to: Caliterra real photos (easy and hard
-#! map) and an off-nominal simulated flight over Autzen at the published 10 m density; each set under
+#! map), an off-nominal simulated flight over Autzen at the published 10 m density and a lower, steeper
+#! one against the published harder set-up; each set under
 #! the default (geometric rule, re-ranking, resolution matching), ablations, and the published rule.
 # Usage: perf/eval_trust.sh [WORK_DIR] [SHARED_DIR]   (release build of geoloc first)
 # Prints one table row per run (correct <= 5 m, 5-10 m, false accepts > 10 m, rejected, RMSE, latency).
@@ -19,6 +20,9 @@ build() { # config db
 build caliterra.toml "$W/cal.db"
 build caliterra-hard.toml "$W/calh.db"
 build autzen-10m.toml "$W/autzen10.db"
+build autzen-low.toml "$W/autzenlow.db"
+[ -d "$W/autzen-low-flight" ] || (cd perf/areas && "$G" simulate-flight --config autzen-low.toml --altitude 40 \
+  --altitude-swing 0.55 --tilt-min 33 --tilt-max 60 --frames 40 --seed 3 --out "$W/autzen-low-flight")
 [ -d "$W/autzen-off" ] || (cd perf/areas && "$G" simulate-flight --config autzen-10m.toml --off-nominal \
   --frames 48 --seed 7 --out "$W/autzen-off")
 
@@ -37,7 +41,8 @@ EOF
 CQ="$SHARED/data/caliterra/queries"
 echo "| set | options | <= 5 m | 5-10 m | false > 10 m | rejected | frames | RMSE 3D | retrieval@3 | latency |"
 echo "|---|---|---|---|---|---|---|---|---|---|"
-for set in "caliterra:$W/cal.db:$CQ" "caliterra-hard:$W/calh.db:$CQ" "autzen-off-nominal:$W/autzen10.db:$W/autzen-off"; do
+for set in "caliterra:$W/cal.db:$CQ" "caliterra-hard:$W/calh.db:$CQ" \
+  "autzen-off-nominal:$W/autzen10.db:$W/autzen-off" "autzen-low-steep:$W/autzenlow.db:$W/autzen-low-flight"; do
   IFS=: read -r name db q <<<"$set"
   run "$name" "$db" "$q"
   run "$name" "$db" "$q" --rerank 0

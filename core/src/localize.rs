@@ -562,7 +562,7 @@ impl Default for Acceptance {
             min_inlier_ratio: 0.2,
             min_inlier_spread: 0.03,
             min_footprint_overlap: 0.15,
-            height_factor: [0.25, 3.0],
+            height_factor: [0.1, 4.0],
             max_tilt_below_db_deg: 30.0,
             max_sigma_h_m: 5.0,
             ambiguity_m: 10.0,
