@@ -46,13 +46,25 @@ pub fn geoloc(args: &[&str]) -> Output {
 
 /// A small synthetic area config (a 60 m square search area, 3 x 3 positions, 4 headings).
 pub fn small_synthetic_config(local: &str, extra: &str) -> String {
-    let (lat, lon): (f64, f64) = (47.3769, 8.5417);
-    let dlat = 31.0 / 111_195.0;
-    let dlon = 31.0 / (111_195.0 * lat.to_radians().cos());
+    synthetic_config(local, (47.3769, 8.5417), 31.0, 400.0, extra)
+}
+
+/// A synthetic area config: a map of `map_size_m` about `origin` (lat, lon), a search area of
+/// +-`half_m`, 320x240 camera at 60 m AGL, 50 deg tilt, 4 headings, 30 m spacing.
+pub fn synthetic_config(
+    local: &str,
+    origin: (f64, f64),
+    half_m: f64,
+    map_size_m: f64,
+    extra: &str,
+) -> String {
+    let (lat, lon) = origin;
+    let dlat = half_m / 111_195.0;
+    let dlon = half_m / (111_195.0 * lat.to_radians().cos());
     format!(
         r#"
 [map]
-synthetic = {{ seed = 3, size_m = 400.0 }}
+synthetic = {{ seed = 3, size_m = {map_size_m:.1}, origin = [{lat}, {lon}] }}
 
 [camera]
 width = 320

@@ -12,37 +12,24 @@ use geoloc_tests::*;
 /// A synthetic area whose search grid reaches past the map's edge: the outer views, tilted outwards,
 /// see little or no map.
 fn edge_config() -> String {
-    let (lat, lon): (f64, f64) = (47.3769, 8.5417);
-    let dlat = 95.0 / 111_195.0;
-    let dlon = 95.0 / (111_195.0 * lat.to_radians().cos());
-    format!(
-        r#"
-[map]
-synthetic = {{ seed = 3, size_m = 200.0 }}
+    synthetic_config("sift", (47.3769, 8.5417), 95.0, 200.0, "")
+        .replace("spacing_m = 30.0", "spacing_m = 45.0")
+}
 
-[camera]
-width = 320
-height = 240
-hfov_deg = 80.0
-
-[grid]
-area = {{ min_lat = {}, min_lon = {}, max_lat = {}, max_lon = {} }}
-altitudes_agl_m = [60.0]
-tilts_deg = [50.0]
-heading_step_deg = 90.0
-spacing_m = 45.0
-
-[features]
-local = "sift"
-
-[render]
-max_range_m = 300.0
-"#,
-        lat - dlat,
-        lon - dlon,
-        lat + dlat,
-        lon + dlon
-    )
+/// Simulates a flight over an area config.
+fn simulate(cfg: &Path, out: &Path, frames: usize, extra: &[&str]) {
+    let frames = frames.to_string();
+    let mut args = vec![
+        "simulate-flight",
+        "--config",
+        s(cfg),
+        "--out",
+        s(out),
+        "--frames",
+        frames.as_str(),
+    ];
+    args.extend_from_slice(extra);
+    run_ok(&args);
 }
 
 fn run_ok(args: &[&str]) -> String {
@@ -146,18 +133,7 @@ fn off_nominal_flight_at_10m_spacing_has_no_false_accepts() {
     let db = tmp.path().join("db");
     run_ok(&["build-db", "--config", s(&cfg), "--out", s(&db)]);
     let q = tmp.path().join("flight");
-    run_ok(&[
-        "simulate-flight",
-        "--config",
-        s(&cfg),
-        "--out",
-        s(&q),
-        "--frames",
-        "16",
-        "--seed",
-        "5",
-        "--off-nominal",
-    ]);
+    simulate(&cfg, &q, 16, &["--seed", "5", "--off-nominal"]);
     // The flight really is off-nominal: heights above the map's ground from 0.7x to 1.5x of 60 m.
     let truth = std::fs::read_to_string(q.join("truth.csv")).expect("truth");
     let tilts: Vec<f64> = truth
@@ -218,31 +194,7 @@ fn caliterra_real_photos_localize_against_a_coarse_map() {
 #[test]
 fn negative_longitudes_and_truth_rows_by_stem() {
     let tmp = tempfile::tempdir().expect("tmp");
-    let text = small_synthetic_config("sift", "").replace(
-        "synthetic = { seed = 3, size_m = 400.0 }",
-        "synthetic = { seed = 3, size_m = 400.0, origin = [30.1711, -98.0896] }",
-    );
-    // The area must sit about the new origin: rebuild it from the same half-size.
-    let dlat = 31.0 / 111_195.0;
-    let dlon = 31.0 / (111_195.0 * 30.1711f64.to_radians().cos());
-    let area = format!(
-        "area = {{ min_lat = {}, min_lon = {}, max_lat = {}, max_lon = {} }}",
-        30.1711 - dlat,
-        -98.0896 - dlon,
-        30.1711 + dlat,
-        -98.0896 + dlon
-    );
-    let text: String = text
-        .lines()
-        .map(|l| {
-            if l.starts_with("area =") {
-                area.as_str()
-            } else {
-                l
-            }
-        })
-        .collect::<Vec<_>>()
-        .join("\n");
+    let text = synthetic_config("sift", (30.1711, -98.0896), 31.0, 400.0, "");
     let cfg = write_config(tmp.path(), &text);
     let prefix = tmp.path().join("view");
     run_ok(&[
@@ -264,15 +216,7 @@ fn negative_longitudes_and_truth_rows_by_stem() {
     let db = tmp.path().join("db");
     run_ok(&["build-db", "--config", s(&cfg), "--out", s(&db)]);
     let q = tmp.path().join("flight");
-    run_ok(&[
-        "simulate-flight",
-        "--config",
-        s(&cfg),
-        "--out",
-        s(&q),
-        "--frames",
-        "3",
-    ]);
+    simulate(&cfg, &q, 3, &[]);
     let t = std::fs::read_to_string(q.join("truth.csv")).expect("truth");
     std::fs::write(q.join("truth.csv"), t.replace(".jpg,", ",")).expect("write");
     let v = localize_summary(&db, &q, &tmp.path().join("out"), &[]);

@@ -390,14 +390,7 @@ fn mutual_nn(
         },
     ) = (a, b)
     else {
-        let empty: [[f32; 2]; 0] = [];
-        let side = |d| MatchSide {
-            keypoints: &empty,
-            descriptors: d,
-            width: 0,
-            height: 0,
-        };
-        return crate::matcher::NearestNeighbourMatcher { ratio }.match_pair(side(a), side(b));
+        return crate::matcher::NearestNeighbourMatcher { ratio }.match_descriptors(a, b);
     };
     let (m, n) = (a.len(), b.len());
     if *dim != *db_ || m == 0 || n == 0 {
@@ -1424,15 +1417,8 @@ mod tests {
             features::Descriptors::Float { dim, data: b },
         );
         let fast = mutual_nn(&da, &db, 0.9).expect("fast");
-        let empty: [[f32; 2]; 0] = [];
-        let side = |d| MatchSide {
-            keypoints: &empty,
-            descriptors: d,
-            width: 0,
-            height: 0,
-        };
         let reference = crate::matcher::NearestNeighbourMatcher { ratio: 0.9 }
-            .match_pair(side(&da), side(&db))
+            .match_descriptors(&da, &db)
             .expect("reference");
         assert_eq!(fast, reference);
         assert!(

@@ -163,18 +163,19 @@ fn best_two(na: usize, nb: usize, dist: &dyn Fn(usize, usize) -> f32) -> Vec<(us
         .collect()
 }
 
-impl Matcher for NearestNeighbourMatcher {
-    fn match_pair(
-        &mut self,
-        q: MatchSide<'_>,
-        d: MatchSide<'_>,
+impl NearestNeighbourMatcher {
+    /// Mutual nearest neighbours of two descriptor sets (pairs of row indices).
+    pub fn match_descriptors(
+        &self,
+        a: &Descriptors,
+        b: &Descriptors,
     ) -> Result<Vec<(usize, usize)>, Error> {
-        let (m, n) = (q.descriptors.len(), d.descriptors.len());
+        let (m, n) = (a.len(), b.len());
         if m == 0 || n == 0 {
             return Ok(Vec::new());
         }
         // Ratio on squared L2 needs the squared ratio; Hamming distances compare directly.
-        let (fwd, bwd, r) = match (q.descriptors, d.descriptors) {
+        let (fwd, bwd, r) = match (a, b) {
             (Descriptors::Float { dim, data: a }, Descriptors::Float { dim: db, data: b })
                 if dim == db =>
             {
@@ -212,6 +213,16 @@ impl Matcher for NearestNeighbourMatcher {
             .filter(|(i, (j, d1, d2))| bwd[*j].0 == *i && *d1 < r * *d2)
             .map(|(i, (j, _, _))| (i, *j))
             .collect())
+    }
+}
+
+impl Matcher for NearestNeighbourMatcher {
+    fn match_pair(
+        &mut self,
+        q: MatchSide<'_>,
+        d: MatchSide<'_>,
+    ) -> Result<Vec<(usize, usize)>, Error> {
+        self.match_descriptors(q.descriptors, d.descriptors)
     }
 }
 
