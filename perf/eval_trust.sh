@@ -23,6 +23,8 @@ build autzen-10m.toml "$W/autzen10.db"
 build autzen-low.toml "$W/autzenlow.db"
 [ -d "$W/autzen-low-flight" ] || (cd perf/areas && "$G" simulate-flight --config autzen-low.toml --altitude 40 \
   --altitude-swing 0.55 --tilt-min 33 --tilt-max 60 --frames 40 --seed 3 --out "$W/autzen-low-flight")
+[ -d "$W/outside-flight" ] || (cd perf/areas && "$G" simulate-flight --config autzen-outside.toml --off-nominal \
+  --frames 30 --seed 11 --out "$W/outside-flight")
 [ -d "$W/autzen-off" ] || (cd perf/areas && "$G" simulate-flight --config autzen-10m.toml --off-nominal \
   --frames 48 --seed 7 --out "$W/autzen-off")
 
@@ -42,7 +44,8 @@ CQ="$SHARED/data/caliterra/queries"
 echo "| set | options | <= 5 m | 5-10 m | false > 10 m | rejected | frames | RMSE 3D | retrieval@3 | latency |"
 echo "|---|---|---|---|---|---|---|---|---|---|"
 for set in "caliterra:$W/cal.db:$CQ" "caliterra-hard:$W/calh.db:$CQ" \
-  "autzen-off-nominal:$W/autzen10.db:$W/autzen-off" "autzen-low-steep:$W/autzenlow.db:$W/autzen-low-flight"; do
+  "autzen-off-nominal:$W/autzen10.db:$W/autzen-off" "autzen-low-steep:$W/autzenlow.db:$W/autzen-low-flight" \
+  "autzen-outside-db-area:$W/autzen10.db:$W/outside-flight"; do
   IFS=: read -r name db q <<<"$set"
   run "$name" "$db" "$q"
   run "$name" "$db" "$q" --rerank 0
