@@ -38,10 +38,7 @@ fn bad_configs_are_clear_errors_not_panics() {
         (
             small_synthetic_config("orb", "")
                 .replace("spacing_m = 30.0", "spacing_m = 500.0")
-                .replace(
-                    "synthetic = { seed = 3, size_m = 400.0 }",
-                    "synthetic = { seed = 3, size_m = 400.0, origin = [10.0, 10.0] }",
-                ),
+                .replace("origin = [47.3769, 8.5417] }", "origin = [10.0, 10.0] }"),
             "outside the DEM",
         ),
     ];
