@@ -167,12 +167,20 @@ impl RetrievalRule {
     /// Whether a view with this coverage, keypoint count and global descriptor may be retrieved.
     /// A global vector whose norm is far from 1 (all-zero VLAD of an empty view) never is.
     pub fn admits(&self, coverage: f32, keypoints: usize, global: &[f32]) -> bool {
-        let norm2: f32 = global.iter().map(|x| x * x).sum();
+        self.admits_usable(coverage, keypoints, usable_global(global))
+    }
+
+    fn admits_usable(&self, coverage: f32, keypoints: usize, usable_global: bool) -> bool {
         f64::from(coverage) >= self.min_valid_fraction
             && keypoints >= self.min_keypoints
-            && norm2.is_finite()
-            && norm2 > 0.25
+            && usable_global
     }
+}
+
+/// Whether a global vector is a real descriptor: finite, and (L2-normalised) not near zero.
+fn usable_global(global: &[f32]) -> bool {
+    let norm2: f32 = global.iter().map(|x| x * x).sum();
+    norm2.is_finite() && norm2 > 0.25
 }
 
 fn db_err(path: &Path, msg: impl std::fmt::Display) -> Error {
@@ -378,13 +386,8 @@ impl DbWriter {
         self.keypoints += v.keypoints.len() as u64;
         self.offsets.write(&t, &self.keypoints.to_le_bytes())?;
         self.views += 1;
-        let usable = RetrievalRule {
-            min_valid_fraction: 0.0,
-            min_keypoints: 0,
-            excluded_views: 0,
-        }
-        .admits(1.0, 0, &v.global);
-        self.hygiene.push((v.coverage, v.keypoints.len(), usable));
+        self.hygiene
+            .push((v.coverage, v.keypoints.len(), usable_global(&v.global)));
         Ok(())
     }
 
@@ -405,9 +408,7 @@ impl DbWriter {
         rule.excluded_views = self
             .hygiene
             .iter()
-            .filter(|&&(c, k, usable)| {
-                !usable || f64::from(c) < rule.min_valid_fraction || k < rule.min_keypoints
-            })
+            .filter(|&&(c, k, usable)| !rule.admits_usable(c, k, usable))
             .count();
         manifest.retrieval = Some(rule);
         let coverage: Vec<f32> = self.hygiene.iter().map(|h| h.0).collect();

@@ -895,7 +895,7 @@ pub fn solve_candidate(
             res.pose = Some(pose);
             res.correction_m = (centre - origin).norm();
             res.position_cov = p.cov;
-            evidence(db, &cam, c, &p, origin, &mut res)?;
+            evidence(db, &cam, c, &p, &pose, &mut res)?;
             res.reject = if p.inliers < cfg.min_inliers {
                 Some("too_few_inliers")
             } else if max_correction.is_some_and(|m| res.correction_m > m) {
@@ -917,7 +917,7 @@ fn evidence(
     cam: &Camera,
     c: &Correspondences,
     p: &PnpSolution,
-    origin: Vector3<f64>,
+    pose: &Pose,
     res: &mut CandidateResult,
 ) -> Result<(), Error> {
     res.inlier_ratio = p.inliers as f64 / c.pts2.len().max(1) as f64;
@@ -934,22 +934,11 @@ fn evidence(
     } else {
         0.0
     };
-    res.overlap = footprint_overlap(
-        db,
-        c.view,
-        &Pose::from_rotation(
-            [
-                p.centre.x + origin.x,
-                p.centre.y + origin.y,
-                p.centre.z + origin.z,
-            ],
-            &p.r_world_from_cam,
-        ),
-    );
+    res.overlap = footprint_overlap(db, c.view, pose);
     let mut zs: Vec<f64> = p.inlier_idx.iter().map(|&i| c.pts3[i][2]).collect();
     zs.sort_by(f64::total_cmp);
     if let Some(&zm) = zs.get(zs.len() / 2) {
-        res.height_above_ground_m = p.centre.z + origin.z - zm;
+        res.height_above_ground_m = pose.position[2] - zm;
     }
     Ok(())
 }
