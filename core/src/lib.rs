@@ -13,6 +13,7 @@ pub use error::Error;
 pub mod db;
 pub mod eval;
 pub mod features;
+pub mod filter;
 pub mod image;
 pub mod localize;
 pub mod matcher;

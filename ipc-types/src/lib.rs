@@ -22,10 +22,13 @@ pub enum Stage {
     LocalMatch = 3,
     Pnp = 4,
     Sink = 5,
+    /// The flight-controller bridge: follows the sink's `fixes`, not a frame stage (it has no
+    /// stamps in [`FrameHeader`]; its latency is in its own `mavlink.csv`). Optional.
+    Mavlink = 6,
 }
 
 impl Stage {
-    /// Every stage in order.
+    /// Every frame stage in order (the optional [`Stage::Mavlink`] bridge is not one).
     pub const ALL: [Stage; STAGES] = [
         Stage::Capture,
         Stage::GlobalEncode,
@@ -44,12 +47,16 @@ impl Stage {
             Stage::LocalMatch => "local-match",
             Stage::Pnp => "pnp",
             Stage::Sink => "sink",
+            Stage::Mavlink => "mavlink",
         }
     }
 
-    /// From a name.
+    /// From a name (frame stages and the bridge).
     pub fn from_name(s: &str) -> Option<Stage> {
-        Stage::ALL.into_iter().find(|st| st.name() == s)
+        Stage::ALL
+            .into_iter()
+            .chain([Stage::Mavlink])
+            .find(|st| st.name() == s)
     }
 }
 
@@ -90,12 +97,10 @@ pub struct FrameHeader {
 }
 
 impl FrameHeader {
-    /// Time a stage took, if it ran.
+    /// Time a stage took, if it ran (always `None` for the bridge, which stamps no frame).
     pub fn stage_ns(&self, s: Stage) -> Option<u64> {
-        let (a, b) = (
-            self.stage_start_ns[s as usize],
-            self.stage_end_ns[s as usize],
-        );
+        let a = *self.stage_start_ns.get(s as usize)?;
+        let b = *self.stage_end_ns.get(s as usize)?;
         (a != 0 && b >= a).then(|| b - a)
     }
 }
@@ -239,6 +244,36 @@ pub struct PoseMsg {
     pub candidate: u32,
 }
 
+/// mavlink bridge -> any program: the autopilot's state as the bridge last received it (fixed size).
+/// Every field group has the monotonic time it was received (`*_ns`, 0 = never received).
+#[repr(C)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
+#[type_name("geoloc.AutopilotMsg.v1")]
+pub struct AutopilotMsg {
+    /// Monotonic time of this snapshot.
+    pub stamp_ns: u64,
+    /// ATTITUDE: roll, pitch, yaw (rad, NED body attitude) and its receive time.
+    pub attitude_ns: u64,
+    pub roll_rad: f32,
+    pub pitch_rad: f32,
+    pub yaw_rad: f32,
+    pub _pad0: u32,
+    /// ALTITUDE (`altitude_amsl`) or GLOBAL_POSITION_INT (`alt`): barometric altitude (m).
+    pub altitude_ns: u64,
+    pub altitude_amsl_m: f64,
+    /// SYSTEM_TIME: the autopilot's UNIX time (us) and boot time (ms) when received.
+    pub system_time_ns: u64,
+    pub time_unix_us: u64,
+    pub time_boot_ms: u32,
+    /// 1 while the link delivers messages (a HEARTBEAT within the last 3 s).
+    pub link_up: u32,
+    /// Messages received, and bytes the parser skipped (garbage, bad CRC).
+    pub messages: u64,
+    pub bad_frames: u64,
+}
+
 /// Reject reasons carried by [`PoseMsg::reason`], in the order of their codes (code = index + 1).
 /// Codes are never reordered: new reasons are appended.
 pub const REJECT_REASONS: [&str; 13] = [
@@ -284,6 +319,8 @@ pub struct ServiceNames {
     pub poses: String,
     /// The sink's republication of every fix, for other programs (flight controller bridges).
     pub fixes: String,
+    /// The autopilot's state, published by the mavlink bridge ([`AutopilotMsg`]).
+    pub autopilot: String,
     pub heartbeat: String,
 }
 
@@ -298,6 +335,7 @@ impl ServiceNames {
             matches: n("matches"),
             poses: n("poses"),
             fixes: n("fixes"),
+            autopilot: n("autopilot"),
             heartbeat: n("heartbeat"),
         }
     }
@@ -350,5 +388,7 @@ mod tests {
         for s in Stage::ALL {
             assert_eq!(Stage::from_name(s.name()), Some(s));
         }
+        assert_eq!(Stage::from_name("mavlink"), Some(Stage::Mavlink));
+        assert_eq!(h.stage_ns(Stage::Mavlink), None);
     }
 }

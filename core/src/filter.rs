@@ -1,0 +1,531 @@
+//! The filter between image fixes: a constant-velocity Kalman filter in the database's ENU frame
+//! that fuses each fix at its capture time (fixes arrive late and out of order: a short history
+//! of fixes is kept and replayed), gates outliers by Mahalanobis distance, re-initialises after a
+//! run of rejected fixes that agree with each other, and predicts the state at any later time with
+//! a covariance that grows between fixes.
+
+use std::collections::VecDeque;
+
+use nalgebra::{Matrix3, Matrix6, SMatrix, Vector3, Vector6};
+
+/// Filter settings (the `[mavlink]` section of the pipeline config carries them).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterConfig {
+    /// White-noise acceleration (1 sigma, m/s^2) of the horizontal motion model.
+    pub accel_sigma_mps2: f64,
+    /// The same for the vertical axis.
+    pub vertical_accel_sigma_mps2: f64,
+    /// Gate on the squared Mahalanobis distance of a fix's position innovation (3 degrees of
+    /// freedom; 16.27 = 99.9 %).
+    pub gate_chi2: f64,
+    /// How late a fix may arrive (seconds after its capture) and still be fused at its time.
+    pub history_s: f64,
+    /// Gated fixes in a row that agree with each other re-initialise the filter (the filter was
+    /// wrong, not they).
+    pub reset_after: usize,
+    /// Fastest plausible speed (m/s), used to decide whether gated fixes agree with each other.
+    pub max_speed_mps: f64,
+    /// Smallest 1-sigma horizontal error credited to a fix (m): a fix is never trusted beyond the
+    /// map it was matched against.
+    pub fix_sigma_floor_m: f64,
+    /// 1-sigma of the velocity before the first two fixes (m/s).
+    pub initial_velocity_sigma_mps: f64,
+}
+
+impl Default for FilterConfig {
+    fn default() -> Self {
+        Self {
+            accel_sigma_mps2: 2.0,
+            vertical_accel_sigma_mps2: 1.0,
+            gate_chi2: 16.27,
+            history_s: 3.0,
+            reset_after: 3,
+            max_speed_mps: 40.0,
+            fix_sigma_floor_m: 0.5,
+            initial_velocity_sigma_mps: 10.0,
+        }
+    }
+}
+
+/// One image fix as the filter sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    /// Capture time (monotonic ns).
+    pub t_ns: u64,
+    /// Frame sequence number (for tracing outputs to frames).
+    pub sequence: u64,
+    /// ENU position (m).
+    pub position: [f64; 3],
+    /// 1-sigma horizontal (radial: sqrt(var_e + var_n)) and vertical errors (m).
+    pub sigma_h_m: f64,
+    pub sigma_v_m: f64,
+}
+
+/// A filter state: position and velocity (ENU) with their covariance, at a time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct State {
+    pub t_ns: u64,
+    /// e, n, u, ve, vn, vu.
+    pub x: Vector6<f64>,
+    pub p: Matrix6<f64>,
+    /// The newest fix this state has fused.
+    pub last_sequence: u64,
+}
+
+impl State {
+    /// ENU position.
+    pub fn position(&self) -> [f64; 3] {
+        [self.x[0], self.x[1], self.x[2]]
+    }
+
+    /// ENU velocity.
+    pub fn velocity(&self) -> [f64; 3] {
+        [self.x[3], self.x[4], self.x[5]]
+    }
+
+    /// 1-sigma horizontal position error (radial).
+    pub fn sigma_h_m(&self) -> f64 {
+        (self.p[(0, 0)] + self.p[(1, 1)]).max(0.0).sqrt()
+    }
+
+    /// 1-sigma vertical position error.
+    pub fn sigma_v_m(&self) -> f64 {
+        self.p[(2, 2)].max(0.0).sqrt()
+    }
+
+    /// 1-sigma horizontal speed error (radial).
+    pub fn sigma_speed_mps(&self) -> f64 {
+        (self.p[(3, 3)] + self.p[(4, 4)]).max(0.0).sqrt()
+    }
+
+    /// The state predicted to `t_ns` (constant velocity; white-noise acceleration). A time before
+    /// the state's own returns it unchanged.
+    pub fn predict(&self, t_ns: u64, cfg: &FilterConfig) -> State {
+        if t_ns <= self.t_ns {
+            return *self;
+        }
+        let dt = (t_ns - self.t_ns) as f64 * 1e-9;
+        let mut f = Matrix6::<f64>::identity();
+        let mut q = Matrix6::<f64>::zeros();
+        for k in 0..3 {
+            f[(k, k + 3)] = dt;
+            let a = if k == 2 {
+                cfg.vertical_accel_sigma_mps2
+            } else {
+                cfg.accel_sigma_mps2
+            };
+            let qa = a * a;
+            q[(k, k)] = qa * dt.powi(3) / 3.0;
+            q[(k, k + 3)] = qa * dt.powi(2) / 2.0;
+            q[(k + 3, k)] = qa * dt.powi(2) / 2.0;
+            q[(k + 3, k + 3)] = qa * dt;
+        }
+        State {
+            t_ns,
+            x: f * self.x,
+            p: f * self.p * f.transpose() + q,
+            last_sequence: self.last_sequence,
+        }
+    }
+}
+
+/// What happened to a fix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Outcome {
+    /// The first fix (or the first after a reset): the filter starts from it.
+    Initialised,
+    /// Fused; `d2` is its squared Mahalanobis distance.
+    Fused { d2: f64 },
+    /// Rejected by the gate.
+    Gated { d2: f64 },
+    /// Captured before the oldest time the filter can still replay.
+    TooLate,
+    /// Not a usable fix (non-finite position or sigma).
+    Invalid,
+    /// This gated fix completed a run of agreeing gated fixes: the filter re-started from them.
+    Reset,
+}
+
+/// Counters of the filter's decisions.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FilterStats {
+    pub fused: u64,
+    pub gated: u64,
+    pub too_late: u64,
+    pub invalid: u64,
+    pub resets: u64,
+    /// Fixes that arrived after a fix captured later than them (fused by replay).
+    pub out_of_order: u64,
+}
+
+/// Most fixes kept for replay.
+const MAX_WINDOW: usize = 64;
+
+/// The filter. Fixes are fused at their capture time; [`FixFilter::predict`] gives the state at
+/// any later time.
+#[derive(Debug, Clone)]
+pub struct FixFilter {
+    cfg: FilterConfig,
+    /// The state before every fix still in the window (None until the first fix).
+    anchor: Option<State>,
+    /// Fixes newer than the anchor, in capture order, with whether each was accepted.
+    window: VecDeque<(Measurement, bool)>,
+    /// The posterior after the newest accepted fix.
+    head: Option<State>,
+    /// Gated fixes in a row.
+    rejected_run: Vec<Measurement>,
+    pub stats: FilterStats,
+}
+
+fn measurement_noise(m: &Measurement, cfg: &FilterConfig) -> Matrix3<f64> {
+    let sh = m.sigma_h_m.max(cfg.fix_sigma_floor_m);
+    let sv = m.sigma_v_m.max(cfg.fix_sigma_floor_m);
+    Matrix3::from_diagonal(&Vector3::new(sh * sh / 2.0, sh * sh / 2.0, sv * sv))
+}
+
+fn h() -> SMatrix<f64, 3, 6> {
+    let mut h = SMatrix::<f64, 3, 6>::zeros();
+    for k in 0..3 {
+        h[(k, k)] = 1.0;
+    }
+    h
+}
+
+/// Innovation and its squared Mahalanobis distance for a fix against a state at the fix's time.
+fn innovation(s: &State, m: &Measurement, cfg: &FilterConfig) -> (Vector3<f64>, Matrix3<f64>, f64) {
+    let y = Vector3::from(m.position) - h() * s.x;
+    let sm = h() * s.p * h().transpose() + measurement_noise(m, cfg);
+    let d2 = sm
+        .try_inverse()
+        .map(|si| (y.transpose() * si * y)[(0, 0)])
+        .unwrap_or(f64::INFINITY);
+    (y, sm, d2)
+}
+
+fn update(s: &State, m: &Measurement, cfg: &FilterConfig) -> State {
+    let (y, sm, _) = innovation(s, m, cfg);
+    let Some(si) = sm.try_inverse() else {
+        return *s;
+    };
+    let k = s.p * h().transpose() * si;
+    let i_kh = Matrix6::<f64>::identity() - k * h();
+    // Joseph form: stays symmetric and positive definite.
+    let p = i_kh * s.p * i_kh.transpose() + k * measurement_noise(m, cfg) * k.transpose();
+    State {
+        t_ns: s.t_ns,
+        x: s.x + k * y,
+        p,
+        last_sequence: s.last_sequence.max(m.sequence),
+    }
+}
+
+fn initial(m: &Measurement, cfg: &FilterConfig) -> State {
+    let r = measurement_noise(m, cfg);
+    let mut p = Matrix6::<f64>::zeros();
+    for k in 0..3 {
+        p[(k, k)] = r[(k, k)];
+        p[(k + 3, k + 3)] = cfg.initial_velocity_sigma_mps.powi(2);
+    }
+    let [e, n, u] = m.position;
+    State {
+        t_ns: m.t_ns,
+        x: Vector6::new(e, n, u, 0.0, 0.0, 0.0),
+        p,
+        last_sequence: m.sequence,
+    }
+}
+
+impl FixFilter {
+    /// An empty filter.
+    pub fn new(cfg: FilterConfig) -> Self {
+        Self {
+            cfg,
+            anchor: None,
+            window: VecDeque::new(),
+            head: None,
+            rejected_run: Vec::new(),
+            stats: FilterStats::default(),
+        }
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &FilterConfig {
+        &self.cfg
+    }
+
+    /// Whether a fix has been fused.
+    pub fn is_initialised(&self) -> bool {
+        self.head.is_some()
+    }
+
+    /// The state after the newest fix (at that fix's capture time).
+    pub fn head(&self) -> Option<&State> {
+        self.head.as_ref()
+    }
+
+    /// The state at `t_ns` (later than the newest fix: predicted; covariance grows with time).
+    pub fn predict(&self, t_ns: u64) -> Option<State> {
+        self.head.map(|s| s.predict(t_ns, &self.cfg))
+    }
+
+    /// Replays the window from the anchor up to (not including) time `until` (all when None).
+    fn replay(&self, until: Option<u64>) -> Option<State> {
+        let mut s = self.anchor?;
+        for (m, ok) in &self.window {
+            if until.is_some_and(|u| m.t_ns >= u) {
+                break;
+            }
+            if *ok {
+                s = update(&s.predict(m.t_ns, &self.cfg), m, &self.cfg);
+            }
+        }
+        Some(s)
+    }
+
+    fn restart_from(&mut self, first: &Measurement) {
+        self.window.clear();
+        let s = initial(first, &self.cfg);
+        self.anchor = Some(s);
+        self.head = Some(s);
+    }
+
+    /// Fuses one fix (at its capture time) and says what happened to it.
+    pub fn fuse(&mut self, m: Measurement) -> Outcome {
+        let finite = m.position.iter().all(|v| v.is_finite())
+            && m.sigma_h_m.is_finite()
+            && m.sigma_v_m.is_finite()
+            && m.sigma_h_m >= 0.0
+            && m.sigma_v_m >= 0.0;
+        if !finite {
+            self.stats.invalid += 1;
+            return Outcome::Invalid;
+        }
+        let Some(anchor) = self.anchor else {
+            self.restart_from(&m);
+            self.stats.fused += 1;
+            return Outcome::Initialised;
+        };
+        if m.t_ns <= anchor.t_ns {
+            self.stats.too_late += 1;
+            return Outcome::TooLate;
+        }
+        if self.window.back().is_some_and(|(b, _)| b.t_ns > m.t_ns) {
+            self.stats.out_of_order += 1;
+        }
+        // Gate against the state at the fix's own time, from the fixes captured before it.
+        let prior = self
+            .replay(Some(m.t_ns))
+            .unwrap_or(anchor)
+            .predict(m.t_ns, &self.cfg);
+        let (_, _, d2) = innovation(&prior, &m, &self.cfg);
+        let accepted = d2.is_finite() && d2 <= self.cfg.gate_chi2;
+        let at = self
+            .window
+            .iter()
+            .position(|(w, _)| w.t_ns > m.t_ns)
+            .unwrap_or(self.window.len());
+        self.window.insert(at, (m, accepted));
+        let outcome = if accepted {
+            self.rejected_run.clear();
+            self.stats.fused += 1;
+            Outcome::Fused { d2 }
+        } else {
+            self.stats.gated += 1;
+            self.rejected_run.push(m);
+            if self.rejected_run.len() >= self.cfg.reset_after.max(1) && self.run_agrees() {
+                let run = std::mem::take(&mut self.rejected_run);
+                self.restart_from(&run[0]);
+                for r in &run[1..] {
+                    let s = self.head.unwrap_or_else(|| initial(r, &self.cfg));
+                    let s = update(&s.predict(r.t_ns, &self.cfg), r, &self.cfg);
+                    self.window.push_back((*r, true));
+                    self.head = Some(s);
+                }
+                // The window now starts at the run's first fix, which the anchor already holds.
+                self.stats.resets += 1;
+                return Outcome::Reset;
+            }
+            Outcome::Gated { d2 }
+        };
+        self.head = self.replay(None);
+        self.trim();
+        outcome
+    }
+
+    /// Whether the gated fixes in a row are consistent with one plausible motion.
+    fn run_agrees(&self) -> bool {
+        self.rejected_run.windows(2).all(|w| {
+            let (a, b) = (&w[0], &w[1]);
+            let dt = (b.t_ns.abs_diff(a.t_ns)) as f64 * 1e-9;
+            let d = ((a.position[0] - b.position[0]).powi(2)
+                + (a.position[1] - b.position[1]).powi(2))
+            .sqrt();
+            let sig = (a.sigma_h_m.max(self.cfg.fix_sigma_floor_m).powi(2)
+                + b.sigma_h_m.max(self.cfg.fix_sigma_floor_m).powi(2))
+            .sqrt();
+            d <= self.cfg.max_speed_mps * dt + 3.0 * sig
+        })
+    }
+
+    /// Folds fixes older than the history (or beyond the window's size) into the anchor.
+    fn trim(&mut self) {
+        let Some(newest) = self.window.back().map(|(m, _)| m.t_ns) else {
+            return;
+        };
+        let horizon = (self.cfg.history_s * 1e9) as u64;
+        while self.window.len() > 1
+            && (self.window.len() > MAX_WINDOW
+                || self
+                    .window
+                    .front()
+                    .is_some_and(|(m, _)| newest.saturating_sub(m.t_ns) > horizon))
+        {
+            let Some((m, ok)) = self.window.pop_front() else {
+                break;
+            };
+            if let Some(a) = self.anchor {
+                self.anchor = Some(if ok {
+                    update(&a.predict(m.t_ns, &self.cfg), &m, &self.cfg)
+                } else {
+                    a.predict(m.t_ns, &self.cfg)
+                });
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const S: u64 = 1_000_000_000;
+
+    fn fix(t_s: f64, pos: [f64; 3], seq: u64) -> Measurement {
+        Measurement {
+            t_ns: (t_s * 1e9) as u64 + 10 * S,
+            sequence: seq,
+            position: pos,
+            sigma_h_m: 1.0,
+            sigma_v_m: 1.0,
+        }
+    }
+
+    /// A straight flight at 10 m/s east with noisy fixes (deterministic noise).
+    fn noisy(i: usize) -> [f64; 3] {
+        let t = i as f64 * 0.5;
+        // splitmix64: white, deterministic noise of +-0.7 m per axis.
+        let n = |k: u64| {
+            let mut z = (i as u64 * 3 + k).wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            ((z % 1000) as f64 / 1000.0 - 0.5) * 1.4
+        };
+        [10.0 * t + n(1), 5.0 + n(2), 100.0 + n(3)]
+    }
+
+    #[test]
+    fn smooths_a_straight_flight_and_estimates_velocity() {
+        let mut f = FixFilter::new(FilterConfig::default());
+        let (mut raw, mut filt, mut count) = (0.0, 0.0, 0);
+        for i in 0..60 {
+            let m = fix(i as f64 * 0.5, noisy(i), i as u64);
+            let out = f.fuse(m);
+            assert!(
+                matches!(out, Outcome::Fused { .. } | Outcome::Initialised),
+                "{i}: {out:?}"
+            );
+            if i >= 10 {
+                let s = f.head().expect("state");
+                let truth = [10.0 * i as f64 * 0.5, 5.0, 100.0];
+                let e = |p: [f64; 3]| (p[0] - truth[0]).powi(2) + (p[1] - truth[1]).powi(2);
+                raw += e(m.position);
+                filt += e(s.position());
+                count += 1;
+            }
+        }
+        let (raw, filt) = ((raw / count as f64).sqrt(), (filt / count as f64).sqrt());
+        assert!(filt < 0.9 * raw, "filtered {filt} vs raw {raw}");
+        let v = f.head().expect("state").velocity();
+        assert!((v[0] - 10.0).abs() < 1.0 && v[1].abs() < 1.0, "{v:?}");
+    }
+
+    #[test]
+    fn covariance_grows_between_fixes() {
+        let mut f = FixFilter::new(FilterConfig::default());
+        for i in 0..10 {
+            f.fuse(fix(i as f64 * 0.5, noisy(i), i as u64));
+        }
+        let h = *f.head().expect("state");
+        let a = f.predict(h.t_ns + S / 10).expect("state");
+        let b = f.predict(h.t_ns + S).expect("state");
+        assert!(h.sigma_h_m() < a.sigma_h_m() && a.sigma_h_m() < b.sigma_h_m());
+        // The prediction moves with the estimated velocity.
+        assert!((b.position()[0] - h.position()[0] - 10.0).abs() < 2.0);
+    }
+
+    #[test]
+    fn a_fix_50_m_off_is_gated_and_counted() {
+        let mut f = FixFilter::new(FilterConfig::default());
+        for i in 0..10 {
+            f.fuse(fix(i as f64 * 0.5, noisy(i), i as u64));
+        }
+        let mut bad = noisy(10);
+        bad[1] += 50.0;
+        let out = f.fuse(fix(5.0, bad, 10));
+        assert!(matches!(out, Outcome::Gated { d2 } if d2 > 100.0), "{out:?}");
+        assert_eq!(f.stats.gated, 1);
+        // The track is unaffected.
+        assert!((f.head().expect("state").position()[1] - 5.0).abs() < 2.0);
+        assert!(matches!(
+            f.fuse(fix(5.5, noisy(11), 11)),
+            Outcome::Fused { .. }
+        ));
+    }
+
+    #[test]
+    fn late_fixes_are_fused_at_their_capture_time() {
+        // In order vs the same fixes delivered with every second one late: the same result.
+        let mut a = FixFilter::new(FilterConfig::default());
+        let mut b = FixFilter::new(FilterConfig::default());
+        let ms: Vec<Measurement> = (0..20)
+            .map(|i| fix(i as f64 * 0.5, noisy(i), i as u64))
+            .collect();
+        for m in &ms {
+            a.fuse(*m);
+        }
+        b.fuse(ms[0]);
+        for pair in ms[1..].chunks(2) {
+            for m in pair.iter().rev() {
+                b.fuse(*m);
+            }
+        }
+        assert!(b.stats.out_of_order > 0);
+        let (sa, sb) = (a.head().expect("a"), b.head().expect("b"));
+        for k in 0..6 {
+            assert!((sa.x[k] - sb.x[k]).abs() < 1e-6, "{k}: {} {}", sa.x[k], sb.x[k]);
+        }
+        // Older than the history: too late.
+        let mut late = ms[0];
+        late.sequence = 99;
+        assert_eq!(b.fuse(late), Outcome::TooLate);
+    }
+
+    #[test]
+    fn agreeing_gated_fixes_reset_a_wrong_start_and_nonsense_is_refused() {
+        let mut f = FixFilter::new(FilterConfig::default());
+        // Start from a wrong fix 200 m away, then the real track.
+        f.fuse(fix(0.0, [200.0, 200.0, 100.0], 0));
+        let mut outs = Vec::new();
+        for i in 1..6 {
+            outs.push(f.fuse(fix(i as f64 * 0.5, noisy(i), i as u64)));
+        }
+        assert!(outs.contains(&Outcome::Reset), "{outs:?}");
+        assert_eq!(f.stats.resets, 1);
+        let s = f.head().expect("state");
+        assert!((s.position()[1] - 5.0).abs() < 3.0, "{:?}", s.position());
+        let mut nan = fix(3.5, noisy(7), 7);
+        nan.position[0] = f64::NAN;
+        assert_eq!(f.fuse(nan), Outcome::Invalid);
+    }
+}
