@@ -4,6 +4,7 @@ mod build_db;
 mod cli;
 mod localize;
 mod maps;
+mod mavlink;
 mod models;
 mod pipeline;
 mod trust;

@@ -230,6 +230,11 @@ enum Cmd {
         /// Localize through the multi-process pipeline instead of in one process.
         #[arg(long)]
         pipeline: bool,
+        /// With --pipeline: also run the flight-controller bridge, sending GPS_INPUT (and HEARTBEAT)
+        /// to this MAVLink endpoint, e.g. udp:127.0.0.1:14550 for a ground station (QGroundControl,
+        /// MAVProxy) or serial:/dev/ttyTHS0:921600. The flight is then replayed in real time at 2 Hz.
+        #[arg(long, value_name = "ENDPOINT", requires = "pipeline")]
+        mavlink: Option<String>,
         /// Local features (sift or orb need no model files).
         #[arg(long, default_value = "sift", value_parser = parse_local)]
         features: LocalKind,
@@ -345,7 +350,8 @@ fn run(cli: Cli) -> Result<()> {
             out,
             features,
             pipeline,
-        } => demo(&out, features, pipeline),
+            mavlink,
+        } => demo(&out, features, pipeline, mavlink.as_deref()),
         Cmd::Launch { config } => launch(&config).map(|_| ()),
         Cmd::Profile { dir } => {
             let p = geoloc_services::profile::profile(&dir.join("timings.csv"))?;
@@ -740,6 +746,28 @@ fn launch(config: &Path) -> Result<geoloc_launch::LaunchReport> {
         let p = geoloc_services::profile::profile(&timings)?;
         print!("{}", geoloc_services::profile::format_profile(&p));
     }
+    if let Ok(text) = std::fs::read_to_string(report.out.join("mavlink_summary.json")) {
+        let v: serde_json::Value = serde_json::from_str(&text)?;
+        let num = |k: &str| {
+            v[k].as_f64()
+                .map(|x| format!("{x:.2}"))
+                .unwrap_or_else(|| "-".into())
+        };
+        println!(
+            "mavlink: {} messages sent ({} Hz, longest gap {} ms), {} received, {} fixes fused, {} gated, {} refused by attitude, {} by baro; horizontal RMSE raw {} m -> filtered {} m (error/sigma {})",
+            v["messages_sent"],
+            num("output_rate_hz"),
+            num("max_output_gap_ms"),
+            v["messages_received"],
+            v["fused"],
+            v["gated"],
+            v["attitude_refused"],
+            v["baro_refused"],
+            num("raw_rmse_h_m"),
+            num("filtered_rmse_h_m"),
+            num("filtered_error_over_sigma"),
+        );
+    }
     if let Ok(text) = std::fs::read_to_string(report.out.join("summary.json")) {
         let v: serde_json::Value = serde_json::from_str(&text)?;
         println!(
@@ -757,7 +785,7 @@ fn launch(config: &Path) -> Result<geoloc_launch::LaunchReport> {
     Ok(report)
 }
 
-fn demo(out: &Path, features: LocalKind, pipeline: bool) -> Result<()> {
+fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let cfg = config::demo_config(features);
     let db = out.join("demo.db");
@@ -804,11 +832,18 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool) -> Result<()> {
         flight.display()
     );
     if pipeline {
-        let cfg = format!(
-            "[pipeline]\ndb = \"demo.db\"\nsource = \"flight\"\nout = \"localization\"\ninstance = \"demo_{}\"\ntracking = true\n\n\
+        let mut cfg = format!(
+            "[pipeline]\ndb = \"demo.db\"\nsource = \"flight\"\nout = \"localization\"\ninstance = \"demo_{}\"\ntracking = true\n{}\n\
              [stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n",
-            std::process::id()
+            std::process::id(),
+            if mavlink.is_some() { "mode = \"realtime\"\nrate_hz = 2.0\n" } else { "" }
         );
+        if let Some(ep) = mavlink {
+            let ep = serde_json::to_string(ep)?; // a quoted string TOML also reads
+            cfg.push_str(&format!(
+                "[stages.mavlink]\n\n[mavlink]\nendpoint = {ep}\noutput = \"gps_input\"\n"
+            ));
+        }
         let p = out.join("pipeline.toml");
         std::fs::write(&p, cfg).with_context(|| format!("writing {}", p.display()))?;
         launch(&p)?;

@@ -11,7 +11,8 @@ use nalgebra::{Matrix3, Matrix6, SMatrix, Vector3, Vector6};
 /// Filter settings (the `[mavlink]` section of the pipeline config carries them).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilterConfig {
-    /// White-noise acceleration (1 sigma, m/s^2) of the horizontal motion model.
+    /// White-noise acceleration (1 sigma, m/s^2) of the horizontal motion model (3 = 0.3 g, a
+    /// multirotor manoeuvring; lower it for a fixed-wing cruise).
     pub accel_sigma_mps2: f64,
     /// The same for the vertical axis.
     pub vertical_accel_sigma_mps2: f64,
@@ -25,8 +26,8 @@ pub struct FilterConfig {
     pub reset_after: usize,
     /// Fastest plausible speed (m/s), used to decide whether gated fixes agree with each other.
     pub max_speed_mps: f64,
-    /// Smallest 1-sigma horizontal error credited to a fix (m): a fix is never trusted beyond the
-    /// map it was matched against.
+    /// Smallest 1-sigma error credited to a fix (m), so that a degenerate covariance from PnP
+    /// never makes the filter ignore its motion model.
     pub fix_sigma_floor_m: f64,
     /// 1-sigma of the velocity before the first two fixes (m/s).
     pub initial_velocity_sigma_mps: f64,
@@ -35,13 +36,13 @@ pub struct FilterConfig {
 impl Default for FilterConfig {
     fn default() -> Self {
         Self {
-            accel_sigma_mps2: 2.0,
+            accel_sigma_mps2: 3.0,
             vertical_accel_sigma_mps2: 1.0,
             gate_chi2: 16.27,
             history_s: 3.0,
             reset_after: 3,
             max_speed_mps: 40.0,
-            fix_sigma_floor_m: 0.5,
+            fix_sigma_floor_m: 0.1,
             initial_velocity_sigma_mps: 10.0,
         }
     }
@@ -266,6 +267,13 @@ impl FixFilter {
     /// The state at `t_ns` (later than the newest fix: predicted; covariance grows with time).
     pub fn predict(&self, t_ns: u64) -> Option<State> {
         self.head.map(|s| s.predict(t_ns, &self.cfg))
+    }
+
+    /// The state at `t_ns` from the fixes captured up to then (for evaluating the track at a
+    /// fix's own capture time). Before the oldest replayable time: the oldest state kept.
+    pub fn state_at(&self, t_ns: u64) -> Option<State> {
+        let s = self.replay(Some(t_ns.saturating_add(1)))?;
+        Some(s.predict(t_ns, &self.cfg))
     }
 
     /// Replays the window from the anchor up to (not including) time `until` (all when None).

@@ -32,6 +32,7 @@ pub fn stage_binary(s: Stage) -> &'static str {
         Stage::LocalMatch => "geoloc-match",
         Stage::Pnp => "geoloc-pnp",
         Stage::Sink => "geoloc-sink",
+        Stage::Mavlink => "geoloc-mavlink",
     }
 }
 
@@ -84,7 +85,12 @@ pub fn launch(
 ) -> Result<LaunchReport, LaunchError> {
     let cfg = PipelineConfig::from_file(cfg_path).map_err(LaunchError::Config)?;
     let cfg_path = std::path::absolute(cfg_path).unwrap_or_else(|_| cfg_path.to_path_buf());
-    for s in Stage::ALL {
+    // The frame stages, then the flight-controller bridge when the config has one.
+    let processes: Vec<Stage> = Stage::ALL
+        .into_iter()
+        .chain(cfg.mavlink.as_ref().map(|_| Stage::Mavlink))
+        .collect();
+    for &s in &processes {
         let b = bin_dir.join(stage_binary(s));
         if !b.is_file() {
             return Err(LaunchError::Config(format!(
@@ -122,6 +128,9 @@ pub fn launch(
     let _ = std::fs::remove_file(out.join("capture.progress"));
     let _ = std::fs::remove_file(out.join("timings.csv"));
     let _ = std::fs::remove_file(out.join("sink.state"));
+    for f in ["filtered.csv", "mavlink.csv", "mavlink_summary.json"] {
+        let _ = std::fs::remove_file(out.join(f));
+    }
 
     let node = geoloc_services::ipc::node(&instance, "launcher")
         .map_err(|e| LaunchError::Runtime(e.to_string()))?;
@@ -132,7 +141,7 @@ pub fn launch(
         .create()
         .map_err(|e| LaunchError::Runtime(format!("heartbeat listener: {e:?}")))?;
     let mut beats: HashMap<usize, Instant> = HashMap::new();
-    let mut run: Vec<Running> = Stage::ALL
+    let mut run: Vec<Running> = processes
         .iter()
         .map(|&s| Running {
             stage: s,
@@ -173,7 +182,7 @@ pub fn launch(
             Duration::from_millis(20),
         );
         if !capture_started {
-            let ready = Stage::ALL
+            let ready = processes
                 .iter()
                 .filter(|&&s| s != Stage::Capture)
                 .all(|&s| beats.contains_key(&(s as usize)));

@@ -12,6 +12,8 @@ use serde::{Deserialize, Serialize};
 pub struct PipelineConfig {
     pub pipeline: PipelineSection,
     pub stages: StagesSection,
+    /// The flight-controller bridge; present = the launcher starts the `mavlink` stage.
+    pub mavlink: Option<MavlinkSection>,
     #[serde(skip)]
     pub base_dir: PathBuf,
 }
@@ -182,6 +184,9 @@ pub struct StagesSection {
     pub local_match: StageSection,
     pub pnp: StageSection,
     pub sink: StageSection,
+    /// The bridge's process settings (optional; it runs only with a `[mavlink]` section).
+    #[serde(default)]
+    pub mavlink: StageSection,
 }
 
 impl StagesSection {
@@ -194,7 +199,172 @@ impl StagesSection {
             Stage::LocalMatch => &self.local_match,
             Stage::Pnp => &self.pnp,
             Stage::Sink => &self.sink,
+            Stage::Mavlink => &self.mavlink,
         }
+    }
+}
+
+/// `[mavlink]`: the flight-controller bridge (see launch/README.md for the autopilot parameters).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MavlinkSection {
+    /// `serial:/dev/ttyTHS0:921600`, `udpout:HOST:PORT`, `udpin:ADDR:PORT`, `tcpout:HOST:PORT` or
+    /// `tcpin:ADDR:PORT` (rust-mavlink's address syntax).
+    pub endpoint: String,
+    /// What the autopilot receives: `gps_input` (ArduPilot, GPS1_TYPE = 14), `vision_position`
+    /// (VISION_POSITION_ESTIMATE, ArduPilot or PX4 external navigation), `odometry` (ODOMETRY, PX4
+    /// or ArduPilot) or `global_vision` (GLOBAL_VISION_POSITION_ESTIMATE).
+    #[serde(default = "default_output")]
+    pub output: String,
+    /// Our MAVLink system id (the vehicle's, normally 1) and component id (197 = visual-inertial
+    /// odometry).
+    #[serde(default = "default_system")]
+    pub system_id: u8,
+    #[serde(default = "default_component")]
+    pub component_id: u8,
+    /// The autopilot's system id (target of SET_GPS_GLOBAL_ORIGIN).
+    #[serde(default = "default_system")]
+    pub target_system: u8,
+    /// Output rate of the fused messages (Hz, 5..=50).
+    #[serde(default = "default_out_rate")]
+    pub rate_hz: f64,
+    /// Horizontal 1-sigma above which no position is claimed (GPS_INPUT says no fix; the other
+    /// messages are not sent).
+    #[serde(default = "default_max_sigma")]
+    pub max_sigma_h_m: f64,
+    /// HDOP = horizontal accuracy / this (m): ArduPilot's GPS_HDOP_GOOD (1.4) then passes below
+    /// 1.4 x uere_m of 1-sigma accuracy.
+    #[serde(default = "default_uere")]
+    pub uere_m: f64,
+    /// Camera mount: optical axis pitched this far below the body's forward axis (90 = nadir,
+    /// image top toward the nose), then yawed clockwise by `camera_yaw_deg`.
+    #[serde(default = "default_cam_pitch")]
+    pub camera_pitch_deg: f64,
+    #[serde(default)]
+    pub camera_yaw_deg: f64,
+    /// A fix whose optical axis differs from the one the autopilot's attitude predicts by more
+    /// than this is refused (0 = no check; needs ATTITUDE from the autopilot).
+    #[serde(default = "default_attitude_check")]
+    pub attitude_check_deg: f64,
+    /// A fix whose altitude departs from the barometric altitude by more than this, after the
+    /// baro's offset (learned from accepted fixes) is removed, is refused (0 = no check).
+    #[serde(default = "default_baro_check")]
+    pub baro_check_m: f64,
+    /// Filter: white-noise acceleration, horizontal and vertical (m/s^2, 1 sigma).
+    #[serde(default = "default_accel")]
+    pub accel_sigma_mps2: f64,
+    #[serde(default = "default_vaccel")]
+    pub vertical_accel_sigma_mps2: f64,
+    /// Filter: gate on the squared Mahalanobis distance (3 dof; 16.27 = 99.9 %).
+    #[serde(default = "default_gate")]
+    pub gate_chi2: f64,
+    /// Filter: how late a fix may arrive and still be fused at its capture time (s).
+    #[serde(default = "default_history")]
+    pub history_s: f64,
+    /// Filter: smallest 1-sigma error credited to a fix (m).
+    #[serde(default = "default_floor")]
+    pub fix_sigma_floor_m: f64,
+    /// Seconds between SET_GPS_GLOBAL_ORIGIN repeats in the local-frame modes.
+    #[serde(default = "default_origin_interval")]
+    pub origin_interval_s: f64,
+}
+
+fn default_output() -> String {
+    "gps_input".into()
+}
+fn default_system() -> u8 {
+    1
+}
+fn default_component() -> u8 {
+    197
+}
+fn default_out_rate() -> f64 {
+    10.0
+}
+fn default_max_sigma() -> f64 {
+    50.0
+}
+fn default_uere() -> f64 {
+    3.0
+}
+fn default_cam_pitch() -> f64 {
+    90.0
+}
+fn default_attitude_check() -> f64 {
+    15.0
+}
+fn default_baro_check() -> f64 {
+    20.0
+}
+fn default_accel() -> f64 {
+    geoloc_core::filter::FilterConfig::default().accel_sigma_mps2
+}
+fn default_vaccel() -> f64 {
+    geoloc_core::filter::FilterConfig::default().vertical_accel_sigma_mps2
+}
+fn default_gate() -> f64 {
+    geoloc_core::filter::FilterConfig::default().gate_chi2
+}
+fn default_history() -> f64 {
+    geoloc_core::filter::FilterConfig::default().history_s
+}
+fn default_floor() -> f64 {
+    geoloc_core::filter::FilterConfig::default().fix_sigma_floor_m
+}
+fn default_origin_interval() -> f64 {
+    10.0
+}
+
+/// The output message kinds of `[mavlink] output`.
+pub const MAVLINK_OUTPUTS: [&str; 4] = ["gps_input", "vision_position", "odometry", "global_vision"];
+
+impl MavlinkSection {
+    fn validate(&self) -> Result<(), String> {
+        let kinds = ["serial:", "udpout:", "udpin:", "udpbcast:", "tcpout:", "tcpin:"];
+        if !kinds.iter().any(|k| self.endpoint.starts_with(k)) {
+            return Err(format!(
+                "[mavlink] endpoint '{}' must start with one of {}",
+                self.endpoint,
+                kinds.join(" ")
+            ));
+        }
+        if !MAVLINK_OUTPUTS.contains(&self.output.as_str()) {
+            return Err(format!(
+                "[mavlink] output must be one of {}, not '{}'",
+                MAVLINK_OUTPUTS.join(", "),
+                self.output
+            ));
+        }
+        if !(5.0..=50.0).contains(&self.rate_hz) {
+            return Err("[mavlink] rate_hz must be in 5..=50".into());
+        }
+        let positive = [
+            ("max_sigma_h_m", self.max_sigma_h_m),
+            ("uere_m", self.uere_m),
+            ("accel_sigma_mps2", self.accel_sigma_mps2),
+            ("vertical_accel_sigma_mps2", self.vertical_accel_sigma_mps2),
+            ("gate_chi2", self.gate_chi2),
+            ("history_s", self.history_s),
+            ("origin_interval_s", self.origin_interval_s),
+        ];
+        for (k, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("[mavlink] {k} must be a positive number"));
+            }
+        }
+        for (k, v) in [
+            ("attitude_check_deg", self.attitude_check_deg),
+            ("baro_check_m", self.baro_check_m),
+            ("fix_sigma_floor_m", self.fix_sigma_floor_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("[mavlink] {k} must be >= 0"));
+            }
+        }
+        if !(0.0..=90.0).contains(&self.camera_pitch_deg) {
+            return Err("[mavlink] camera_pitch_deg must be in 0..=90".into());
+        }
+        Ok(())
     }
 }
 
@@ -260,10 +430,19 @@ impl PipelineConfig {
         {
             return Err("[pipeline] instance must be letters, digits, '_' or '-'".into());
         }
+        if let Some(m) = c.mavlink.as_mut() {
+            // `udp:`/`tcp:` (as ground stations write them) mean sending to that address.
+            for (short, long) in [("udp:", "udpout:"), ("tcp:", "tcpout:")] {
+                if let Some(rest) = m.endpoint.strip_prefix(short) {
+                    m.endpoint = format!("{long}{rest}");
+                }
+            }
+            m.validate()?;
+        }
         let ncpu = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1);
-        for s in Stage::ALL {
+        for s in Stage::ALL.into_iter().chain([Stage::Mavlink]) {
             let st = c.stages.get(s);
             if let Some(&bad) = st.cores.iter().find(|&&k| k >= ncpu) {
                 return Err(format!(

@@ -59,6 +59,17 @@ pub struct Attrs {
 }
 
 impl Attrs {
+    /// The attributes of a database: its id, camera size and descriptor layout.
+    pub fn of_database(db: &geoloc_core::db::Database) -> Self {
+        let m = &db.manifest;
+        let f = &m.features;
+        Self {
+            db_id: m.db_id.clone(),
+            image: format!("{}x{}", m.camera.width, m.camera.height),
+            descriptors: format!("{:?}/{}/{}", f.desc_encoding, f.desc_dim, f.global_dim),
+        }
+    }
+
     fn verifier(&self) -> Result<AttributeVerifier, IpcError> {
         let kv = |k: &str, v: &str| -> Result<(AttributeKey, AttributeValue), IpcError> {
             Ok((
@@ -207,8 +218,29 @@ impl<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static> In<H> {
     }
 }
 
+/// A fixed-size message service (poses, autopilot state): a restarting subscriber first receives
+/// the newest 32 messages. Every process opens it with these same settings.
+pub fn fixed_service<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<Svc>,
+    name: &str,
+    attrs: &Attrs,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<T>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(64)
+        .history_size(32)
+        .subscriber_max_borrowed_samples(2)
+        .max_subscribers(MAX_SUBSCRIBERS + 2)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_nodes(16)
+        .open_or_create_with_attributes(&attrs.verifier()?)
+        .map_err(|e| err(format!("service {name}"), e))
+}
+
 /// The fixed-size pose service (pnp publishes; the sink, the capture's flow control and any other
-/// program subscribe).
+/// program subscribe). A restarted sink first receives the newest 32 poses, so a sink crash loses
+/// no fix that was published while it was down.
 pub fn pose_service(
     node: &Node<Svc>,
     name: &str,
@@ -221,31 +253,19 @@ pub fn pose_service(
     >,
     IpcError,
 > {
-    node.service_builder(&service_name(name)?)
-        .publish_subscribe::<geoloc_ipc_types::PoseMsg>()
-        .enable_safe_overflow(true)
-        .subscriber_max_buffer_size(64)
-        // A (re)starting subscriber (a restarted sink) first receives the newest 32 poses, so a
-        // sink crash loses no fix that was published while it was down.
-        .history_size(32)
-        .subscriber_max_borrowed_samples(2)
-        .max_subscribers(MAX_SUBSCRIBERS + 2)
-        .max_publishers(MAX_PUBLISHERS)
-        .max_nodes(16)
-        .open_or_create_with_attributes(&attrs.verifier()?)
-        .map_err(|e| err(format!("service {name}"), e))
+    fixed_service::<geoloc_ipc_types::PoseMsg>(node, name, attrs)
 }
 
-/// A publisher of fixed-size pose messages that wakes its subscribers.
-pub struct PoseOut {
-    publisher: Publisher<Svc, geoloc_ipc_types::PoseMsg, ()>,
+/// A publisher of fixed-size messages that wakes its subscribers.
+pub struct FixedOut<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> {
+    publisher: Publisher<Svc, T, ()>,
     notifier: Notifier<Svc>,
 }
 
-impl PoseOut {
-    /// Publisher on the pose service `name`.
+impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> FixedOut<T> {
+    /// Publisher on the fixed-size service `name`.
     pub fn open(node: &Node<Svc>, name: &str, attrs: &Attrs) -> Result<Self, IpcError> {
-        let publisher = pose_service(node, name, attrs)?
+        let publisher = fixed_service::<T>(node, name, attrs)?
             .publisher_builder()
             .max_loaned_samples(MAX_LOANS)
             .create()
@@ -260,15 +280,16 @@ impl PoseOut {
         })
     }
 
-    /// Sends one pose and wakes the subscribers.
-    pub fn send(&self, msg: geoloc_ipc_types::PoseMsg) -> Result<(), IpcError> {
-        self.publisher
-            .send_copy(msg)
-            .map_err(|e| err("send pose", e))?;
-        self.notifier.notify().map_err(|e| err("notify pose", e))?;
+    /// Sends one message and wakes the subscribers.
+    pub fn send(&self, msg: T) -> Result<(), IpcError> {
+        self.publisher.send_copy(msg).map_err(|e| err("send", e))?;
+        self.notifier.notify().map_err(|e| err("notify", e))?;
         Ok(())
     }
 }
+
+/// The pose publisher.
+pub type PoseOut = FixedOut<geoloc_ipc_types::PoseMsg>;
 
 /// Removes the resources of dead nodes of an instance with iceoryx2's own mechanism (never by
 /// deleting files). Returns how many dead nodes were cleaned.

@@ -1,9 +1,11 @@
 //! The onboard pipeline stages as separate processes over iceoryx2 shared memory: capture,
-//! global-encode, retrieve, local-match, pnp and sink. Each binary in `src/bin` is a thin `main` over
+//! global-encode, retrieve, local-match, pnp and sink, and the optional mavlink bridge to the flight
+//! controller. Each binary in `src/bin` is a thin `main` over
 //! [`stage_main`]; the processing itself is `geoloc_core::localize`'s.
 
 pub mod config;
 pub mod ipc;
+pub mod mavlink;
 pub mod profile;
 pub mod sink;
 pub mod source;

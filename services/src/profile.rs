@@ -106,6 +106,62 @@ pub struct Profile {
     pub stage_ms: Vec<(String, Option<Percentiles>)>,
     /// Waiting between the end of one stage and the start of the next.
     pub queue_ms: Vec<(String, Option<Percentiles>)>,
+    /// The mavlink bridge, when the run had one (`mavlink.csv`, `filtered.csv`).
+    pub mavlink: Option<MavlinkProfile>,
+}
+
+/// The bridge's part of a run: its own time, capture to the first fused message, output rate.
+#[derive(Debug, Clone, Serialize)]
+pub struct MavlinkProfile {
+    /// Frames whose fix reached a fused message.
+    pub frames: usize,
+    /// From the fix's arrival at the bridge to the first message that carries it.
+    pub bridge_ms: Option<Percentiles>,
+    /// From the frame's capture to the first message that carries it.
+    pub capture_to_message_ms: Option<Percentiles>,
+    /// Messages sent and their rate; the longest gap between two.
+    pub messages: usize,
+    pub rate_hz: f64,
+    pub max_gap_ms: f64,
+}
+
+/// The bridge's profile from `mavlink.csv` and `filtered.csv` in `dir` (None without them).
+pub fn mavlink_profile(dir: &Path) -> Option<MavlinkProfile> {
+    let traces = std::fs::read_to_string(dir.join("mavlink.csv")).ok()?;
+    let mut bridge = Vec::new();
+    let mut e2e = Vec::new();
+    for l in traces.lines().skip(1) {
+        let v: Vec<u64> = l.split(',').filter_map(|x| x.parse().ok()).collect();
+        if let [_, _, capture, received, first] = v[..] {
+            if first > 0 {
+                bridge.push(first.saturating_sub(received) as f64 / 1e6);
+                e2e.push(first.saturating_sub(capture) as f64 / 1e6);
+            }
+        }
+    }
+    let filtered = std::fs::read_to_string(dir.join("filtered.csv")).unwrap_or_default();
+    let outs: Vec<u64> = filtered
+        .lines()
+        .filter(|l| l.starts_with("out,"))
+        .filter_map(|l| l.split(',').nth(3)?.parse().ok())
+        .collect();
+    let span = outs.last().zip(outs.first()).map(|(b, a)| b.saturating_sub(*a));
+    let rate_hz = match span {
+        Some(ns) if ns > 0 && outs.len() > 1 => (outs.len() - 1) as f64 / (ns as f64 * 1e-9),
+        _ => 0.0,
+    };
+    let max_gap_ms = outs
+        .windows(2)
+        .map(|w| w[1].saturating_sub(w[0]) as f64 / 1e6)
+        .fold(0.0, f64::max);
+    Some(MavlinkProfile {
+        frames: bridge.len(),
+        bridge_ms: pct(bridge),
+        capture_to_message_ms: pct(e2e),
+        messages: outs.len(),
+        rate_hz,
+        max_gap_ms,
+    })
 }
 
 /// Computes the profile from `timings.csv`.
@@ -165,6 +221,7 @@ pub fn profile(timings: &Path) -> Result<Profile, StageError> {
         end_to_end_ms: e2e,
         stage_ms,
         queue_ms,
+        mavlink: timings.parent().and_then(mavlink_profile),
     })
 }
 
@@ -188,6 +245,14 @@ pub fn format_profile(p: &Profile) -> String {
         s.push_str(&row(&format!("queue {n}"), q));
     }
     s.push_str(&row("end to end (capture->pnp)", &p.end_to_end_ms));
+    if let Some(m) = &p.mavlink {
+        s.push_str(&row("mavlink (fix->message)", &m.bridge_ms));
+        s.push_str(&row("capture->mavlink message", &m.capture_to_message_ms));
+        s.push_str(&format!(
+            "  mavlink: {} frames fused, {} messages at {:.1} Hz, longest gap {:.0} ms\n",
+            m.frames, m.messages, m.rate_hz, m.max_gap_ms
+        ));
+    }
     s
 }
 

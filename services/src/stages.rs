@@ -55,13 +55,7 @@ impl Ctx {
     /// Opens the database and the node of a stage.
     pub fn open(cfg: PipelineConfig, stage: Stage) -> Result<Self, StageError> {
         let db = Database::open(&cfg.resolve(&cfg.pipeline.db))?;
-        let m = &db.manifest;
-        let f = &m.features;
-        let attrs = Attrs {
-            db_id: m.db_id.clone(),
-            image: format!("{}x{}", m.camera.width, m.camera.height),
-            descriptors: format!("{:?}/{}/{}", f.desc_encoding, f.desc_dim, f.global_dim),
-        };
+        let attrs = Attrs::of_database(&db);
         let names = ServiceNames::new(&cfg.pipeline.instance);
         let node = crate::ipc::node(
             &cfg.pipeline.instance,
@@ -139,6 +133,7 @@ pub fn run(ctx: Ctx) -> Result<(), StageError> {
         Stage::LocalMatch => local_match(ctx),
         Stage::Pnp => pnp(ctx),
         Stage::Sink => crate::sink::sink(ctx),
+        Stage::Mavlink => crate::mavlink::mavlink_stage(ctx),
     }
 }
 

@@ -1,0 +1,4 @@
+//! The `mavlink` bridge process: a thin main over [`geoloc_services::stage_main`].
+fn main() -> std::process::ExitCode {
+    geoloc_services::stage_main(geoloc_ipc_types::Stage::Mavlink)
+}

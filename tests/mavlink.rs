@@ -1,0 +1,617 @@
+//! The mavlink bridge against a real MAVLink peer (pymavlink, `tests/mavlink_peer.py`, from the
+//! project's `.venv`): every message kind decoded field by field, the autopilot's streams
+//! republished on iceoryx2, the gate, the attitude and baro checks, a TCP link that drops and comes
+//! back, a hostile byte stream, and a replayed flight through the whole pipeline whose filtered
+//! track beats the raw fixes. Fixes are published by the test on the real `fixes` service.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use geoloc_core::db::Database;
+use geoloc_core::geodesy::EnuFrame;
+use geoloc_db_builder::simulate::{simulate_flight, FlightOptions};
+use geoloc_db_builder::{build, AreaConfig, BuildOptions};
+use geoloc_ipc_types::{AutopilotMsg, PoseMsg, ServiceNames};
+use geoloc_services::ipc::{fixed_service, now_ns, Attrs, PoseOut};
+use geoloc_tests::*;
+use serde_json::Value;
+
+struct Fixture {
+    _tmp: tempfile::TempDir,
+    dir: PathBuf,
+}
+
+/// One database (and a 2 Hz-paced flight) for every test of this module.
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let dir = tmp.path().to_path_buf();
+        let cfg = AreaConfig::from_str(&small_synthetic_config("sift", ""), &dir).expect("config");
+        build(
+            &cfg,
+            &BuildOptions {
+                out: dir.join("db"),
+                ..Default::default()
+            },
+        )
+        .expect("build");
+        simulate_flight(
+            &cfg,
+            &dir.join("flight"),
+            &FlightOptions {
+                frames: 40,
+                extent: 0.6,
+                ..Default::default()
+            },
+        )
+        .expect("flight");
+        Fixture { _tmp: tmp, dir }
+    })
+}
+
+fn python() -> PathBuf {
+    repo_root().join(".venv/bin/python")
+}
+
+fn free_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .map(|a| a.port())
+        .expect("port")
+}
+
+fn free_tcp_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .map(|a| a.port())
+        .expect("port")
+}
+
+fn peer(endpoint: &str, out: &Path, seconds: f64, extra: &[&str]) -> Child {
+    assert!(
+        python().exists(),
+        "{} is missing: run ./scripts/setup.sh (it installs pymavlink)",
+        python().display()
+    );
+    Command::new(python())
+        .arg(repo_root().join("tests/mavlink_peer.py"))
+        .args(["--endpoint", endpoint, "--out"])
+        .arg(out)
+        .args(["--seconds", &seconds.to_string()])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn pymavlink peer")
+}
+
+/// A pipeline config (the bridge reads `[pipeline]` for the database and output folder).
+fn bridge_config(dir: &Path, name: &str, mavlink: &str) -> (PathBuf, String) {
+    let instance = format!("m{}_{name}", std::process::id());
+    let fx = fixture();
+    let text = format!(
+        "[pipeline]\ndb = \"{}\"\nsource = \"{}\"\nout = \"out\"\ninstance = \"{instance}\"\n\n\
+         [stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n\n\
+         [mavlink]\n{mavlink}\n",
+        fx.dir.join("db").display(),
+        fx.dir.join("flight").display()
+    );
+    let p = dir.join("pipeline.toml");
+    std::fs::write(&p, text).expect("write config");
+    (p, instance)
+}
+
+fn bridge_bin() -> PathBuf {
+    geoloc_bin().with_file_name("geoloc-mavlink")
+}
+
+fn start_bridge(cfg: &Path) -> Child {
+    Command::new(bridge_bin())
+        .arg("--config")
+        .arg(cfg)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn geoloc-mavlink")
+}
+
+fn stop(child: Child) -> (bool, String) {
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(child.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    );
+    let o = child.wait_with_output().expect("wait");
+    (
+        o.status.success(),
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        ),
+    )
+}
+
+fn messages(path: &Path) -> Vec<Value> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+fn of_type<'a>(msgs: &'a [Value], t: &str) -> Vec<&'a Value> {
+    msgs.iter().filter(|m| m["mavpackettype"] == t).collect()
+}
+
+/// `filtered.csv` rows as maps of column -> text.
+fn filtered(out: &Path) -> Vec<HashMap<String, String>> {
+    let text = std::fs::read_to_string(out.join("filtered.csv")).expect("filtered.csv");
+    let mut lines = text.lines();
+    let head: Vec<String> = lines
+        .next()
+        .expect("header")
+        .split(',')
+        .map(String::from)
+        .collect();
+    lines
+        .map(|l| head.iter().cloned().zip(l.split(',').map(String::from)).collect())
+        .collect()
+}
+
+fn num(row: &HashMap<String, String>, k: &str) -> f64 {
+    row.get(k)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+fn summary(out: &Path) -> Value {
+    let t = std::fs::read_to_string(out.join("mavlink_summary.json")).expect("summary");
+    serde_json::from_str(&t).expect("json")
+}
+
+/// Publishes fixes on the `fixes` service like the sink does.
+struct FixSource {
+    node: iceoryx2::prelude::Node<geoloc_services::ipc::Svc>,
+    out: PoseOut,
+    frame: EnuFrame,
+    seq: u64,
+}
+
+impl FixSource {
+    fn new(instance: &str) -> Self {
+        let db = Database::open(&fixture().dir.join("db")).expect("db");
+        let attrs = Attrs::of_database(&db);
+        let node = geoloc_services::ipc::node(instance, "test_fixes").expect("node");
+        let names = ServiceNames::new(instance);
+        let out = PoseOut::open(&node, &names.fixes, &attrs).expect("fixes publisher");
+        Self {
+            node,
+            out,
+            frame: EnuFrame::new(db.manifest.origin),
+            seq: 0,
+        }
+    }
+
+    /// A fix at ENU `p`, captured `latency` ago, camera nadir with the image top to `yaw` (rad).
+    fn send(&mut self, p: [f64; 3], latency: Duration, yaw: f64, tilt_off_deg: f64) {
+        self.seq += 1;
+        let g = self.frame.to_geodetic(p);
+        let mount = geoloc_services::mavlink::camera_to_body(90.0, 0.0);
+        let r_nb = nalgebra::Rotation3::from_euler_angles(tilt_off_deg.to_radians(), 0.0, yaw);
+        let ned = nalgebra::Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0);
+        let r_ec = ned * r_nb.matrix() * mount;
+        let q = nalgebra::UnitQuaternion::from_rotation_matrix(
+            &nalgebra::Rotation3::from_matrix_unchecked(r_ec),
+        );
+        let mut m = PoseMsg {
+            ok: 1,
+            lat_deg: g.lat_deg,
+            lon_deg: g.lon_deg,
+            alt_m: g.alt_m,
+            quaternion: [q.w, q.i, q.j, q.k],
+            enu: p,
+            sigma_h_m: 1.0,
+            sigma_v_m: 1.0,
+            inliers: 100,
+            ..Default::default()
+        };
+        m.header.sequence = self.seq;
+        m.header.image_index = self.seq as u32;
+        m.header.capture_ns = now_ns().saturating_sub(latency.as_nanos() as u64);
+        self.out.send(m).expect("send fix");
+    }
+}
+
+/// A straight track at 8 m/s east, 4 fixes per second, 250 ms late; then `extra` at the end.
+fn fly(src: &mut FixSource, seconds: f64, start: Instant, yaw: f64) {
+    while start.elapsed().as_secs_f64() < seconds {
+        let t = start.elapsed().as_secs_f64() - 0.25;
+        src.send([8.0 * t, 3.0, 80.0], Duration::from_millis(250), yaw, 0.0);
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+fn gps_week_ms(unix_us: u64) -> (u64, u64) {
+    // Independent of the bridge's code: days since 1980-01-06, plus 18 leap seconds.
+    let gps_ms = unix_us / 1000 - 315_964_800_000 + 18_000;
+    (gps_ms / 604_800_000, gps_ms % 604_800_000)
+}
+
+/// Runs the bridge with one output kind against a pymavlink peer for a few seconds of fixes.
+fn run_kind(output: &str) -> (tempfile::TempDir, Vec<Value>, Vec<HashMap<String, String>>, Value, Vec<AutopilotMsg>) {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let port = free_port();
+    let (cfg, instance) = bridge_config(
+        tmp.path(),
+        output,
+        &format!("endpoint = \"udpout:127.0.0.1:{port}\"\noutput = \"{output}\"\nattitude_check_deg = 0.0\n"),
+    );
+    let jsonl = tmp.path().join("peer.jsonl");
+    let p = peer(
+        &format!("udpin:127.0.0.1:{port}"),
+        &jsonl,
+        6.0,
+        &["--attitude", "0.1,-0.05,1.0", "--baro-amsl", "123.5", "--unix-us", "1704067200000000"],
+    );
+    let bridge = start_bridge(&cfg);
+    let mut src = FixSource::new(&instance);
+    // Subscribe to the autopilot state the bridge republishes.
+    let names = ServiceNames::new(&instance);
+    let db = Database::open(&fixture().dir.join("db")).expect("db");
+    std::thread::sleep(Duration::from_millis(500));
+    let sub = fixed_service::<AutopilotMsg>(&src.node, &names.autopilot, &Attrs::of_database(&db))
+        .expect("autopilot service")
+        .subscriber_builder()
+        .create()
+        .expect("autopilot subscriber");
+    let start = Instant::now();
+    fly(&mut src, 3.0, start, 1.0);
+    // A fix 50 m off the track.
+    let t = start.elapsed().as_secs_f64() - 0.25;
+    src.send([8.0 * t, 53.0, 80.0], Duration::from_millis(250), 1.0, 0.0);
+    std::thread::sleep(Duration::from_millis(250));
+    fly(&mut src, 4.5, start, 1.0);
+    let mut aps = Vec::new();
+    while let Ok(Some(s)) = sub.receive() {
+        aps.push(*s);
+    }
+    let (ok, log) = stop(bridge);
+    assert!(ok, "bridge did not stop cleanly:\n{log}");
+    let o = p.wait_with_output().expect("peer");
+    assert!(o.status.success(), "peer: {}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("out");
+    let (rows, sum) = (filtered(&out), summary(&out));
+    (tmp, messages(&jsonl), rows, sum, aps)
+}
+
+fn out_rows_by_time(rows: &[HashMap<String, String>]) -> HashMap<u64, &HashMap<String, String>> {
+    rows.iter()
+        .filter(|r| r["kind"] == "out")
+        .map(|r| (r["message_time_us"].parse::<u64>().unwrap_or(0), r))
+        .collect()
+}
+
+fn common_checks(msgs: &[Value], sum: &Value, aps: &[AutopilotMsg]) {
+    let hb = of_type(msgs, "HEARTBEAT");
+    assert!(hb.len() >= 4, "heartbeats at 1 Hz: {}", hb.len());
+    for h in &hb {
+        assert_eq!(h["_sys"], 1);
+        assert_eq!(h["_comp"], 197);
+        assert_eq!(h["_v2"], true, "MAVLink 2");
+        assert_eq!(h["type"], 18, "MAV_TYPE_ONBOARD_CONTROLLER");
+    }
+    // The 50 m fix is gated, the rest fused.
+    assert!(sum["gated"].as_u64() >= Some(1), "{sum}");
+    assert!(sum["fused"].as_u64() >= Some(10), "{sum}");
+    assert!(sum["messages_received"].as_u64() > Some(20), "{sum}");
+    // The autopilot state is republished with the peer's values.
+    let last = aps.last().expect("autopilot messages on iceoryx2");
+    assert!((last.roll_rad - 0.1).abs() < 1e-6 && (last.pitch_rad + 0.05).abs() < 1e-6);
+    assert!((last.yaw_rad - 1.0).abs() < 1e-6);
+    assert!((last.altitude_amsl_m - 123.5).abs() < 1e-4, "{last:?}");
+    assert!(last.time_unix_us >= 1_704_067_200_000_000 && last.time_unix_us < 1_704_067_300_000_000);
+    assert!(last.attitude_ns > 0 && last.system_time_ns > 0);
+    assert_eq!(last.link_up, 1);
+}
+
+#[test]
+fn gps_input_is_decoded_field_by_field_by_pymavlink() {
+    let (_t, msgs, rows, sum, aps) = run_kind("gps_input");
+    common_checks(&msgs, &sum, &aps);
+    let by_time = out_rows_by_time(&rows);
+    let gps = of_type(&msgs, "GPS_INPUT");
+    assert!(gps.len() >= 30, "GPS_INPUT at 10 Hz: {}", gps.len());
+    let mut matched = 0;
+    let t_first = gps[0]["_t"].as_f64().unwrap_or(0.0);
+    for g in &gps {
+        let t = g["time_usec"].as_u64().expect("time_usec");
+        // Once the autopilot's SYSTEM_TIME has arrived it is the time base (2024-01-01 plus the
+        // run's seconds); before, the system clock.
+        if g["_t"].as_f64().unwrap_or(0.0) > t_first + 1.0 {
+            assert!((1_704_067_200_000_000..1_704_067_230_000_000).contains(&t), "{t}");
+        }
+        let (week, ms) = gps_week_ms(t);
+        assert_eq!(g["time_week"].as_u64(), Some(week));
+        assert_eq!(g["time_week_ms"].as_u64(), Some(ms));
+        assert_eq!(g["ignore_flags"], 0);
+        let Some(r) = by_time.get(&t) else { continue };
+        matched += 1;
+        let lat = (num(r, "lat") * 1e7).round() as i64;
+        let lon = (num(r, "lon") * 1e7).round() as i64;
+        assert!((g["lat"].as_i64().expect("lat") - lat).abs() <= 1, "{g} {r:?}");
+        assert!((g["lon"].as_i64().expect("lon") - lon).abs() <= 1, "{g} {r:?}");
+        let close = |k: &str, v: f64| {
+            let x = g[k].as_f64().unwrap_or(f64::NAN);
+            assert!((x - v).abs() <= 2e-3 * v.abs().max(1.0), "{k}: {x} vs {v}");
+        };
+        close("alt", num(r, "alt"));
+        close("horiz_accuracy", num(r, "sigma_h"));
+        close("vert_accuracy", num(r, "sigma_v"));
+        close("hdop", num(r, "sigma_h") / 3.0);
+        close("vn", num(r, "vn"));
+        close("ve", num(r, "ve"));
+        close("vd", -num(r, "vu"));
+        let good = num(r, "sigma_h") <= 50.0;
+        assert_eq!(g["fix_type"], if good { 3 } else { 1 });
+        assert_eq!(g["satellites_visible"], if good { 10 } else { 0 });
+    }
+    assert!(matched >= 30, "GPS_INPUT messages traced to filtered.csv: {matched}");
+    // The track stays on the line: the 50 m fix never moved it.
+    for r in rows.iter().filter(|r| r["kind"] == "out") {
+        assert!((num(r, "n") - 3.0).abs() < 5.0, "{r:?}");
+    }
+    // Velocity estimated (8 m/s east) by the end.
+    let last = rows.iter().rev().find(|r| r["kind"] == "out").expect("out row");
+    assert!((num(last, "ve") - 8.0).abs() < 1.5, "{last:?}");
+    // Output gaps from the peer's receive times.
+    let ts: Vec<f64> = gps.iter().filter_map(|g| g["_t"].as_f64()).collect();
+    let gap = ts.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
+    assert!(gap < 0.2, "longest gap between GPS_INPUT messages {gap:.3} s");
+}
+
+fn local_frame_checks(msgs: &[Value], rows: &[HashMap<String, String>], kind: &str, usec: &str) {
+    let by_time = out_rows_by_time(rows);
+    let ms = of_type(msgs, kind);
+    assert!(ms.len() >= 30, "{kind} at 10 Hz: {}", ms.len());
+    let mut matched = 0;
+    for m in &ms {
+        let Some(r) = m[usec].as_u64().and_then(|t| by_time.get(&t)) else {
+            continue;
+        };
+        matched += 1;
+        let close = |k: &str, v: f64| {
+            let x = m[k].as_f64().unwrap_or(f64::NAN);
+            assert!((x - v).abs() <= 2e-3 * v.abs().max(1.0), "{kind}.{k}: {x} vs {v}");
+        };
+        close("x", num(r, "n"));
+        close("y", num(r, "e"));
+        close("z", -num(r, "u"));
+        let cov_key = if kind == "ODOMETRY" { "pose_covariance" } else { "covariance" };
+        let c: Vec<f64> = m[cov_key]
+            .as_array()
+            .expect("covariance")
+            .iter()
+            .map(|v| v.as_f64().unwrap_or(f64::NAN))
+            .collect();
+        assert_eq!(c.len(), 21);
+        let sh = num(r, "sigma_h");
+        assert!((c[0] + c[6] - sh * sh).abs() <= 2e-3 * (sh * sh).max(1.0), "{c:?} {sh}");
+        let sv = num(r, "sigma_v");
+        assert!((c[11] - sv * sv).abs() <= 2e-3 * (sv * sv).max(1.0), "{c:?} {sv}");
+        // The attitude: the body attitude of the newest fix (nadir camera, yaw 1 rad).
+        if kind != "ODOMETRY" {
+            assert!((m["yaw"].as_f64().unwrap_or(9.0) - 1.0).abs() < 1e-3, "{m}");
+            assert!(m["roll"].as_f64().unwrap_or(9.0).abs() < 1e-3, "{m}");
+        }
+    }
+    assert!(matched >= 30, "{kind} traced to filtered.csv: {matched}");
+    // The EKF origin is the database's origin.
+    let db = Database::open(&fixture().dir.join("db")).expect("db");
+    let o = db.manifest.origin;
+    let orig = of_type(msgs, "SET_GPS_GLOBAL_ORIGIN");
+    let first = orig.first().expect("SET_GPS_GLOBAL_ORIGIN");
+    assert_eq!(first["latitude"].as_i64(), Some((o.lat_deg * 1e7).round() as i64));
+    assert_eq!(first["longitude"].as_i64(), Some((o.lon_deg * 1e7).round() as i64));
+    assert_eq!(first["altitude"].as_i64(), Some((o.alt_m * 1000.0).round() as i64));
+    assert_eq!(first["target_system"], 1);
+}
+
+#[test]
+fn vision_odometry_and_global_vision_are_decoded_by_pymavlink() {
+    for (output, kind, usec) in [
+        ("vision_position", "VISION_POSITION_ESTIMATE", "usec"),
+        ("odometry", "ODOMETRY", "time_usec"),
+        ("global_vision", "GLOBAL_VISION_POSITION_ESTIMATE", "usec"),
+    ] {
+        let (_t, msgs, rows, sum, aps) = run_kind(output);
+        common_checks(&msgs, &sum, &aps);
+        local_frame_checks(&msgs, &rows, kind, usec);
+        if kind == "ODOMETRY" {
+            let m = of_type(&msgs, kind);
+            let last = m.last().expect("odometry");
+            assert_eq!(last["frame_id"], 1, "MAV_FRAME_LOCAL_NED");
+            assert_eq!(last["estimator_type"], 2, "MAV_ESTIMATOR_TYPE_VISION");
+            assert!((last["vy"].as_f64().unwrap_or(0.0) - 8.0).abs() < 1.5, "{last}");
+        }
+    }
+}
+
+#[test]
+fn attitude_and_baro_checks_refuse_fixes_the_autopilot_contradicts() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let port = free_port();
+    let (cfg, instance) = bridge_config(
+        tmp.path(),
+        "checks",
+        &format!("endpoint = \"udpout:127.0.0.1:{port}\"\nattitude_check_deg = 15.0\nbaro_check_m = 20.0\n"),
+    );
+    let jsonl = tmp.path().join("peer.jsonl");
+    let p = peer(
+        &format!("udpin:127.0.0.1:{port}"),
+        &jsonl,
+        5.0,
+        &["--attitude", "0,0,0.5", "--baro-amsl", "40.0"],
+    );
+    let bridge = start_bridge(&cfg);
+    let mut src = FixSource::new(&instance);
+    std::thread::sleep(Duration::from_millis(1200));
+    let start = Instant::now();
+    fly(&mut src, 1.5, start, 0.5);
+    let t = start.elapsed().as_secs_f64() - 0.25;
+    // A fix whose camera is rolled 40 deg from what the autopilot reports.
+    src.send([8.0 * t, 3.0, 80.0], Duration::from_millis(250), 0.5, 40.0);
+    std::thread::sleep(Duration::from_millis(250));
+    // A fix 60 m above the track (the baro says otherwise).
+    let t = start.elapsed().as_secs_f64() - 0.25;
+    src.send([8.0 * t, 3.0, 140.0], Duration::from_millis(250), 0.5, 0.0);
+    std::thread::sleep(Duration::from_millis(250));
+    fly(&mut src, 3.0, start, 0.5);
+    let (ok, log) = stop(bridge);
+    assert!(ok, "{log}");
+    let _ = p.wait_with_output();
+    let sum = summary(&tmp.path().join("out"));
+    assert_eq!(sum["attitude_refused"], 1, "{sum}");
+    assert_eq!(sum["baro_refused"], 1, "{sum}");
+    assert!(sum["attitude_checked"].as_u64() >= Some(8), "{sum}");
+    assert_eq!(sum["gated"], 0, "the refused fixes never reached the filter: {sum}");
+    let rows = filtered(&tmp.path().join("out"));
+    let outcomes: Vec<&str> = rows
+        .iter()
+        .filter(|r| r["kind"] == "fix")
+        .map(|r| r["outcome"].as_str())
+        .collect();
+    assert!(outcomes.contains(&"attitude_mismatch") && outcomes.contains(&"baro_mismatch"));
+}
+
+#[test]
+fn a_tcp_link_that_drops_comes_back() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let port = free_tcp_port();
+    let (cfg, instance) = bridge_config(
+        tmp.path(),
+        "tcp",
+        &format!("endpoint = \"tcpout:127.0.0.1:{port}\"\nattitude_check_deg = 0.0\n"),
+    );
+    let first = tmp.path().join("first.jsonl");
+    let second = tmp.path().join("second.jsonl");
+    let p1 = peer(&format!("tcpin:127.0.0.1:{port}"), &first, 3.0, &[]);
+    std::thread::sleep(Duration::from_millis(700)); // the peer listens first
+    let bridge = start_bridge(&cfg);
+    let mut src = FixSource::new(&instance);
+    let start = Instant::now();
+    fly(&mut src, 3.5, start, 0.0);
+    let _ = p1.wait_with_output();
+    // The autopilot is gone for a while, then listens again on the same port.
+    fly(&mut src, 5.0, start, 0.0);
+    let p2 = peer(&format!("tcpin:127.0.0.1:{port}"), &second, 4.0, &[]);
+    fly(&mut src, 9.5, start, 0.0);
+    let _ = p2.wait_with_output();
+    let (ok, log) = stop(bridge);
+    assert!(ok, "{log}");
+    let (a, b) = (messages(&first), messages(&second));
+    assert!(of_type(&a, "GPS_INPUT").len() >= 10, "first link: {}", a.len());
+    assert!(of_type(&b, "GPS_INPUT").len() >= 10, "after reconnecting: {}", b.len());
+    assert!(!of_type(&b, "HEARTBEAT").is_empty());
+    let sum = summary(&tmp.path().join("out"));
+    assert!(sum["connects"].as_u64() >= Some(2), "{sum}");
+    // Localization went on while the link was down: every fix was fused.
+    assert!(sum["fused"].as_u64() >= Some(30), "{sum}");
+}
+
+#[test]
+fn a_hostile_byte_stream_never_crashes_or_blocks_the_bridge() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let port = free_port();
+    let (cfg, instance) = bridge_config(
+        tmp.path(),
+        "hostile",
+        &format!("endpoint = \"udpout:127.0.0.1:{port}\"\nattitude_check_deg = 0.0\n"),
+    );
+    let jsonl = tmp.path().join("peer.jsonl");
+    let p = peer(
+        &format!("udpin:127.0.0.1:{port}"),
+        &jsonl,
+        6.0,
+        &["--hostile", "--attitude", "0.2,0.1,0.3"],
+    );
+    let bridge = start_bridge(&cfg);
+    let mut src = FixSource::new(&instance);
+    let start = Instant::now();
+    fly(&mut src, 6.5, start, 0.0);
+    let o = p.wait_with_output().expect("peer");
+    let sent: Value = serde_json::from_slice(&o.stdout).expect("peer counts");
+    assert!(sent["junk"].as_u64() > Some(100), "{sent}");
+    let (ok, log) = stop(bridge);
+    assert!(ok, "the bridge must survive and stop cleanly:\n{log}");
+    let msgs = messages(&jsonl);
+    let gps = of_type(&msgs, "GPS_INPUT");
+    assert!(gps.len() >= 40, "{}", gps.len());
+    let ts: Vec<f64> = gps.iter().filter_map(|g| g["_t"].as_f64()).collect();
+    let gap = ts.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
+    assert!(gap < 0.25, "never blocked: longest gap {gap:.3} s");
+    let sum = summary(&tmp.path().join("out"));
+    // The valid messages between the garbage still got through.
+    assert!(sum["messages_received"].as_u64() > Some(50), "{sum}");
+}
+
+#[test]
+fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
+    let fx = fixture();
+    let tmp = tempfile::tempdir().expect("tmp");
+    let port = free_port();
+    let instance = format!("m{}_flight", std::process::id());
+    let text = format!(
+        "[pipeline]\ndb = \"{}\"\nsource = \"{}\"\nout = \"out\"\ninstance = \"{instance}\"\nmode = \"realtime\"\nrate_hz = 2.0\ntracking = true\n\n\
+         [stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n[stages.mavlink]\n\n\
+         [mavlink]\nendpoint = \"udpout:127.0.0.1:{port}\"\n",
+        fx.dir.join("db").display(),
+        fx.dir.join("flight").display()
+    );
+    let cfg = tmp.path().join("pipeline.toml");
+    std::fs::write(&cfg, text).expect("config");
+    let jsonl = tmp.path().join("peer.jsonl");
+    let p = peer(&format!("udpin:127.0.0.1:{port}"), &jsonl, 40.0, &["--quiet"]);
+    let o = Command::new(geoloc_bin())
+        .args(["launch", "--config"])
+        .arg(&cfg)
+        .output()
+        .expect("launch");
+    let log = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "{log}");
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(p.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    );
+    let _ = p.wait_with_output();
+    let out = tmp.path().join("out");
+    let sum = summary(&out);
+    eprintln!("{log}\n{sum}");
+    if let Ok(keep) = std::env::var("GEOLOC_KEEP_FLIGHT") {
+        let _ = Command::new("cp").args(["-r"]).arg(&out).arg(&keep).status();
+        let _ = Command::new("cp").args(["-r"]).arg(fx.dir.join("flight")).arg(&keep).status();
+    }
+    let raw = sum["raw_rmse_h_m"].as_f64().expect("raw rmse");
+    let filt = sum["filtered_rmse_h_m"].as_f64().expect("filtered rmse");
+    assert!(sum["evaluated_fixes"].as_u64() >= Some(30), "{sum}");
+    assert!(filt < raw, "filtered {filt:.3} m vs raw {raw:.3} m");
+    // Honest accuracy: the claimed 1-sigma within a factor 2 of the error on average.
+    let ratio = sum["filtered_error_over_sigma"].as_f64().expect("ratio");
+    assert!((0.25..=2.0).contains(&ratio), "error / sigma {ratio:.2}");
+    // Steady output while fixes arrive at 2 Hz.
+    let rate = sum["output_rate_hz"].as_f64().expect("rate");
+    assert!(rate >= 9.0, "{rate}");
+    let gap = sum["max_output_gap_ms"].as_f64().expect("gap");
+    assert!(gap <= 150.0, "longest gap {gap:.0} ms (1/rate = 100 ms)");
+    // geoloc profile shows the bridge as its own stage.
+    let prof = geoloc(&["profile", out.to_str().expect("utf8")]);
+    let text = String::from_utf8_lossy(&prof.stdout);
+    assert!(text.contains("capture->mavlink message"), "{text}");
+}
