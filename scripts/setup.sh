@@ -32,3 +32,10 @@ if [ -z "$lib" ]; then
   exit 1
 fi
 echo "setup: ONNX Runtime library: $lib"
+
+# pymavlink: the real MAVLink peer (the autopilot side) of the mavlink bridge's tests, in the same .venv.
+PYMAVLINK_VERSION="${GEOLOC_PYMAVLINK_VERSION:-2.4.50}"
+if ! .venv/bin/python -c "import pymavlink, importlib.metadata as m, sys; sys.exit(0 if m.version('pymavlink') == '$PYMAVLINK_VERSION' else 1)" 2>/dev/null; then
+  echo "setup: installing pymavlink==$PYMAVLINK_VERSION into .venv"
+  .venv/bin/pip install -q "pymavlink==$PYMAVLINK_VERSION"
+fi

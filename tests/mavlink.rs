@@ -158,14 +158,17 @@ fn filtered(out: &Path) -> Vec<HashMap<String, String>> {
         .map(String::from)
         .collect();
     lines
-        .map(|l| head.iter().cloned().zip(l.split(',').map(String::from)).collect())
+        .map(|l| {
+            head.iter()
+                .cloned()
+                .zip(l.split(',').map(String::from))
+                .collect()
+        })
         .collect()
 }
 
 fn num(row: &HashMap<String, String>, k: &str) -> f64 {
-    row.get(k)
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(f64::NAN)
+    row.get(k).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN)
 }
 
 fn summary(out: &Path) -> Value {
@@ -241,8 +244,18 @@ fn gps_week_ms(unix_us: u64) -> (u64, u64) {
     (gps_ms / 604_800_000, gps_ms % 604_800_000)
 }
 
+/// What one run of the bridge left: the peer's messages, filtered.csv, the summary and the
+/// autopilot states received on iceoryx2.
+struct KindRun {
+    _tmp: tempfile::TempDir,
+    msgs: Vec<Value>,
+    rows: Vec<HashMap<String, String>>,
+    sum: Value,
+    aps: Vec<AutopilotMsg>,
+}
+
 /// Runs the bridge with one output kind against a pymavlink peer for a few seconds of fixes.
-fn run_kind(output: &str) -> (tempfile::TempDir, Vec<Value>, Vec<HashMap<String, String>>, Value, Vec<AutopilotMsg>) {
+fn run_kind(output: &str) -> KindRun {
     let tmp = tempfile::tempdir().expect("tmp");
     let port = free_port();
     let (cfg, instance) = bridge_config(
@@ -255,7 +268,14 @@ fn run_kind(output: &str) -> (tempfile::TempDir, Vec<Value>, Vec<HashMap<String,
         &format!("udpin:127.0.0.1:{port}"),
         &jsonl,
         6.0,
-        &["--attitude", "0.1,-0.05,1.0", "--baro-amsl", "123.5", "--unix-us", "1704067200000000"],
+        &[
+            "--attitude",
+            "0.1,-0.05,1.0",
+            "--baro-amsl",
+            "123.5",
+            "--unix-us",
+            "1704067200000000",
+        ],
     );
     let bridge = start_bridge(&cfg);
     let mut src = FixSource::new(&instance);
@@ -282,10 +302,19 @@ fn run_kind(output: &str) -> (tempfile::TempDir, Vec<Value>, Vec<HashMap<String,
     let (ok, log) = stop(bridge);
     assert!(ok, "bridge did not stop cleanly:\n{log}");
     let o = p.wait_with_output().expect("peer");
-    assert!(o.status.success(), "peer: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "peer: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let out = tmp.path().join("out");
-    let (rows, sum) = (filtered(&out), summary(&out));
-    (tmp, messages(&jsonl), rows, sum, aps)
+    KindRun {
+        msgs: messages(&jsonl),
+        rows: filtered(&out),
+        sum: summary(&out),
+        aps,
+        _tmp: tmp,
+    }
 }
 
 fn out_rows_by_time(rows: &[HashMap<String, String>]) -> HashMap<u64, &HashMap<String, String>> {
@@ -313,14 +342,22 @@ fn common_checks(msgs: &[Value], sum: &Value, aps: &[AutopilotMsg]) {
     assert!((last.roll_rad - 0.1).abs() < 1e-6 && (last.pitch_rad + 0.05).abs() < 1e-6);
     assert!((last.yaw_rad - 1.0).abs() < 1e-6);
     assert!((last.altitude_amsl_m - 123.5).abs() < 1e-4, "{last:?}");
-    assert!(last.time_unix_us >= 1_704_067_200_000_000 && last.time_unix_us < 1_704_067_300_000_000);
+    assert!(
+        last.time_unix_us >= 1_704_067_200_000_000 && last.time_unix_us < 1_704_067_300_000_000
+    );
     assert!(last.attitude_ns > 0 && last.system_time_ns > 0);
     assert_eq!(last.link_up, 1);
 }
 
 #[test]
 fn gps_input_is_decoded_field_by_field_by_pymavlink() {
-    let (_t, msgs, rows, sum, aps) = run_kind("gps_input");
+    let KindRun {
+        msgs,
+        rows,
+        sum,
+        aps,
+        ..
+    } = run_kind("gps_input");
     common_checks(&msgs, &sum, &aps);
     let by_time = out_rows_by_time(&rows);
     let gps = of_type(&msgs, "GPS_INPUT");
@@ -332,7 +369,10 @@ fn gps_input_is_decoded_field_by_field_by_pymavlink() {
         // Once the autopilot's SYSTEM_TIME has arrived it is the time base (2024-01-01 plus the
         // run's seconds); before, the system clock.
         if g["_t"].as_f64().unwrap_or(0.0) > t_first + 1.0 {
-            assert!((1_704_067_200_000_000..1_704_067_230_000_000).contains(&t), "{t}");
+            assert!(
+                (1_704_067_200_000_000..1_704_067_230_000_000).contains(&t),
+                "{t}"
+            );
         }
         let (week, ms) = gps_week_ms(t);
         assert_eq!(g["time_week"].as_u64(), Some(week));
@@ -342,8 +382,14 @@ fn gps_input_is_decoded_field_by_field_by_pymavlink() {
         matched += 1;
         let lat = (num(r, "lat") * 1e7).round() as i64;
         let lon = (num(r, "lon") * 1e7).round() as i64;
-        assert!((g["lat"].as_i64().expect("lat") - lat).abs() <= 1, "{g} {r:?}");
-        assert!((g["lon"].as_i64().expect("lon") - lon).abs() <= 1, "{g} {r:?}");
+        assert!(
+            (g["lat"].as_i64().expect("lat") - lat).abs() <= 1,
+            "{g} {r:?}"
+        );
+        assert!(
+            (g["lon"].as_i64().expect("lon") - lon).abs() <= 1,
+            "{g} {r:?}"
+        );
         let close = |k: &str, v: f64| {
             let x = g[k].as_f64().unwrap_or(f64::NAN);
             assert!((x - v).abs() <= 2e-3 * v.abs().max(1.0), "{k}: {x} vs {v}");
@@ -359,18 +405,28 @@ fn gps_input_is_decoded_field_by_field_by_pymavlink() {
         assert_eq!(g["fix_type"], if good { 3 } else { 1 });
         assert_eq!(g["satellites_visible"], if good { 10 } else { 0 });
     }
-    assert!(matched >= 30, "GPS_INPUT messages traced to filtered.csv: {matched}");
+    assert!(
+        matched >= 30,
+        "GPS_INPUT messages traced to filtered.csv: {matched}"
+    );
     // The track stays on the line: the 50 m fix never moved it.
     for r in rows.iter().filter(|r| r["kind"] == "out") {
         assert!((num(r, "n") - 3.0).abs() < 5.0, "{r:?}");
     }
     // Velocity estimated (8 m/s east) by the end.
-    let last = rows.iter().rev().find(|r| r["kind"] == "out").expect("out row");
+    let last = rows
+        .iter()
+        .rev()
+        .find(|r| r["kind"] == "out")
+        .expect("out row");
     assert!((num(last, "ve") - 8.0).abs() < 1.5, "{last:?}");
     // Output gaps from the peer's receive times.
     let ts: Vec<f64> = gps.iter().filter_map(|g| g["_t"].as_f64()).collect();
     let gap = ts.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
-    assert!(gap < 0.2, "longest gap between GPS_INPUT messages {gap:.3} s");
+    assert!(
+        gap < 0.2,
+        "longest gap between GPS_INPUT messages {gap:.3} s"
+    );
 }
 
 fn local_frame_checks(msgs: &[Value], rows: &[HashMap<String, String>], kind: &str, usec: &str) {
@@ -385,12 +441,19 @@ fn local_frame_checks(msgs: &[Value], rows: &[HashMap<String, String>], kind: &s
         matched += 1;
         let close = |k: &str, v: f64| {
             let x = m[k].as_f64().unwrap_or(f64::NAN);
-            assert!((x - v).abs() <= 2e-3 * v.abs().max(1.0), "{kind}.{k}: {x} vs {v}");
+            assert!(
+                (x - v).abs() <= 2e-3 * v.abs().max(1.0),
+                "{kind}.{k}: {x} vs {v}"
+            );
         };
         close("x", num(r, "n"));
         close("y", num(r, "e"));
         close("z", -num(r, "u"));
-        let cov_key = if kind == "ODOMETRY" { "pose_covariance" } else { "covariance" };
+        let cov_key = if kind == "ODOMETRY" {
+            "pose_covariance"
+        } else {
+            "covariance"
+        };
         let c: Vec<f64> = m[cov_key]
             .as_array()
             .expect("covariance")
@@ -399,9 +462,15 @@ fn local_frame_checks(msgs: &[Value], rows: &[HashMap<String, String>], kind: &s
             .collect();
         assert_eq!(c.len(), 21);
         let sh = num(r, "sigma_h");
-        assert!((c[0] + c[6] - sh * sh).abs() <= 2e-3 * (sh * sh).max(1.0), "{c:?} {sh}");
+        assert!(
+            (c[0] + c[6] - sh * sh).abs() <= 2e-3 * (sh * sh).max(1.0),
+            "{c:?} {sh}"
+        );
         let sv = num(r, "sigma_v");
-        assert!((c[11] - sv * sv).abs() <= 2e-3 * (sv * sv).max(1.0), "{c:?} {sv}");
+        assert!(
+            (c[11] - sv * sv).abs() <= 2e-3 * (sv * sv).max(1.0),
+            "{c:?} {sv}"
+        );
         // The attitude: the body attitude of the newest fix (nadir camera, yaw 1 rad).
         if kind != "ODOMETRY" {
             assert!((m["yaw"].as_f64().unwrap_or(9.0) - 1.0).abs() < 1e-3, "{m}");
@@ -414,9 +483,18 @@ fn local_frame_checks(msgs: &[Value], rows: &[HashMap<String, String>], kind: &s
     let o = db.manifest.origin;
     let orig = of_type(msgs, "SET_GPS_GLOBAL_ORIGIN");
     let first = orig.first().expect("SET_GPS_GLOBAL_ORIGIN");
-    assert_eq!(first["latitude"].as_i64(), Some((o.lat_deg * 1e7).round() as i64));
-    assert_eq!(first["longitude"].as_i64(), Some((o.lon_deg * 1e7).round() as i64));
-    assert_eq!(first["altitude"].as_i64(), Some((o.alt_m * 1000.0).round() as i64));
+    assert_eq!(
+        first["latitude"].as_i64(),
+        Some((o.lat_deg * 1e7).round() as i64)
+    );
+    assert_eq!(
+        first["longitude"].as_i64(),
+        Some((o.lon_deg * 1e7).round() as i64)
+    );
+    assert_eq!(
+        first["altitude"].as_i64(),
+        Some((o.alt_m * 1000.0).round() as i64)
+    );
     assert_eq!(first["target_system"], 1);
 }
 
@@ -427,7 +505,13 @@ fn vision_odometry_and_global_vision_are_decoded_by_pymavlink() {
         ("odometry", "ODOMETRY", "time_usec"),
         ("global_vision", "GLOBAL_VISION_POSITION_ESTIMATE", "usec"),
     ] {
-        let (_t, msgs, rows, sum, aps) = run_kind(output);
+        let KindRun {
+            msgs,
+            rows,
+            sum,
+            aps,
+            ..
+        } = run_kind(output);
         common_checks(&msgs, &sum, &aps);
         local_frame_checks(&msgs, &rows, kind, usec);
         if kind == "ODOMETRY" {
@@ -435,7 +519,10 @@ fn vision_odometry_and_global_vision_are_decoded_by_pymavlink() {
             let last = m.last().expect("odometry");
             assert_eq!(last["frame_id"], 1, "MAV_FRAME_LOCAL_NED");
             assert_eq!(last["estimator_type"], 2, "MAV_ESTIMATOR_TYPE_VISION");
-            assert!((last["vy"].as_f64().unwrap_or(0.0) - 8.0).abs() < 1.5, "{last}");
+            assert!(
+                (last["vy"].as_f64().unwrap_or(0.0) - 8.0).abs() < 1.5,
+                "{last}"
+            );
         }
     }
 }
@@ -477,7 +564,10 @@ fn attitude_and_baro_checks_refuse_fixes_the_autopilot_contradicts() {
     assert_eq!(sum["attitude_refused"], 1, "{sum}");
     assert_eq!(sum["baro_refused"], 1, "{sum}");
     assert!(sum["attitude_checked"].as_u64() >= Some(8), "{sum}");
-    assert_eq!(sum["gated"], 0, "the refused fixes never reached the filter: {sum}");
+    assert_eq!(
+        sum["gated"], 0,
+        "the refused fixes never reached the filter: {sum}"
+    );
     let rows = filtered(&tmp.path().join("out"));
     let outcomes: Vec<&str> = rows
         .iter()
@@ -513,8 +603,16 @@ fn a_tcp_link_that_drops_comes_back() {
     let (ok, log) = stop(bridge);
     assert!(ok, "{log}");
     let (a, b) = (messages(&first), messages(&second));
-    assert!(of_type(&a, "GPS_INPUT").len() >= 10, "first link: {}", a.len());
-    assert!(of_type(&b, "GPS_INPUT").len() >= 10, "after reconnecting: {}", b.len());
+    assert!(
+        of_type(&a, "GPS_INPUT").len() >= 10,
+        "first link: {}",
+        a.len()
+    );
+    assert!(
+        of_type(&b, "GPS_INPUT").len() >= 10,
+        "after reconnecting: {}",
+        b.len()
+    );
     assert!(!of_type(&b, "HEARTBEAT").is_empty());
     let sum = summary(&tmp.path().join("out"));
     assert!(sum["connects"].as_u64() >= Some(2), "{sum}");
@@ -574,7 +672,12 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
     let cfg = tmp.path().join("pipeline.toml");
     std::fs::write(&cfg, text).expect("config");
     let jsonl = tmp.path().join("peer.jsonl");
-    let p = peer(&format!("udpin:127.0.0.1:{port}"), &jsonl, 40.0, &["--quiet"]);
+    let p = peer(
+        &format!("udpin:127.0.0.1:{port}"),
+        &jsonl,
+        40.0,
+        &["--quiet"],
+    );
     let o = Command::new(geoloc_bin())
         .args(["launch", "--config"])
         .arg(&cfg)
@@ -595,8 +698,16 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
     let sum = summary(&out);
     eprintln!("{log}\n{sum}");
     if let Ok(keep) = std::env::var("GEOLOC_KEEP_FLIGHT") {
-        let _ = Command::new("cp").args(["-r"]).arg(&out).arg(&keep).status();
-        let _ = Command::new("cp").args(["-r"]).arg(fx.dir.join("flight")).arg(&keep).status();
+        let _ = Command::new("cp")
+            .args(["-r"])
+            .arg(&out)
+            .arg(&keep)
+            .status();
+        let _ = Command::new("cp")
+            .args(["-r"])
+            .arg(fx.dir.join("flight"))
+            .arg(&keep)
+            .status();
     }
     let raw = sum["raw_rmse_h_m"].as_f64().expect("raw rmse");
     let filt = sum["filtered_rmse_h_m"].as_f64().expect("filtered rmse");

@@ -423,7 +423,9 @@ mod tests {
         let t = i as f64 * 0.5;
         // splitmix64: white, deterministic noise of +-0.7 m per axis.
         let n = |k: u64| {
-            let mut z = (i as u64 * 3 + k).wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            let mut z = (i as u64 * 3 + k)
+                .wrapping_add(1)
+                .wrapping_mul(0x9E37_79B9_7F4A_7C15);
             z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
             z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
             z ^= z >> 31;
@@ -481,7 +483,10 @@ mod tests {
         let mut bad = noisy(10);
         bad[1] += 50.0;
         let out = f.fuse(fix(5.0, bad, 10));
-        assert!(matches!(out, Outcome::Gated { d2 } if d2 > 100.0), "{out:?}");
+        assert!(
+            matches!(out, Outcome::Gated { d2 } if d2 > 100.0),
+            "{out:?}"
+        );
         assert_eq!(f.stats.gated, 1);
         // The track is unaffected.
         assert!((f.head().expect("state").position()[1] - 5.0).abs() < 2.0);
@@ -511,7 +516,12 @@ mod tests {
         assert!(b.stats.out_of_order > 0);
         let (sa, sb) = (a.head().expect("a"), b.head().expect("b"));
         for k in 0..6 {
-            assert!((sa.x[k] - sb.x[k]).abs() < 1e-6, "{k}: {} {}", sa.x[k], sb.x[k]);
+            assert!(
+                (sa.x[k] - sb.x[k]).abs() < 1e-6,
+                "{k}: {} {}",
+                sa.x[k],
+                sb.x[k]
+            );
         }
         // Older than the history: too late.
         let mut late = ms[0];

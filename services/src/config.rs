@@ -316,11 +316,19 @@ fn default_origin_interval() -> f64 {
 }
 
 /// The output message kinds of `[mavlink] output`.
-pub const MAVLINK_OUTPUTS: [&str; 4] = ["gps_input", "vision_position", "odometry", "global_vision"];
+pub const MAVLINK_OUTPUTS: [&str; 4] =
+    ["gps_input", "vision_position", "odometry", "global_vision"];
 
 impl MavlinkSection {
     fn validate(&self) -> Result<(), String> {
-        let kinds = ["serial:", "udpout:", "udpin:", "udpbcast:", "tcpout:", "tcpin:"];
+        let kinds = [
+            "serial:",
+            "udpout:",
+            "udpin:",
+            "udpbcast:",
+            "tcpout:",
+            "tcpin:",
+        ];
         if !kinds.iter().any(|k| self.endpoint.starts_with(k)) {
             return Err(format!(
                 "[mavlink] endpoint '{}' must start with one of {}",

@@ -558,9 +558,8 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             let s = link.shared.lock().map_err(|_| io("link state poisoned"))?;
             let mut m = s.msg;
             m.link_up = u32::from(s.last_heartbeat.is_some_and(|t| t.elapsed() < LINK_TIMEOUT));
-            let unix = (m.time_unix_us > 0).then(|| {
-                m.time_unix_us as i128 * 1000 - m.system_time_ns as i128
-            });
+            let unix = (m.time_unix_us > 0)
+                .then(|| m.time_unix_us as i128 * 1000 - m.system_time_ns as i128);
             let boot = (m.system_time_ns > 0)
                 .then(|| m.time_boot_ms as i128 * 1_000_000 - m.system_time_ns as i128);
             (m, unix.unwrap_or(sys_offset_ns), boot)
@@ -600,8 +599,8 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 }
             }
             // Barometric check: the fix's altitude minus the baro's, against the usual offset.
-            let baro_fresh = ap.altitude_ns > 0
-                && h.capture_ns.abs_diff(ap.altitude_ns) < 1_000_000_000;
+            let baro_fresh =
+                ap.altitude_ns > 0 && h.capture_ns.abs_diff(ap.altitude_ns) < 1_000_000_000;
             let offset = p.alt_m - ap.altitude_amsl_m;
             if refused.is_none() && mcfg.baro_check_m > 0.0 && baro_fresh {
                 if let Some(med) = median(&baro_offsets).filter(|_| baro_offsets.len() >= 3) {
@@ -630,10 +629,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                     Outcome::Reset => ("reset".into(), f64::NAN),
                 },
             };
-            let accepted = matches!(
-                outcome.as_str(),
-                "initialised" | "fused" | "reset"
-            );
+            let accepted = matches!(outcome.as_str(), "initialised" | "fused" | "reset");
             if accepted && baro_fresh {
                 if baro_offsets.len() >= BARO_OFFSETS {
                     baro_offsets.pop_front();
@@ -731,7 +727,10 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             &frame,
             "out",
             s.last_sequence,
-            traces.get(&s.last_sequence).map(|t| t.image_index).unwrap_or(0),
+            traces
+                .get(&s.last_sequence)
+                .map(|t| t.image_index)
+                .unwrap_or(0),
             t,
             "sent",
             f64::NAN,
@@ -877,7 +876,12 @@ fn summarize(
     let mut ratio = Vec::new();
     for (idx, rawp, fp, fs) in rows {
         let truth = qs.as_ref().and_then(|qs| {
-            let name = qs.images.get(*idx as usize)?.file_name()?.to_string_lossy().to_string();
+            let name = qs
+                .images
+                .get(*idx as usize)?
+                .file_name()?
+                .to_string_lossy()
+                .to_string();
             qs.truth.get(&name).copied()
         });
         let Some(t) = truth else {

@@ -145,7 +145,10 @@ pub fn mavlink_profile(dir: &Path) -> Option<MavlinkProfile> {
         .filter(|l| l.starts_with("out,"))
         .filter_map(|l| l.split(',').nth(3)?.parse().ok())
         .collect();
-    let span = outs.last().zip(outs.first()).map(|(b, a)| b.saturating_sub(*a));
+    let span = outs
+        .last()
+        .zip(outs.first())
+        .map(|(b, a)| b.saturating_sub(*a));
     let rate_hz = match span {
         Some(ns) if ns > 0 && outs.len() > 1 => (outs.len() - 1) as f64 / (ns as f64 * 1e-9),
         _ => 0.0,
