@@ -8,7 +8,7 @@ SUDO=""
 if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
 
 need_pkgs=()
-for p in libopencv-dev clang libclang-dev libgdal-dev pkg-config; do
+for p in libopencv-dev clang libclang-dev libgdal-dev pkg-config socat; do
   dpkg -s "$p" >/dev/null 2>&1 || need_pkgs+=("$p")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then
@@ -33,9 +33,10 @@ if [ -z "$lib" ]; then
 fi
 echo "setup: ONNX Runtime library: $lib"
 
-# pymavlink: the real MAVLink peer (the autopilot side) of the mavlink bridge's tests, in the same .venv.
+# pymavlink (with pyserial for serial ports): the real MAVLink peer (the autopilot side) of the mavlink
+# bridge's tests, in the same .venv.
 PYMAVLINK_VERSION="${GEOLOC_PYMAVLINK_VERSION:-2.4.50}"
-if ! .venv/bin/python -c "import pymavlink, importlib.metadata as m, sys; sys.exit(0 if m.version('pymavlink') == '$PYMAVLINK_VERSION' else 1)" 2>/dev/null; then
-  echo "setup: installing pymavlink==$PYMAVLINK_VERSION into .venv"
-  .venv/bin/pip install -q "pymavlink==$PYMAVLINK_VERSION"
+if ! .venv/bin/python -c "import pymavlink, serial, importlib.metadata as m, sys; sys.exit(0 if m.version('pymavlink') == '$PYMAVLINK_VERSION' else 1)" 2>/dev/null; then
+  echo "setup: installing pymavlink==$PYMAVLINK_VERSION and pyserial into .venv"
+  .venv/bin/pip install -q "pymavlink==$PYMAVLINK_VERSION" "pyserial==3.5"
 fi

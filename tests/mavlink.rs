@@ -621,6 +621,52 @@ fn a_tcp_link_that_drops_comes_back() {
 }
 
 #[test]
+fn a_serial_link_carries_the_messages_both_ways() {
+    // Two linked pseudo-terminals (socat, installed by the set-up script): the bridge opens one as
+    // its serial port (`serial:PATH:BAUD`, as /dev/ttyTHS0 on a Jetson), the peer the other.
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (ap, br) = (tmp.path().join("ap"), tmp.path().join("bridge"));
+    let mut socat = Command::new("socat")
+        .arg(format!("pty,raw,echo=0,link={}", ap.display()))
+        .arg(format!("pty,raw,echo=0,link={}", br.display()))
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("socat (run ./scripts/setup.sh)");
+    let t = Instant::now();
+    while !(ap.exists() && br.exists()) && t.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (cfg, instance) = bridge_config(
+        tmp.path(),
+        "serial",
+        &format!(
+            "endpoint = \"serial:{}:921600\"\nattitude_check_deg = 0.0\n",
+            br.display()
+        ),
+    );
+    let jsonl = tmp.path().join("peer.jsonl");
+    let p = peer(
+        ap.to_str().expect("utf8"),
+        &jsonl,
+        4.0,
+        &["--baud", "921600", "--attitude", "0.1,-0.05,1.0"],
+    );
+    let bridge = start_bridge(&cfg);
+    let mut src = FixSource::new(&instance);
+    fly(&mut src, 4.0, Instant::now(), 1.0);
+    let _ = p.wait_with_output();
+    let (ok, log) = stop(bridge);
+    let _ = socat.kill();
+    let _ = socat.wait();
+    assert!(ok, "{log}");
+    let msgs = messages(&jsonl);
+    assert!(of_type(&msgs, "GPS_INPUT").len() >= 20, "{}", msgs.len());
+    assert!(!of_type(&msgs, "HEARTBEAT").is_empty());
+    let sum = summary(&tmp.path().join("out"));
+    assert!(sum["messages_received"].as_u64() > Some(20), "{sum}");
+}
+
+#[test]
 fn a_hostile_byte_stream_never_crashes_or_blocks_the_bridge() {
     let tmp = tempfile::tempdir().expect("tmp");
     let port = free_port();

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The autopilot side of the mavlink bridge tests: a real MAVLink 2 peer on pymavlink.
 
-It listens on a pymavlink endpoint (udpin:HOST:PORT or tcpin:HOST:PORT), decodes every message the
+It listens on a pymavlink endpoint (udpin:HOST:PORT, tcpin:HOST:PORT or a serial device), decodes every message the
 bridge sends and writes one JSON line per message (fields as pymavlink decodes them, plus the receive
 time `_t`, the sender's system/component ids `_sys`/`_comp` and the wire protocol `_v2`). Once it has
 heard from the bridge it streams HEARTBEAT (1 Hz, as an ArduPilot autopilot), ATTITUDE (20 Hz),
@@ -34,6 +34,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--endpoint", required=True)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--baud", type=int, default=115200, help="for a serial device endpoint")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--attitude", default="0,0,0", help="roll,pitch,yaw in rad")
     ap.add_argument("--baro-amsl", type=float, default=None, help="ALTITUDE.altitude_amsl (m)")
@@ -42,7 +43,8 @@ def main():
     ap.add_argument("--quiet", action="store_true", help="send nothing (a silent autopilot)")
     a = ap.parse_args()
     roll, pitch, yaw = (float(x) for x in a.attitude.split(","))
-    m = mavutil.mavlink_connection(a.endpoint, source_system=1, source_component=1, dialect="common")
+    m = mavutil.mavlink_connection(a.endpoint, baud=a.baud, source_system=1, source_component=1,
+                                   dialect="common")
     m.mav.robust_parsing = True
     rng = random.Random(7)
     t0 = time.time()

@@ -17,8 +17,15 @@ pub struct FilterConfig {
     /// The same for the vertical axis.
     pub vertical_accel_sigma_mps2: f64,
     /// Gate on the squared Mahalanobis distance of a fix's position innovation (3 degrees of
-    /// freedom; 16.27 = 99.9 %).
+    /// freedom; 16.27 = 99.9 %), against the prediction widened by a manoeuvre at `max_accel_mps2`:
+    /// a fix is an outlier only if no plausible manoeuvre explains it.
     pub gate_chi2: f64,
+    /// A fix farther than this (squared Mahalanobis distance, 7.81 = 95 %) from the nominal
+    /// prediction is a manoeuvre: the prediction is widened before the fix is fused, so the filter
+    /// follows the vehicle instead of averaging the turn away.
+    pub manoeuvre_chi2: f64,
+    /// The hardest acceleration the vehicle can sustain between fixes (m/s^2; 10 = 1 g).
+    pub max_accel_mps2: f64,
     /// How late a fix may arrive (seconds after its capture) and still be fused at its time.
     pub history_s: f64,
     /// Gated fixes in a row that agree with each other re-initialise the filter (the filter was
@@ -29,6 +36,9 @@ pub struct FilterConfig {
     /// Smallest 1-sigma error credited to a fix (m), so that a degenerate covariance from PnP
     /// never makes the filter ignore its motion model.
     pub fix_sigma_floor_m: f64,
+    /// 1-sigma error (m, per axis) of the map a fix was matched against (its georeferencing and
+    /// ground resolution), which PnP's covariance does not see: added in quadrature to every fix's.
+    pub map_sigma_m: f64,
     /// 1-sigma of the velocity before the first two fixes (m/s).
     pub initial_velocity_sigma_mps: f64,
 }
@@ -39,10 +49,13 @@ impl Default for FilterConfig {
             accel_sigma_mps2: 3.0,
             vertical_accel_sigma_mps2: 1.0,
             gate_chi2: 16.27,
+            manoeuvre_chi2: 7.81,
+            max_accel_mps2: 10.0,
             history_s: 3.0,
             reset_after: 3,
             max_speed_mps: 40.0,
             fix_sigma_floor_m: 0.1,
+            map_sigma_m: 0.0,
             initial_velocity_sigma_mps: 10.0,
         }
     }
@@ -135,8 +148,11 @@ impl State {
 pub enum Outcome {
     /// The first fix (or the first after a reset): the filter starts from it.
     Initialised,
-    /// Fused; `d2` is its squared Mahalanobis distance.
+    /// Fused; `d2` is its squared Mahalanobis distance from the nominal prediction.
     Fused { d2: f64 },
+    /// Fused as a manoeuvre (beyond the nominal model, inside the widened gate); `d2` against the
+    /// widened prediction.
+    Manoeuvre { d2: f64 },
     /// Rejected by the gate.
     Gated { d2: f64 },
     /// Captured before the oldest time the filter can still replay.
@@ -155,8 +171,18 @@ pub struct FilterStats {
     pub too_late: u64,
     pub invalid: u64,
     pub resets: u64,
+    /// Fixes fused as manoeuvres.
+    pub manoeuvres: u64,
     /// Fixes that arrived after a fix captured later than them (fused by replay).
     pub out_of_order: u64,
+}
+
+/// How a fix in the window is replayed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Decision {
+    Rejected,
+    Nominal,
+    Manoeuvre,
 }
 
 /// Most fixes kept for replay.
@@ -169,8 +195,8 @@ pub struct FixFilter {
     cfg: FilterConfig,
     /// The state before every fix still in the window (None until the first fix).
     anchor: Option<State>,
-    /// Fixes newer than the anchor, in capture order, with whether each was accepted.
-    window: VecDeque<(Measurement, bool)>,
+    /// Fixes newer than the anchor, in capture order, with how each was taken.
+    window: VecDeque<(Measurement, Decision)>,
     /// The posterior after the newest accepted fix.
     head: Option<State>,
     /// Gated fixes in a row.
@@ -181,7 +207,12 @@ pub struct FixFilter {
 fn measurement_noise(m: &Measurement, cfg: &FilterConfig) -> Matrix3<f64> {
     let sh = m.sigma_h_m.max(cfg.fix_sigma_floor_m);
     let sv = m.sigma_v_m.max(cfg.fix_sigma_floor_m);
-    Matrix3::from_diagonal(&Vector3::new(sh * sh / 2.0, sh * sh / 2.0, sv * sv))
+    let map = cfg.map_sigma_m * cfg.map_sigma_m;
+    Matrix3::from_diagonal(&Vector3::new(
+        sh * sh / 2.0 + map,
+        sh * sh / 2.0 + map,
+        sv * sv + map,
+    ))
 }
 
 fn h() -> SMatrix<f64, 3, 6> {
@@ -217,6 +248,32 @@ fn update(s: &State, m: &Measurement, cfg: &FilterConfig) -> State {
         x: s.x + k * y,
         p,
         last_sequence: s.last_sequence.max(m.sequence),
+    }
+}
+
+/// The prediction `s` (made `dt_s` after the state it came from) widened by a manoeuvre at the
+/// vehicle's hardest acceleration: position by a dt^2/2, velocity by a dt, per axis.
+fn widened(s: &State, dt_s: f64, cfg: &FilterConfig) -> State {
+    let mut w = *s;
+    let dp = cfg.max_accel_mps2 * dt_s * dt_s / 2.0;
+    let dv = cfg.max_accel_mps2 * dt_s;
+    for k in 0..3 {
+        w.p[(k, k)] += dp * dp;
+        w.p[(k + 3, k + 3)] += dv * dv;
+    }
+    w
+}
+
+/// `s` advanced to the fix and updated with it as decided.
+fn apply(s: &State, m: &Measurement, d: Decision, cfg: &FilterConfig) -> State {
+    let pred = s.predict(m.t_ns, cfg);
+    match d {
+        Decision::Rejected => pred,
+        Decision::Nominal => update(&pred, m, cfg),
+        Decision::Manoeuvre => {
+            let dt = m.t_ns.saturating_sub(s.t_ns) as f64 * 1e-9;
+            update(&widened(&pred, dt, cfg), m, cfg)
+        }
     }
 }
 
@@ -279,12 +336,12 @@ impl FixFilter {
     /// Replays the window from the anchor up to (not including) time `until` (all when None).
     fn replay(&self, until: Option<u64>) -> Option<State> {
         let mut s = self.anchor?;
-        for (m, ok) in &self.window {
+        for (m, d) in &self.window {
             if until.is_some_and(|u| m.t_ns >= u) {
                 break;
             }
-            if *ok {
-                s = update(&s.predict(m.t_ns, &self.cfg), m, &self.cfg);
+            if *d != Decision::Rejected {
+                s = apply(&s, m, *d, &self.cfg);
             }
         }
         Some(s)
@@ -321,22 +378,33 @@ impl FixFilter {
             self.stats.out_of_order += 1;
         }
         // Gate against the state at the fix's own time, from the fixes captured before it.
-        let prior = self
-            .replay(Some(m.t_ns))
-            .unwrap_or(anchor)
-            .predict(m.t_ns, &self.cfg);
+        let base = self.replay(Some(m.t_ns)).unwrap_or(anchor);
+        let prior = base.predict(m.t_ns, &self.cfg);
         let (_, _, d2) = innovation(&prior, &m, &self.cfg);
-        let accepted = d2.is_finite() && d2 <= self.cfg.gate_chi2;
+        let dt = m.t_ns.saturating_sub(base.t_ns) as f64 * 1e-9;
+        let (_, _, d2w) = innovation(&widened(&prior, dt, &self.cfg), &m, &self.cfg);
+        let decision = if d2.is_finite() && d2 <= self.cfg.manoeuvre_chi2 {
+            Decision::Nominal
+        } else if d2w.is_finite() && d2w <= self.cfg.gate_chi2 {
+            Decision::Manoeuvre
+        } else {
+            Decision::Rejected
+        };
         let at = self
             .window
             .iter()
             .position(|(w, _)| w.t_ns > m.t_ns)
             .unwrap_or(self.window.len());
-        self.window.insert(at, (m, accepted));
-        let outcome = if accepted {
+        self.window.insert(at, (m, decision));
+        let outcome = if decision != Decision::Rejected {
             self.rejected_run.clear();
             self.stats.fused += 1;
-            Outcome::Fused { d2 }
+            if decision == Decision::Manoeuvre {
+                self.stats.manoeuvres += 1;
+                Outcome::Manoeuvre { d2: d2w }
+            } else {
+                Outcome::Fused { d2 }
+            }
         } else {
             self.stats.gated += 1;
             self.rejected_run.push(m);
@@ -345,15 +413,15 @@ impl FixFilter {
                 self.restart_from(&run[0]);
                 for r in &run[1..] {
                     let s = self.head.unwrap_or_else(|| initial(r, &self.cfg));
-                    let s = update(&s.predict(r.t_ns, &self.cfg), r, &self.cfg);
-                    self.window.push_back((*r, true));
+                    let s = apply(&s, r, Decision::Nominal, &self.cfg);
+                    self.window.push_back((*r, Decision::Nominal));
                     self.head = Some(s);
                 }
                 // The window now starts at the run's first fix, which the anchor already holds.
                 self.stats.resets += 1;
                 return Outcome::Reset;
             }
-            Outcome::Gated { d2 }
+            Outcome::Gated { d2: d2w }
         };
         self.head = self.replay(None);
         self.trim();
@@ -388,15 +456,11 @@ impl FixFilter {
                     .front()
                     .is_some_and(|(m, _)| newest.saturating_sub(m.t_ns) > horizon))
         {
-            let Some((m, ok)) = self.window.pop_front() else {
+            let Some((m, d)) = self.window.pop_front() else {
                 break;
             };
             if let Some(a) = self.anchor {
-                self.anchor = Some(if ok {
-                    update(&a.predict(m.t_ns, &self.cfg), &m, &self.cfg)
-                } else {
-                    a.predict(m.t_ns, &self.cfg)
-                });
+                self.anchor = Some(apply(&a, &m, d, &self.cfg));
             }
         }
     }
@@ -494,6 +558,29 @@ mod tests {
             f.fuse(fix(5.5, noisy(11), 11)),
             Outcome::Fused { .. }
         ));
+    }
+
+    #[test]
+    fn a_sharp_turn_is_followed_as_a_manoeuvre_not_gated() {
+        let mut f = FixFilter::new(FilterConfig::default());
+        // East at 8 m/s for 5 s, then north at 8 m/s.
+        let pos = |t: f64| {
+            if t <= 5.0 {
+                [8.0 * t, 0.0, 50.0]
+            } else {
+                [40.0, 8.0 * (t - 5.0), 50.0]
+            }
+        };
+        let mut outs = Vec::new();
+        for i in 0..20 {
+            let t = i as f64 * 0.5;
+            outs.push(f.fuse(fix(t, pos(t), i as u64)));
+        }
+        assert_eq!(f.stats.gated, 0, "{outs:?}");
+        assert!(f.stats.manoeuvres >= 1, "{outs:?}");
+        let s = f.head().expect("state");
+        assert!((s.position()[1] - 36.0).abs() < 1.5, "{:?}", s.position());
+        assert!((s.velocity()[1] - 8.0).abs() < 2.0, "{:?}", s.velocity());
     }
 
     #[test]

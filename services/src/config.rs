@@ -255,12 +255,19 @@ pub struct MavlinkSection {
     pub accel_sigma_mps2: f64,
     #[serde(default = "default_vaccel")]
     pub vertical_accel_sigma_mps2: f64,
+    /// Filter: the hardest acceleration the vehicle sustains (m/s^2): a fix that only a manoeuvre
+    /// explains is followed, one that no manoeuvre up to this explains is gated.
+    #[serde(default = "default_max_accel")]
+    pub max_accel_mps2: f64,
     /// Filter: gate on the squared Mahalanobis distance (3 dof; 16.27 = 99.9 %).
     #[serde(default = "default_gate")]
     pub gate_chi2: f64,
     /// Filter: how late a fix may arrive and still be fused at its capture time (s).
     #[serde(default = "default_history")]
     pub history_s: f64,
+    /// Filter: 1-sigma error of the map (m, per axis), added in quadrature to every fix's PnP
+    /// uncertainty (default: the database's ortho ground resolution, 0.5 m when unknown).
+    pub map_sigma_m: Option<f64>,
     /// Filter: smallest 1-sigma error credited to a fix (m).
     #[serde(default = "default_floor")]
     pub fix_sigma_floor_m: f64,
@@ -301,6 +308,9 @@ fn default_accel() -> f64 {
 }
 fn default_vaccel() -> f64 {
     geoloc_core::filter::FilterConfig::default().vertical_accel_sigma_mps2
+}
+fn default_max_accel() -> f64 {
+    geoloc_core::filter::FilterConfig::default().max_accel_mps2
 }
 fn default_gate() -> f64 {
     geoloc_core::filter::FilterConfig::default().gate_chi2
@@ -352,6 +362,7 @@ impl MavlinkSection {
             ("accel_sigma_mps2", self.accel_sigma_mps2),
             ("vertical_accel_sigma_mps2", self.vertical_accel_sigma_mps2),
             ("gate_chi2", self.gate_chi2),
+            ("max_accel_mps2", self.max_accel_mps2),
             ("history_s", self.history_s),
             ("origin_interval_s", self.origin_interval_s),
         ];
@@ -364,6 +375,7 @@ impl MavlinkSection {
             ("attitude_check_deg", self.attitude_check_deg),
             ("baro_check_m", self.baro_check_m),
             ("fix_sigma_floor_m", self.fix_sigma_floor_m),
+            ("map_sigma_m", self.map_sigma_m.unwrap_or(0.0)),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("[mavlink] {k} must be >= 0"));
@@ -481,6 +493,47 @@ impl PipelineConfig {
             p.to_path_buf()
         } else {
             self.base_dir.join(p)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BASE: &str = "[pipeline]\ndb = \"db\"\nsource = \"q\"\nout = \"o\"\n[stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n";
+
+    fn with(mavlink: &str) -> Result<PipelineConfig, String> {
+        PipelineConfig::from_str(&format!("{BASE}[mavlink]\n{mavlink}\n"), Path::new("/tmp"))
+    }
+
+    #[test]
+    fn mavlink_section_defaults_aliases_and_errors() {
+        let c = PipelineConfig::from_str(BASE, Path::new("/tmp")).expect("no bridge");
+        assert!(c.mavlink.is_none());
+        let m = with("endpoint = \"udp:127.0.0.1:14550\"")
+            .expect("defaults")
+            .mavlink
+            .expect("section");
+        assert_eq!(m.endpoint, "udpout:127.0.0.1:14550");
+        assert_eq!(m.output, "gps_input");
+        assert_eq!((m.system_id, m.component_id, m.rate_hz), (1, 197, 10.0));
+        for (bad, why) in [
+            ("endpoint = \"/dev/ttyTHS0\"", "must start with"),
+            (
+                "endpoint = \"serial:/dev/ttyTHS0:921600\"\noutput = \"gps\"",
+                "output must be",
+            ),
+            ("endpoint = \"tcp:h:1\"\nrate_hz = 2.0", "rate_hz"),
+            ("endpoint = \"tcp:h:1\"\ngate_chi2 = -1.0", "gate_chi2"),
+            (
+                "endpoint = \"tcp:h:1\"\ncamera_pitch_deg = 120.0",
+                "camera_pitch_deg",
+            ),
+            ("endpoint = \"tcp:h:1\"\nbogus = 1", "unknown field"),
+        ] {
+            let e = with(bad).expect_err(bad);
+            assert!(e.contains(why), "{bad}: {e}");
         }
     }
 }

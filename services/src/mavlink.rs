@@ -466,8 +466,12 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         accel_sigma_mps2: mcfg.accel_sigma_mps2,
         vertical_accel_sigma_mps2: mcfg.vertical_accel_sigma_mps2,
         gate_chi2: mcfg.gate_chi2,
+        max_accel_mps2: mcfg.max_accel_mps2,
         history_s: mcfg.history_s,
         fix_sigma_floor_m: mcfg.fix_sigma_floor_m,
+        map_sigma_m: mcfg
+            .map_sigma_m
+            .unwrap_or_else(|| ctx.db.manifest.map_resolution_m.unwrap_or(0.5)),
         ..FilterConfig::default()
     };
     let mut filter = FixFilter::new(fcfg);
@@ -539,7 +543,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut checks = CheckStats::default();
     let mut traces: BTreeMap<u64, Trace> = BTreeMap::new();
     let mut pending: Vec<u64> = Vec::new();
-    let mut raw_rows: Vec<(u32, [f64; 3], [f64; 3], f64)> = Vec::new();
+    let mut raw_rows: Vec<EvalRow> = Vec::new();
     let mut out_times: Vec<u64> = Vec::new();
     let mut gaps_max_ms = 0.0f64;
     loop {
@@ -623,6 +627,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 None => match filter.fuse(m) {
                     Outcome::Initialised => ("initialised".into(), f64::NAN),
                     Outcome::Fused { d2 } => ("fused".into(), d2),
+                    Outcome::Manoeuvre { d2 } => ("manoeuvre".into(), d2),
                     Outcome::Gated { d2 } => ("gated".into(), d2),
                     Outcome::TooLate => ("too_late".into(), f64::NAN),
                     Outcome::Invalid => ("invalid".into(), f64::NAN),
@@ -651,8 +656,14 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 pending.push(h.sequence);
             }
             let st = filter.state_at(h.capture_ns);
-            if let Some(s) = st.filter(|_| accepted) {
-                raw_rows.push((h.image_index, p.enu, s.position(), s.sigma_h_m()));
+            if let Some(s) = &st {
+                raw_rows.push(EvalRow {
+                    image_index: h.image_index,
+                    raw: p.enu,
+                    filtered: s.position(),
+                    sigma_h_m: s.sigma_h_m(),
+                    accepted,
+                });
             }
             write_row(
                 &mut filtered,
@@ -826,6 +837,17 @@ fn write_traces(path: &std::path::Path, traces: &BTreeMap<u64, Trace>) -> Result
     std::fs::write(path, s).map_err(|e| StageError::Io(format!("{}: {e}", path.display())))
 }
 
+/// One fix for the evaluation: its raw position, the filter's state at its capture time, and
+/// whether the filter took it.
+#[derive(Debug, Clone, Copy)]
+struct EvalRow {
+    image_index: u32,
+    raw: [f64; 3],
+    filtered: [f64; 3],
+    sigma_h_m: f64,
+    accepted: bool,
+}
+
 /// Raw vs filtered errors against truth, the filter's consistency and the counters.
 #[derive(Debug, serde::Serialize)]
 struct Summary {
@@ -840,6 +862,7 @@ struct Summary {
     too_late: u64,
     invalid: u64,
     resets: u64,
+    manoeuvres: u64,
     out_of_order: u64,
     messages_sent: u64,
     send_errors: u64,
@@ -854,6 +877,11 @@ struct Summary {
     evaluated_fixes: usize,
     raw_rmse_h_m: Option<f64>,
     filtered_rmse_h_m: Option<f64>,
+    /// Fixes more than 10 m off (horizontally), those of them the filter fused, and filtered
+    /// states more than 10 m off at the fixes' capture times.
+    raw_over_10m: usize,
+    fused_over_10m: usize,
+    filtered_over_10m: usize,
     /// Mean of (horizontal error / claimed 1-sigma horizontal) of the filtered state at the
     /// fixes' capture times: about 1 when the claimed accuracy is honest.
     filtered_error_over_sigma: Option<f64>,
@@ -866,7 +894,7 @@ fn summarize(
     filter: &FixFilter,
     checks: &CheckStats,
     link: &Link,
-    rows: &[(u32, [f64; 3], [f64; 3], f64)],
+    rows: &[EvalRow],
     out_times: &[u64],
     max_gap: f64,
 ) -> Summary {
@@ -874,11 +902,12 @@ fn summarize(
     let mut raw = Vec::new();
     let mut filt = Vec::new();
     let mut ratio = Vec::new();
-    for (idx, rawp, fp, fs) in rows {
+    let (mut raw_far, mut fused_far, mut filt_far) = (0, 0, 0);
+    for r in rows {
         let truth = qs.as_ref().and_then(|qs| {
             let name = qs
                 .images
-                .get(*idx as usize)?
+                .get(r.image_index as usize)?
                 .file_name()?
                 .to_string_lossy()
                 .to_string();
@@ -893,10 +922,14 @@ fn summarize(
             alt_m: t.alt_m,
         });
         let e = |p: &[f64; 3]| ((p[0] - te[0]).powi(2) + (p[1] - te[1]).powi(2)).sqrt();
-        raw.push(e(rawp));
-        filt.push(e(fp));
-        if *fs > 0.0 {
-            ratio.push(e(fp) / fs);
+        let (er, ef) = (e(&r.raw), e(&r.filtered));
+        raw.push(er);
+        filt.push(ef);
+        raw_far += usize::from(er > 10.0);
+        fused_far += usize::from(er > 10.0 && r.accepted);
+        filt_far += usize::from(ef > 10.0);
+        if r.sigma_h_m > 0.0 {
+            ratio.push(ef / r.sigma_h_m);
         }
     }
     let rmse = |v: &[f64]| {
@@ -931,6 +964,7 @@ fn summarize(
         too_late: filter.stats.too_late,
         invalid: filter.stats.invalid,
         resets: filter.stats.resets,
+        manoeuvres: filter.stats.manoeuvres,
         out_of_order: filter.stats.out_of_order,
         messages_sent: link.sent.load(Ordering::Relaxed),
         send_errors: link.send_errors.load(Ordering::Relaxed),
@@ -945,6 +979,9 @@ fn summarize(
         evaluated_fixes: raw.len(),
         raw_rmse_h_m: rmse(&raw),
         filtered_rmse_h_m: rmse(&filt),
+        raw_over_10m: raw_far,
+        fused_over_10m: fused_far,
+        filtered_over_10m: filt_far,
         filtered_error_over_sigma: (!ratio.is_empty())
             .then(|| ratio.iter().sum::<f64>() / ratio.len() as f64),
     }

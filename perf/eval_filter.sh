@@ -1,0 +1,98 @@
+#!/usr/bin/env bash
+#! The filter between fixes and the mavlink bridge on replayed flights: each flight goes through the whole
+#! pipeline in real time (capture at RATE Hz) with the bridge sending GPS_INPUT at 10 Hz to a pymavlink
+#! peer; prints raw vs filtered horizontal RMSE (the filter's state at each fix's capture time), fixes
+#! > 10 m off (raw, fused, filtered), gated fixes, mean error / claimed sigma, output rate, longest gap,
+#! and capture -> message latency.
+# Usage: perf/eval_filter.sh [WORK_DIR] [SHARED_DIR]   (cargo build --release --workspace first; the
+# Autzen rows need the databases and flights of perf/eval_trust.sh in WORK_DIR)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+W="${1:-/tmp/geoloc-eval}"
+SHARED="$(cd "${2:-../shared}" && pwd)"
+G="$PWD/target/release/geoloc"
+PY="$PWD/.venv/bin/python"
+[ -x "$G" ] && [ -x "$PWD/target/release/geoloc-mavlink" ] || { echo "build first: cargo build --release --workspace" >&2; exit 2; }
+[ -x "$PY" ] || { echo "run ./scripts/setup.sh first (pymavlink)" >&2; exit 2; }
+mkdir -p "$W"
+
+# The small synthetic area of the tests (60 m search area) and a 40-frame flight over it.
+if [ ! -d "$W/filter-small.db" ]; then
+  cat >"$W/filter-small.toml" <<'EOF'
+[map]
+synthetic = { seed = 3, size_m = 400.0, origin = [47.3769, 8.5417] }
+[camera]
+width = 320
+height = 240
+hfov_deg = 80.0
+[grid]
+area = { min_lat = 47.376621, min_lon = 8.541289, max_lat = 47.377179, max_lon = 8.542111 }
+altitudes_agl_m = [60.0]
+tilts_deg = [50.0]
+heading_step_deg = 90.0
+spacing_m = 30.0
+[features]
+local = "sift"
+[render]
+max_range_m = 300.0
+EOF
+  "$G" build-db --config "$W/filter-small.toml" --out "$W/filter-small.db" | tail -1
+  "$G" simulate-flight --config "$W/filter-small.toml" --frames 40 --out "$W/filter-small-flight" >/dev/null
+fi
+
+run() { # name db flight rate_hz [extra pipeline lines]
+  local name=$1 db=$2 flight=$3 rate=$4 extra=${5:-}
+  local d="$W/filter-$name" port
+  rm -rf "$d"; mkdir -p "$d"
+  port=$("$PY" -c 'import socket; s=socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+  cat >"$d/pipeline.toml" <<EOF
+[pipeline]
+db = "$db"
+source = "$flight"
+out = "out"
+instance = "filter_$$"
+mode = "realtime"
+rate_hz = $rate
+tracking = true
+models_dir = "$SHARED/models"
+$extra
+[stages.capture]
+[stages.global-encode]
+[stages.retrieve]
+[stages.local-match]
+[stages.pnp]
+[stages.sink]
+[stages.mavlink]
+[mavlink]
+endpoint = "udpout:127.0.0.1:$port"
+output = "gps_input"
+EOF
+  "$PY" tests/mavlink_peer.py --endpoint "udpin:127.0.0.1:$port" --out "$d/peer.jsonl" --seconds 600 --quiet >/dev/null &
+  local peer=$!
+  "$G" launch --config "$d/pipeline.toml" >"$d/launch.log" 2>&1 || { echo "launch failed: $d/launch.log" >&2; kill $peer; return 1; }
+  kill $peer 2>/dev/null || true
+  "$G" profile "$d/out" >"$d/profile.txt"
+  "$PY" - "$d/out/mavlink_summary.json" "$d/profile.txt" "$d/peer.jsonl" "$name" "$rate" <<'EOF'
+import json, sys
+s = json.load(open(sys.argv[1]))
+prof = open(sys.argv[2]).read().splitlines()
+lat = next((l.split()[2] for l in prof if "capture->mavlink message" in l), "-")
+gps = [json.loads(l) for l in open(sys.argv[3]) if '"GPS_INPUT"' in l]
+ts = [g["_t"] for g in gps]
+gap = max((b - a for a, b in zip(ts, ts[1:])), default=0) * 1000
+f = lambda v: "-" if v is None else f"{v:.2f}"
+print(f"| {sys.argv[4]} | {sys.argv[5]} Hz | {s['evaluated_fixes']} | {f(s['raw_rmse_h_m'])} | {f(s['filtered_rmse_h_m'])} | "
+      f"{s['raw_over_10m']} / {s['fused_over_10m']} / {s['filtered_over_10m']} | {s['gated']} | {s['resets']} | "
+      f"{f(s['filtered_error_over_sigma'])} | {f(s['output_rate_hz'])} Hz | {s['max_output_gap_ms']:.0f} ms (peer {gap:.0f} ms) | {lat} ms |")
+EOF
+}
+
+echo "| flight | capture | fixes | raw RMSE h (m) | filtered RMSE h (m) | > 10 m raw / fused / filtered | gated | resets | error/sigma | output | longest gap | capture->message p50 |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|"
+run synthetic-small "$W/filter-small.db" "$W/filter-small-flight" 2.0
+if [ -d "$W/autzen10.db" ] && [ -d "$W/autzen-off" ]; then
+  run autzen-off-nominal "$W/autzen10.db" "$W/autzen-off" 1.0
+fi
+if [ -d "$W/autzenlow.db" ] && [ -d "$W/autzen-low-flight" ]; then
+  run autzen-low-steep "$W/autzenlow.db" "$W/autzen-low-flight" 1.0
+fi
