@@ -2,9 +2,10 @@
 #! The filter between fixes and the mavlink bridge on replayed flights: each flight goes through the whole
 #! pipeline in real time (capture at RATE Hz) with the bridge sending GPS_INPUT at 10 Hz to a pymavlink
 #! peer; prints raw vs filtered horizontal RMSE (the filter's state at each fix's capture time), fixes
-#! > 10 m off (raw, fused, filtered), gated fixes, mean error / claimed sigma, output rate, longest gap,
+#! > 10 m off (raw, fused, filtered), gated fixes, RMS error / RMS claimed sigma (1 = honest), output rate,
+#! longest gap,
 #! and capture -> message latency.
-# Usage: perf/eval_filter.sh [WORK_DIR] [SHARED_DIR]   (cargo build --release --workspace first; the
+# Usage: [ONLY=row] perf/eval_filter.sh [WORK_DIR] [SHARED_DIR]   (cargo build --release --workspace first; the
 # Autzen rows need the databases and flights of perf/eval_trust.sh in WORK_DIR)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -39,6 +40,9 @@ EOF
   "$G" build-db --config "$W/filter-small.toml" --out "$W/filter-small.db" | tail -1
   "$G" simulate-flight --config "$W/filter-small.toml" --frames 40 --out "$W/filter-small-flight" >/dev/null
 fi
+# The same path in 80 frames: replayed at 4 Hz it is flown at the same speed with twice the fixes.
+[ -d "$W/filter-small-flight80" ] || \
+  "$G" simulate-flight --config "$W/filter-small.toml" --frames 80 --out "$W/filter-small-flight80" >/dev/null
 
 run() { # name db flight rate_hz [extra pipeline lines]
   local name=$1 db=$2 flight=$3 rate=$4 extra=${5:-}
@@ -83,16 +87,29 @@ gap = max((b - a for a, b in zip(ts, ts[1:])), default=0) * 1000
 f = lambda v: "-" if v is None else f"{v:.2f}"
 print(f"| {sys.argv[4]} | {sys.argv[5]} Hz | {s['evaluated_fixes']} | {f(s['raw_rmse_h_m'])} | {f(s['filtered_rmse_h_m'])} | "
       f"{s['raw_over_10m']} / {s['fused_over_10m']} / {s['filtered_over_10m']} | {s['gated']} | {s['resets']} | "
-      f"{f(s['filtered_error_over_sigma'])} | {f(s['output_rate_hz'])} Hz | {s['max_output_gap_ms']:.0f} ms (peer {gap:.0f} ms) | {lat} ms |")
+      f"{f(s['accuracy_ratio'])} | {f(s['output_rate_hz'])} Hz | {s['max_output_gap_ms']:.0f} ms (peer {gap:.0f} ms) | {lat} ms |")
 EOF
 }
 
-echo "| flight | capture | fixes | raw RMSE h (m) | filtered RMSE h (m) | > 10 m raw / fused / filtered | gated | resets | error/sigma | output | longest gap | capture->message p50 |"
+# Real ortho + DSM (Caliterra): a nadir flight rendered from the full-resolution ortho, localized against
+# the hard database (ortho averaged to 0.5 m, 70 m altitude): fixes with independent errors of a metre.
+if [ -d "$W/calh.db" ] && [ ! -d "$W/caliterra-flight" ]; then
+  (cd perf/areas && "$G" simulate-flight --config caliterra.toml --altitude 55 --tilt-min 75 --tilt-max 90 \
+    --frames 40 --seed 5 --out "$W/caliterra-flight" >/dev/null)
+fi
+
+echo "| flight | capture | fixes | raw RMSE h (m) | filtered RMSE h (m) | > 10 m raw / fused / filtered | gated | resets | RMS error / RMS sigma | output | longest gap | capture->message p50 |"
 echo "|---|---|---|---|---|---|---|---|---|---|---|---|"
-run synthetic-small "$W/filter-small.db" "$W/filter-small-flight" 2.0
-if [ -d "$W/autzen10.db" ] && [ -d "$W/autzen-off" ]; then
+ONLY="${ONLY:-}"
+want() { [ -z "$ONLY" ] || [ "$ONLY" = "$1" ]; }
+want synthetic-small && run synthetic-small "$W/filter-small.db" "$W/filter-small-flight" 2.0
+want synthetic-small-4hz && run synthetic-small-4hz "$W/filter-small.db" "$W/filter-small-flight80" 4.0
+if want autzen-off-nominal && [ -d "$W/autzen10.db" ] && [ -d "$W/autzen-off" ]; then
   run autzen-off-nominal "$W/autzen10.db" "$W/autzen-off" 1.0
 fi
-if [ -d "$W/autzenlow.db" ] && [ -d "$W/autzen-low-flight" ]; then
+if want autzen-low-steep && [ -d "$W/autzenlow.db" ] && [ -d "$W/autzen-low-flight" ]; then
   run autzen-low-steep "$W/autzenlow.db" "$W/autzen-low-flight" 1.0
+fi
+if want caliterra-hard-flight && [ -d "$W/calh.db" ]; then
+  run caliterra-hard-flight "$W/calh.db" "$W/caliterra-flight" 1.0
 fi

@@ -24,7 +24,7 @@ struct Fixture {
     dir: PathBuf,
 }
 
-/// One database (and a 2 Hz-paced flight) for every test of this module.
+/// One database (and an 80-frame flight, 7 m/s when replayed at 4 Hz) for every test of this module.
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
@@ -43,7 +43,7 @@ fn fixture() -> &'static Fixture {
             &cfg,
             &dir.join("flight"),
             &FlightOptions {
-                frames: 40,
+                frames: 80,
                 extent: 0.6,
                 ..Default::default()
             },
@@ -709,7 +709,7 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
     let port = free_port();
     let instance = format!("m{}_flight", std::process::id());
     let text = format!(
-        "[pipeline]\ndb = \"{}\"\nsource = \"{}\"\nout = \"out\"\ninstance = \"{instance}\"\nmode = \"realtime\"\nrate_hz = 2.0\ntracking = true\n\n\
+        "[pipeline]\ndb = \"{}\"\nsource = \"{}\"\nout = \"out\"\ninstance = \"{instance}\"\nmode = \"realtime\"\nrate_hz = 4.0\ntracking = true\n\n\
          [stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n[stages.mavlink]\n\n\
          [mavlink]\nendpoint = \"udpout:127.0.0.1:{port}\"\n",
         fx.dir.join("db").display(),
@@ -757,12 +757,15 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
     }
     let raw = sum["raw_rmse_h_m"].as_f64().expect("raw rmse");
     let filt = sum["filtered_rmse_h_m"].as_f64().expect("filtered rmse");
-    assert!(sum["evaluated_fixes"].as_u64() >= Some(30), "{sum}");
+    assert!(sum["evaluated_fixes"].as_u64() >= Some(60), "{sum}");
     assert!(filt < raw, "filtered {filt:.3} m vs raw {raw:.3} m");
     // Honest accuracy: the claimed 1-sigma within a factor 2 of the error on average.
-    let ratio = sum["filtered_error_over_sigma"].as_f64().expect("ratio");
-    assert!((0.25..=2.0).contains(&ratio), "error / sigma {ratio:.2}");
-    // Steady output while fixes arrive at 2 Hz.
+    let ratio = sum["accuracy_ratio"].as_f64().expect("ratio");
+    assert!(
+        (0.5..=2.0).contains(&ratio),
+        "RMS error / RMS sigma {ratio:.2}"
+    );
+    // Steady output while fixes arrive at 4 Hz.
     let rate = sum["output_rate_hz"].as_f64().expect("rate");
     assert!(rate >= 9.0, "{rate}");
     let gap = sum["max_output_gap_ms"].as_f64().expect("gap");

@@ -754,7 +754,7 @@ fn launch(config: &Path) -> Result<geoloc_launch::LaunchReport> {
                 .unwrap_or_else(|| "-".into())
         };
         println!(
-            "mavlink: {} messages sent ({} Hz, longest gap {} ms), {} received, {} fixes fused, {} gated, {} refused by attitude, {} by baro; horizontal RMSE raw {} m -> filtered {} m (error/sigma {})",
+            "mavlink: {} messages sent ({} Hz, longest gap {} ms), {} received, {} fixes fused, {} gated, {} refused by attitude, {} by baro; horizontal RMSE raw {} m -> filtered {} m (RMS error / RMS claimed sigma {})",
             v["messages_sent"],
             num("output_rate_hz"),
             num("max_output_gap_ms"),
@@ -765,7 +765,7 @@ fn launch(config: &Path) -> Result<geoloc_launch::LaunchReport> {
             v["baro_refused"],
             num("raw_rmse_h_m"),
             num("filtered_rmse_h_m"),
-            num("filtered_error_over_sigma"),
+            num("accuracy_ratio"),
         );
     }
     if let Ok(text) = std::fs::read_to_string(report.out.join("summary.json")) {

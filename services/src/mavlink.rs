@@ -276,13 +276,23 @@ struct Shared {
     last_error: String,
 }
 
-/// The link: a connection that its thread re-establishes whenever it drops.
+/// Messages waiting for the link thread (a few ticks at most: never a backlog of stale states).
+const OUTBOX: usize = 8;
+/// A queued message older than this when the link thread gets to it is dropped, not sent.
+const STALE: Duration = Duration::from_millis(250);
+
+/// The link: a connection that its thread re-establishes whenever it drops. The stage only queues
+/// messages (bounded, never blocking); the link thread writes them, so a peer that stops reading
+/// (a full TCP window, a stuck serial port) can stall the link thread but never the stage.
 struct Link {
     conn: Mutex<Option<Arc<Conn>>>,
     shared: Mutex<Shared>,
     stop: AtomicBool,
+    outbox: std::sync::mpsc::SyncSender<(Instant, MavMessage)>,
     sent: AtomicU64,
     send_errors: AtomicU64,
+    /// Messages not sent: the outbox was full, or they went stale while the link was stalled.
+    not_sent: AtomicU64,
 }
 
 impl Link {
@@ -301,14 +311,25 @@ impl Link {
         }
     }
 
-    fn send(&self, header: &MavHeader, msg: &MavMessage) -> bool {
-        let Some(c) = self.current() else {
+    /// Queues a message for the link thread; `false` when there is no link or the outbox is full.
+    fn send(&self, msg: MavMessage) -> bool {
+        if self.current().is_none() {
             return false;
-        };
+        }
+        match self.outbox.try_send((Instant::now(), msg)) {
+            Ok(()) => true,
+            Err(_) => {
+                self.not_sent.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+        }
+    }
+
+    /// Writes one message (link thread).
+    fn write(&self, c: &Conn, header: &MavHeader, msg: &MavMessage) {
         match c.send(header, msg) {
             Ok(_) => {
                 self.sent.fetch_add(1, Ordering::Relaxed);
-                true
             }
             Err(e) => {
                 self.send_errors.fetch_add(1, Ordering::Relaxed);
@@ -318,7 +339,6 @@ impl Link {
                 if !refused {
                     self.drop_connection(&format!("send: {e}"));
                 }
-                false
             }
         }
     }
@@ -361,10 +381,25 @@ fn on_message(shared: &mut Shared, msg: &MavMessage, t: u64) {
     }
 }
 
-/// The link thread: connect (with back-off), receive, reconnect on any I/O error.
-fn run_link(link: Arc<Link>, endpoint: String) {
+/// The link thread: connect (with back-off), write the queued messages, receive, reconnect on any
+/// I/O error.
+fn run_link(
+    link: Arc<Link>,
+    endpoint: String,
+    header: MavHeader,
+    outbox: std::sync::mpsc::Receiver<(Instant, MavMessage)>,
+) {
     let mut backoff = Duration::from_millis(100);
     while !link.stop.load(Ordering::Relaxed) {
+        if let Some(c) = link.current() {
+            while let Ok((queued, msg)) = outbox.try_recv() {
+                if queued.elapsed() > STALE {
+                    link.not_sent.fetch_add(1, Ordering::Relaxed);
+                } else {
+                    link.write(&c, &header, &msg);
+                }
+            }
+        }
         let conn = match link.current() {
             Some(c) => c,
             None => match mavlink::connect::<MavMessage>(&endpoint) {
@@ -508,24 +543,27 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         writeln!(filtered, "{FILTERED_HEADER}").map_err(io)?;
     }
 
+    let (outbox, outbox_rx) = std::sync::mpsc::sync_channel(OUTBOX);
     let link = Arc::new(Link {
         conn: Mutex::new(None),
         shared: Mutex::new(Shared::default()),
         stop: AtomicBool::new(false),
+        outbox,
         sent: AtomicU64::new(0),
         send_errors: AtomicU64::new(0),
+        not_sent: AtomicU64::new(0),
     });
-    let link_thread = {
-        let (l, ep) = (link.clone(), mcfg.endpoint.clone());
-        std::thread::Builder::new()
-            .name("mavlink-link".into())
-            .spawn(move || run_link(l, ep))
-            .map_err(io)?
-    };
     let header = MavHeader {
         system_id: u32::from(mcfg.system_id),
         component_id: mcfg.component_id,
         sequence: 0,
+    };
+    let link_thread = {
+        let (l, ep) = (link.clone(), mcfg.endpoint.clone());
+        std::thread::Builder::new()
+            .name("mavlink-link".into())
+            .spawn(move || run_link(l, ep, header, outbox_rx))
+            .map_err(io)?
     };
     // Our monotonic clock -> UNIX time (system clock, replaced by the autopilot's SYSTEM_TIME).
     let sys_offset_ns = std::time::SystemTime::now()
@@ -681,7 +719,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         }
         let now = Instant::now();
         if now >= next_beat {
-            link.send(&header, &heartbeat());
+            link.send(heartbeat());
             next_beat = now + Duration::from_secs(1);
         }
         if now < next_out {
@@ -697,10 +735,11 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             .map(|b| ((t as i128 + b) / 1000).max(0) as u64)
             .unwrap_or(t / 1000);
         if local_mode && now >= next_origin && filter.is_initialised() {
-            link.send(
-                &header,
-                &origin_message(mcfg.target_system, ctx.db.manifest.origin, unix_us),
-            );
+            link.send(origin_message(
+                mcfg.target_system,
+                ctx.db.manifest.origin,
+                unix_us,
+            ));
             next_origin = now + Duration::from_secs_f64(mcfg.origin_interval_s);
         }
         let mut snapshot = ap;
@@ -722,7 +761,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             MavMessage::GPS_INPUT(g) => g.time_usec,
             _ => local_us,
         };
-        if link.send(&header, &msg) {
+        if link.send(msg) {
             for seq in pending.drain(..) {
                 if let Some(tr) = traces.get_mut(&seq) {
                     tr.first_out_ns = t;
@@ -866,6 +905,8 @@ struct Summary {
     out_of_order: u64,
     messages_sent: u64,
     send_errors: u64,
+    /// Messages dropped before the wire: the outbox was full or they went stale on a stalled link.
+    not_sent: u64,
     messages_received: u64,
     bad_frames: u64,
     connects: u64,
@@ -883,8 +924,11 @@ struct Summary {
     fused_over_10m: usize,
     filtered_over_10m: usize,
     /// Mean of (horizontal error / claimed 1-sigma horizontal) of the filtered state at the
-    /// fixes' capture times: about 1 when the claimed accuracy is honest.
+    /// fixes' capture times (0.89 for an honest Gaussian claim).
     filtered_error_over_sigma: Option<f64>,
+    /// RMS horizontal error / RMS claimed 1-sigma (radial) of the filtered state at the fixes'
+    /// capture times: 1 when the claimed accuracy is honest, < 1 when it is conservative.
+    accuracy_ratio: Option<f64>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -902,6 +946,7 @@ fn summarize(
     let mut raw = Vec::new();
     let mut filt = Vec::new();
     let mut ratio = Vec::new();
+    let mut sigmas = Vec::new();
     let (mut raw_far, mut fused_far, mut filt_far) = (0, 0, 0);
     for r in rows {
         let truth = qs.as_ref().and_then(|qs| {
@@ -930,6 +975,7 @@ fn summarize(
         filt_far += usize::from(ef > 10.0);
         if r.sigma_h_m > 0.0 {
             ratio.push(ef / r.sigma_h_m);
+            sigmas.push(r.sigma_h_m);
         }
     }
     let rmse = |v: &[f64]| {
@@ -968,6 +1014,7 @@ fn summarize(
         out_of_order: filter.stats.out_of_order,
         messages_sent: link.sent.load(Ordering::Relaxed),
         send_errors: link.send_errors.load(Ordering::Relaxed),
+        not_sent: link.not_sent.load(Ordering::Relaxed),
         messages_received: shared_msgs,
         bad_frames: bad,
         connects,
@@ -982,6 +1029,7 @@ fn summarize(
         raw_over_10m: raw_far,
         fused_over_10m: fused_far,
         filtered_over_10m: filt_far,
+        accuracy_ratio: rmse(&filt).zip(rmse(&sigmas)).map(|(e, s)| e / s),
         filtered_error_over_sigma: (!ratio.is_empty())
             .then(|| ratio.iter().sum::<f64>() / ratio.len() as f64),
     }
