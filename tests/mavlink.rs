@@ -770,6 +770,18 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
     assert!(rate >= 9.0, "{rate}");
     let gap = sum["max_output_gap_ms"].as_f64().expect("gap");
     assert!(gap <= 150.0, "longest gap {gap:.0} ms (1/rate = 100 ms)");
+    // Every fused frame is traced to the first message that carries it (all but the newest).
+    let traces = std::fs::read_to_string(out.join("mavlink.csv")).expect("mavlink.csv");
+    let carried = traces
+        .lines()
+        .skip(1)
+        .filter(|l| l.rsplit(',').next().is_some_and(|v| v != "0"))
+        .count() as u64;
+    let fused = sum["fused"].as_u64().unwrap_or(0);
+    assert!(
+        carried + 1 >= fused && carried <= fused,
+        "{carried} traced of {fused} fused"
+    );
     // geoloc profile shows the bridge as its own stage.
     let prof = geoloc(&["profile", out.to_str().expect("utf8")]);
     let text = String::from_utf8_lossy(&prof.stdout);

@@ -163,6 +163,40 @@ pub enum Outcome {
     Reset,
 }
 
+impl Outcome {
+    /// Whether the fix is in the filter's track now.
+    pub fn is_accepted(&self) -> bool {
+        matches!(
+            self,
+            Outcome::Initialised
+                | Outcome::Fused { .. }
+                | Outcome::Manoeuvre { .. }
+                | Outcome::Reset
+        )
+    }
+
+    /// The outcome's name (as `filtered.csv` writes it).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Outcome::Initialised => "initialised",
+            Outcome::Fused { .. } => "fused",
+            Outcome::Manoeuvre { .. } => "manoeuvre",
+            Outcome::Gated { .. } => "gated",
+            Outcome::TooLate => "too_late",
+            Outcome::Invalid => "invalid",
+            Outcome::Reset => "reset",
+        }
+    }
+
+    /// The squared Mahalanobis distance, where one was computed.
+    pub fn d2(&self) -> Option<f64> {
+        match self {
+            Outcome::Fused { d2 } | Outcome::Manoeuvre { d2 } | Outcome::Gated { d2 } => Some(*d2),
+            _ => None,
+        }
+    }
+}
+
 /// Counters of the filter's decisions.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct FilterStats {

@@ -19,7 +19,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use geoloc_core::filter::{FilterConfig, FixFilter, Measurement, Outcome, State};
+use geoloc_core::filter::{FilterConfig, FixFilter, Measurement, State};
 use geoloc_core::geodesy::{EnuFrame, Geodetic};
 use geoloc_ipc_types::{AutopilotMsg, PoseMsg, ServiceNames};
 use mavlink::dialects::common::{self as mav, MavMessage};
@@ -660,19 +660,15 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 sigma_h_m: p.sigma_h_m,
                 sigma_v_m: p.sigma_v_m,
             };
-            let (outcome, d2) = match refused {
-                Some(r) => (r.to_string(), f64::NAN),
-                None => match filter.fuse(m) {
-                    Outcome::Initialised => ("initialised".into(), f64::NAN),
-                    Outcome::Fused { d2 } => ("fused".into(), d2),
-                    Outcome::Manoeuvre { d2 } => ("manoeuvre".into(), d2),
-                    Outcome::Gated { d2 } => ("gated".into(), d2),
-                    Outcome::TooLate => ("too_late".into(), f64::NAN),
-                    Outcome::Invalid => ("invalid".into(), f64::NAN),
-                    Outcome::Reset => ("reset".into(), f64::NAN),
-                },
+            let fused = match refused {
+                None => Some(filter.fuse(m)),
+                Some(_) => None,
             };
-            let accepted = matches!(outcome.as_str(), "initialised" | "fused" | "reset");
+            let accepted = fused.is_some_and(|o| o.is_accepted());
+            let (outcome, d2) = match fused {
+                Some(o) => (o.name(), o.d2().unwrap_or(f64::NAN)),
+                None => (refused.unwrap_or("refused"), f64::NAN),
+            };
             if accepted && baro_fresh {
                 if baro_offsets.len() >= BARO_OFFSETS {
                     baro_offsets.pop_front();
@@ -710,7 +706,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 h.sequence,
                 h.image_index,
                 h.capture_ns,
-                &outcome,
+                outcome,
                 d2,
                 Some((p.enu, p.sigma_h_m)),
                 st.as_ref(),
