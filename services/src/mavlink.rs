@@ -13,7 +13,7 @@
 //! `geoloc profile`) and, on shutdown, `mavlink_summary.json` (counters; raw and filtered errors
 //! against the source's truth when it has one).
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -303,6 +303,7 @@ impl Link {
     fn drop_connection(&self, why: &str) {
         if let Ok(mut c) = self.conn.lock() {
             if c.take().is_some() {
+                eprintln!("mavlink: link lost ({why}); reconnecting");
                 if let Ok(mut s) = self.shared.lock() {
                     s.link_errors += 1;
                     s.last_error = why.to_string();
@@ -412,6 +413,10 @@ fn run_link(
                     }
                     if let Ok(mut s) = link.shared.lock() {
                         s.connects += 1;
+                        eprintln!(
+                            "mavlink: connected to {endpoint} (connection {})",
+                            s.connects
+                        );
                     }
                     backoff = Duration::from_millis(100);
                     c
@@ -419,7 +424,12 @@ fn run_link(
                 Err(e) => {
                     if let Ok(mut s) = link.shared.lock() {
                         s.link_errors += 1;
-                        s.last_error = format!("connect {endpoint}: {e}");
+                        let msg = format!("connect {endpoint}: {e}");
+                        // Said once per distinct error, not at every retry.
+                        if msg != s.last_error {
+                            eprintln!("mavlink: {msg}; retrying");
+                        }
+                        s.last_error = msg;
                     }
                     std::thread::sleep(backoff);
                     backoff = (backoff * 2).min(Duration::from_secs(2));
@@ -456,9 +466,13 @@ fn run_link(
     }
 }
 
+/// Most frames waiting for their first message (more only while the link is down).
+const PENDING: usize = 64;
+
 /// Per-frame latency record for `mavlink.csv`.
 #[derive(Debug, Clone, Copy)]
 struct Trace {
+    sequence: u64,
     image_index: u32,
     capture_ns: u64,
     received_ns: u64,
@@ -579,11 +593,13 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut attitude: Option<(f64, f64, f64)> = None;
     let mut baro_offsets: VecDeque<f64> = VecDeque::new();
     let mut checks = CheckStats::default();
-    let mut traces: BTreeMap<u64, Trace> = BTreeMap::new();
-    let mut pending: Vec<u64> = Vec::new();
-    let mut raw_rows: Vec<EvalRow> = Vec::new();
-    let mut out_times: Vec<u64> = Vec::new();
-    let mut gaps_max_ms = 0.0f64;
+    // Bounded state only: the frames waiting for their first message, the newest frames' image
+    // indices, running sums for the evaluation and the output statistics.
+    let mut pending: VecDeque<Trace> = VecDeque::new();
+    let mut recent: VecDeque<(u64, u32)> = VecDeque::new();
+    let mut traces = TraceFile::open(&out.join("mavlink.csv"))?;
+    let mut eval = Evaluation::new(crate::source::source_set(&ctx.cfg).ok());
+    let mut outputs = OutputStats::default();
     loop {
         if ctx.node.wait(Duration::ZERO).is_err() {
             break;
@@ -678,26 +694,26 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             if accepted {
                 let b = body_attitude(p.quaternion, &mount);
                 attitude = Some(b);
-                traces.insert(
-                    h.sequence,
-                    Trace {
-                        image_index: h.image_index,
-                        capture_ns: h.capture_ns,
-                        received_ns: received,
-                        first_out_ns: 0,
-                    },
-                );
-                pending.push(h.sequence);
+                if pending.len() >= PENDING {
+                    if let Some(old) = pending.pop_front() {
+                        traces.write(&old)?; // never carried (no link)
+                    }
+                }
+                pending.push_back(Trace {
+                    sequence: h.sequence,
+                    image_index: h.image_index,
+                    capture_ns: h.capture_ns,
+                    received_ns: received,
+                    first_out_ns: 0,
+                });
+                if recent.len() >= PENDING {
+                    recent.pop_front();
+                }
+                recent.push_back((h.sequence, h.image_index));
             }
             let st = filter.state_at(h.capture_ns);
             if let Some(s) = &st {
-                raw_rows.push(EvalRow {
-                    image_index: h.image_index,
-                    raw: p.enu,
-                    filtered: s.position(),
-                    sigma_h_m: s.sigma_h_m(),
-                    accepted,
-                });
+                eval.add(&frame, h.image_index, p.enu, s, accepted);
             }
             write_row(
                 &mut filtered,
@@ -758,24 +774,21 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             _ => local_us,
         };
         if link.send(msg) {
-            for seq in pending.drain(..) {
-                if let Some(tr) = traces.get_mut(&seq) {
-                    tr.first_out_ns = t;
-                }
+            for mut tr in pending.drain(..) {
+                tr.first_out_ns = t;
+                traces.write(&tr)?;
             }
-            if let Some(&last) = out_times.last() {
-                gaps_max_ms = gaps_max_ms.max((t - last) as f64 / 1e6);
-            }
-            out_times.push(t);
+            outputs.add(t);
         }
         write_row(
             &mut filtered,
             &frame,
             "out",
             s.last_sequence,
-            traces
-                .get(&s.last_sequence)
-                .map(|t| t.image_index)
+            recent
+                .iter()
+                .find(|r| r.0 == s.last_sequence)
+                .map(|r| r.1)
                 .unwrap_or(0),
             t,
             "sent",
@@ -787,17 +800,11 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     }
     link.stop.store(true, Ordering::Relaxed);
     filtered.flush().map_err(io)?;
-    write_traces(&out.join("mavlink.csv"), &traces)?;
-    let summary = summarize(
-        &ctx,
-        &frame,
-        &filter,
-        &checks,
-        &link,
-        &raw_rows,
-        &out_times,
-        gaps_max_ms,
-    );
+    for tr in pending.drain(..) {
+        traces.write(&tr)?;
+    }
+    traces.flush()?;
+    let summary = summarize(&filter, &checks, &link, &eval, &outputs);
     std::fs::write(
         out.join("mavlink_summary.json"),
         serde_json::to_string_pretty(&summary).map_err(io)?,
@@ -861,26 +868,129 @@ fn write_row(
     .map_err(io)
 }
 
-fn write_traces(path: &std::path::Path, traces: &BTreeMap<u64, Trace>) -> Result<(), StageError> {
-    let mut s = String::from("sequence,image_index,capture_ns,fix_received_ns,first_message_ns\n");
-    for (seq, t) in traces {
-        s.push_str(&format!(
-            "{seq},{},{},{},{}\n",
-            t.image_index, t.capture_ns, t.received_ns, t.first_out_ns
-        ));
+/// `mavlink.csv`, written as frames are carried (appended to after a restart).
+struct TraceFile(std::io::BufWriter<std::fs::File>);
+
+impl TraceFile {
+    fn open(path: &std::path::Path) -> Result<Self, StageError> {
+        let fresh = !path.exists();
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| StageError::Io(format!("{}: {e}", path.display())))?;
+        let mut w = std::io::BufWriter::new(f);
+        if fresh {
+            writeln!(
+                w,
+                "sequence,image_index,capture_ns,fix_received_ns,first_message_ns"
+            )
+            .map_err(io)?;
+        }
+        Ok(Self(w))
     }
-    std::fs::write(path, s).map_err(|e| StageError::Io(format!("{}: {e}", path.display())))
+
+    fn write(&mut self, t: &Trace) -> Result<(), StageError> {
+        writeln!(
+            self.0,
+            "{},{},{},{},{}",
+            t.sequence, t.image_index, t.capture_ns, t.received_ns, t.first_out_ns
+        )
+        .map_err(io)
+    }
+
+    fn flush(&mut self) -> Result<(), StageError> {
+        self.0.flush().map_err(io)
+    }
 }
 
-/// One fix for the evaluation: its raw position, the filter's state at its capture time, and
-/// whether the filter took it.
-#[derive(Debug, Clone, Copy)]
-struct EvalRow {
-    image_index: u32,
-    raw: [f64; 3],
-    filtered: [f64; 3],
-    sigma_h_m: f64,
-    accepted: bool,
+/// Running raw vs filtered errors against the source's truth (when it has one).
+struct Evaluation {
+    qs: Option<geoloc_core::queryset::QuerySet>,
+    n: usize,
+    raw_sq: f64,
+    filt_sq: f64,
+    sigma_sq: f64,
+    ratio_sum: f64,
+    raw_far: usize,
+    fused_far: usize,
+    filt_far: usize,
+}
+
+impl Evaluation {
+    fn new(qs: Option<geoloc_core::queryset::QuerySet>) -> Self {
+        Self {
+            qs,
+            n: 0,
+            raw_sq: 0.0,
+            filt_sq: 0.0,
+            sigma_sq: 0.0,
+            ratio_sum: 0.0,
+            raw_far: 0,
+            fused_far: 0,
+            filt_far: 0,
+        }
+    }
+
+    /// One fix: its raw position and the filter's state at its capture time.
+    fn add(&mut self, frame: &EnuFrame, index: u32, raw: [f64; 3], s: &State, accepted: bool) {
+        let truth = self.qs.as_ref().and_then(|qs| {
+            let name = qs
+                .images
+                .get(index as usize)?
+                .file_name()?
+                .to_string_lossy()
+                .to_string();
+            qs.truth.get(&name).copied()
+        });
+        let Some(t) = truth else {
+            return;
+        };
+        let te = frame.to_enu(Geodetic {
+            lat_deg: t.lat,
+            lon_deg: t.lon,
+            alt_m: t.alt_m,
+        });
+        let e = |p: [f64; 3]| ((p[0] - te[0]).powi(2) + (p[1] - te[1]).powi(2)).sqrt();
+        let (er, ef, sh) = (e(raw), e(s.position()), s.sigma_h_m());
+        self.n += 1;
+        self.raw_sq += er * er;
+        self.filt_sq += ef * ef;
+        self.sigma_sq += sh * sh;
+        if sh > 0.0 {
+            self.ratio_sum += ef / sh;
+        }
+        self.raw_far += usize::from(er > 10.0);
+        self.fused_far += usize::from(er > 10.0 && accepted);
+        self.filt_far += usize::from(ef > 10.0);
+    }
+
+    fn rms(&self, sum_sq: f64) -> Option<f64> {
+        (self.n > 0).then(|| (sum_sq / self.n as f64).sqrt())
+    }
+}
+
+/// Messages sent: count, first and last time, longest gap.
+#[derive(Debug, Default)]
+struct OutputStats {
+    count: usize,
+    first_ns: u64,
+    last_ns: u64,
+    max_gap_ms: f64,
+}
+
+impl OutputStats {
+    fn add(&mut self, t: u64) {
+        if self.count == 0 {
+            self.first_ns = t;
+        } else {
+            self.max_gap_ms = self
+                .max_gap_ms
+                .max(t.saturating_sub(self.last_ns) as f64 / 1e6);
+        }
+        self.last_ns = t;
+        self.count += 1;
+    }
 }
 
 /// Raw vs filtered errors against truth, the filter's consistency and the counters.
@@ -927,56 +1037,13 @@ struct Summary {
     accuracy_ratio: Option<f64>,
 }
 
-#[allow(clippy::too_many_arguments)]
 fn summarize(
-    ctx: &Ctx,
-    frame: &EnuFrame,
     filter: &FixFilter,
     checks: &CheckStats,
     link: &Link,
-    rows: &[EvalRow],
-    out_times: &[u64],
-    max_gap: f64,
+    eval: &Evaluation,
+    outputs: &OutputStats,
 ) -> Summary {
-    let qs = crate::source::source_set(&ctx.cfg).ok();
-    let mut raw = Vec::new();
-    let mut filt = Vec::new();
-    let mut ratio = Vec::new();
-    let mut sigmas = Vec::new();
-    let (mut raw_far, mut fused_far, mut filt_far) = (0, 0, 0);
-    for r in rows {
-        let truth = qs.as_ref().and_then(|qs| {
-            let name = qs
-                .images
-                .get(r.image_index as usize)?
-                .file_name()?
-                .to_string_lossy()
-                .to_string();
-            qs.truth.get(&name).copied()
-        });
-        let Some(t) = truth else {
-            continue;
-        };
-        let te = frame.to_enu(Geodetic {
-            lat_deg: t.lat,
-            lon_deg: t.lon,
-            alt_m: t.alt_m,
-        });
-        let e = |p: &[f64; 3]| ((p[0] - te[0]).powi(2) + (p[1] - te[1]).powi(2)).sqrt();
-        let (er, ef) = (e(&r.raw), e(&r.filtered));
-        raw.push(er);
-        filt.push(ef);
-        raw_far += usize::from(er > 10.0);
-        fused_far += usize::from(er > 10.0 && r.accepted);
-        filt_far += usize::from(ef > 10.0);
-        if r.sigma_h_m > 0.0 {
-            ratio.push(ef / r.sigma_h_m);
-            sigmas.push(r.sigma_h_m);
-        }
-    }
-    let rmse = |v: &[f64]| {
-        (!v.is_empty()).then(|| (v.iter().map(|e| e * e).sum::<f64>() / v.len() as f64).sqrt())
-    };
     let (shared_msgs, bad, connects, errors, last) = link
         .shared
         .lock()
@@ -990,10 +1057,8 @@ fn summarize(
             )
         })
         .unwrap_or_default();
-    let rate = (out_times.len() > 1).then(|| {
-        (out_times.len() - 1) as f64
-            / ((out_times[out_times.len() - 1] - out_times[0]) as f64 * 1e-9)
-    });
+    let span = outputs.last_ns.saturating_sub(outputs.first_ns) as f64 * 1e-9;
+    let rate = (outputs.count > 1 && span > 0.0).then(|| (outputs.count - 1) as f64 / span);
     Summary {
         fixes_received: checks.fixes,
         fixes_not_ok: checks.not_ok,
@@ -1016,18 +1081,20 @@ fn summarize(
         connects,
         link_errors: errors,
         last_link_error: last,
-        outputs: out_times.len(),
+        outputs: outputs.count,
         output_rate_hz: rate,
-        max_output_gap_ms: max_gap,
-        evaluated_fixes: raw.len(),
-        raw_rmse_h_m: rmse(&raw),
-        filtered_rmse_h_m: rmse(&filt),
-        raw_over_10m: raw_far,
-        fused_over_10m: fused_far,
-        filtered_over_10m: filt_far,
-        accuracy_ratio: rmse(&filt).zip(rmse(&sigmas)).map(|(e, s)| e / s),
-        filtered_error_over_sigma: (!ratio.is_empty())
-            .then(|| ratio.iter().sum::<f64>() / ratio.len() as f64),
+        max_output_gap_ms: outputs.max_gap_ms,
+        evaluated_fixes: eval.n,
+        raw_rmse_h_m: eval.rms(eval.raw_sq),
+        filtered_rmse_h_m: eval.rms(eval.filt_sq),
+        raw_over_10m: eval.raw_far,
+        fused_over_10m: eval.fused_far,
+        filtered_over_10m: eval.filt_far,
+        accuracy_ratio: eval
+            .rms(eval.filt_sq)
+            .zip(eval.rms(eval.sigma_sq))
+            .map(|(e, s)| e / s),
+        filtered_error_over_sigma: (eval.n > 0).then(|| eval.ratio_sum / eval.n as f64),
     }
 }
 
