@@ -232,7 +232,8 @@ enum Cmd {
         pipeline: bool,
         /// With --pipeline: also run the flight-controller bridge, sending GPS_INPUT (and HEARTBEAT)
         /// to this MAVLink endpoint, e.g. udp:127.0.0.1:14550 for a ground station (QGroundControl,
-        /// MAVProxy) or serial:/dev/ttyTHS0:921600. The flight is then replayed in real time at 2 Hz.
+        /// MAVProxy) or serial:/dev/ttyTHS0:921600. The flight is then flown at 12 m/s, a frame every
+        /// 6 m, replayed in real time at 2 Hz (about 2.5 minutes).
         #[arg(long, value_name = "ENDPOINT", requires = "pipeline")]
         mavlink: Option<String>,
         /// Local features (sift or orb need no model files).
@@ -817,7 +818,7 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) 
     if flight.exists() {
         std::fs::remove_dir_all(&flight)?;
     }
-    let r = simulate_flight(
+    let mut r = simulate_flight(
         &cfg,
         &flight,
         &FlightOptions {
@@ -825,6 +826,20 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) 
             ..FlightOptions::default()
         },
     )?;
+    if mavlink.is_some() {
+        // Replayed in real time at 2 Hz for the flight controller: the same path with a frame every
+        // 6 m, i.e. 12 m/s (40 frames would be 50 m/s round the figure-eight's 50 m turns).
+        std::fs::remove_dir_all(&flight)?;
+        let frames = (r.length_m / 6.0).ceil().max(40.0) as usize;
+        r = simulate_flight(
+            &cfg,
+            &flight,
+            &FlightOptions {
+                frames,
+                ..FlightOptions::default()
+            },
+        )?;
+    }
     println!(
         "simulated flight: {} frames over {:.0} m, 56-84 m AGL, tilt 30-60 deg, distorted camera -> {}",
         r.frames,
@@ -841,7 +856,8 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) 
         if let Some(ep) = mavlink {
             let ep = serde_json::to_string(ep)?; // a quoted string TOML also reads
             cfg.push_str(&format!(
-                "[stages.mavlink]\n\n[mavlink]\nendpoint = {ep}\noutput = \"gps_input\"\n"
+                // The flight is simulated: whatever attitude or baro a peer sends is not its own.
+                "[stages.mavlink]\n\n[mavlink]\nendpoint = {ep}\noutput = \"gps_input\"\nattitude_check_deg = 0.0\nbaro_check_m = 0.0\n"
             ));
         }
         let p = out.join("pipeline.toml");

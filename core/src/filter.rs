@@ -212,12 +212,20 @@ pub struct FilterStats {
 }
 
 /// How a fix in the window is replayed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 enum Decision {
-    Rejected,
+    /// Gated: not fused, but the filter's covariance is scaled by `inflate` (>= 1) at its time,
+    /// so that the conflict shows in the claimed accuracy and a next fix that agrees with this one
+    /// can pass the gate.
+    Rejected {
+        inflate: f64,
+    },
     Nominal,
     Manoeuvre,
 }
+
+/// Most a gated fix inflates the covariance (10x the sigmas).
+const MAX_INFLATE: f64 = 100.0;
 
 /// Most fixes kept for replay.
 const MAX_WINDOW: usize = 64;
@@ -302,7 +310,10 @@ fn widened(s: &State, dt_s: f64, cfg: &FilterConfig) -> State {
 fn apply(s: &State, m: &Measurement, d: Decision, cfg: &FilterConfig) -> State {
     let pred = s.predict(m.t_ns, cfg);
     match d {
-        Decision::Rejected => pred,
+        Decision::Rejected { inflate } => State {
+            p: pred.p * inflate,
+            ..pred
+        },
         Decision::Nominal => update(&pred, m, cfg),
         Decision::Manoeuvre => {
             let dt = m.t_ns.saturating_sub(s.t_ns) as f64 * 1e-9;
@@ -374,9 +385,7 @@ impl FixFilter {
             if until.is_some_and(|u| m.t_ns >= u) {
                 break;
             }
-            if *d != Decision::Rejected {
-                s = apply(&s, m, *d, &self.cfg);
-            }
+            s = apply(&s, m, *d, &self.cfg);
         }
         Some(s)
     }
@@ -422,7 +431,12 @@ impl FixFilter {
         } else if d2w.is_finite() && d2w <= self.cfg.gate_chi2 {
             Decision::Manoeuvre
         } else {
-            Decision::Rejected
+            let inflate = if d2w.is_finite() {
+                (d2w / self.cfg.gate_chi2).clamp(1.0, MAX_INFLATE)
+            } else {
+                MAX_INFLATE
+            };
+            Decision::Rejected { inflate }
         };
         let at = self
             .window
@@ -430,7 +444,7 @@ impl FixFilter {
             .position(|(w, _)| w.t_ns > m.t_ns)
             .unwrap_or(self.window.len());
         self.window.insert(at, (m, decision));
-        let outcome = if decision != Decision::Rejected {
+        let outcome = if !matches!(decision, Decision::Rejected { .. }) {
             self.rejected_run.clear();
             self.stats.fused += 1;
             if decision == Decision::Manoeuvre {
@@ -442,8 +456,13 @@ impl FixFilter {
         } else {
             self.stats.gated += 1;
             self.rejected_run.push(m);
+            if self.rejected_run.len() > self.cfg.reset_after.max(2) {
+                self.rejected_run.remove(0);
+            }
             if self.rejected_run.len() >= self.cfg.reset_after.max(1) && self.run_agrees() {
-                let run = std::mem::take(&mut self.rejected_run);
+                let mut run = std::mem::take(&mut self.rejected_run);
+                let keep = self.cfg.reset_after.max(2);
+                run.drain(..run.len().saturating_sub(keep));
                 self.restart_from(&run[0]);
                 for r in &run[1..] {
                     let s = self.head.unwrap_or_else(|| initial(r, &self.cfg));
@@ -462,18 +481,42 @@ impl FixFilter {
         outcome
     }
 
-    /// Whether the gated fixes in a row are consistent with one plausible motion.
+    /// Whether the gated fixes in a row are consistent with one plausible motion: each middle fix
+    /// of three lies on the chord of its neighbours (constant velocity, whatever the speed) within
+    /// their errors and a manoeuvre at `max_accel_mps2`; two fixes need a speed below
+    /// `max_speed_mps`.
     fn run_agrees(&self) -> bool {
-        self.rejected_run.windows(2).all(|w| {
-            let (a, b) = (&w[0], &w[1]);
-            let dt = (b.t_ns.abs_diff(a.t_ns)) as f64 * 1e-9;
-            let d = ((a.position[0] - b.position[0]).powi(2)
-                + (a.position[1] - b.position[1]).powi(2))
-            .sqrt();
-            let sig = (a.sigma_h_m.max(self.cfg.fix_sigma_floor_m).powi(2)
-                + b.sigma_h_m.max(self.cfg.fix_sigma_floor_m).powi(2))
-            .sqrt();
-            d <= self.cfg.max_speed_mps * dt + 3.0 * sig
+        let sig = |m: &Measurement| {
+            m.sigma_h_m.max(self.cfg.fix_sigma_floor_m).powi(2) + 2.0 * self.cfg.map_sigma_m.powi(2)
+        };
+        let dist =
+            |a: [f64; 2], b: [f64; 2]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        let xy = |m: &Measurement| [m.position[0], m.position[1]];
+        // The newest `reset_after` of the run: an old fix that never agreed must not block a reset.
+        let n = self.cfg.reset_after.max(2);
+        let run = &self.rejected_run[self.rejected_run.len().saturating_sub(n)..];
+        if run.len() == 2 {
+            let (a, b) = (&run[0], &run[1]);
+            let dt = b.t_ns.abs_diff(a.t_ns) as f64 * 1e-9;
+            return dist(xy(a), xy(b))
+                <= self.cfg.max_speed_mps * dt + 3.0 * (sig(a) + sig(b)).sqrt();
+        }
+        run.windows(3).all(|w| {
+            let (a, b, c) = (&w[0], &w[1], &w[2]);
+            let (t1, t2) = (
+                b.t_ns.saturating_sub(a.t_ns) as f64 * 1e-9,
+                c.t_ns.saturating_sub(b.t_ns) as f64 * 1e-9,
+            );
+            if t1 + t2 <= 0.0 {
+                return false;
+            }
+            let f = t1 / (t1 + t2);
+            let chord = [
+                a.position[0] + (c.position[0] - a.position[0]) * f,
+                a.position[1] + (c.position[1] - a.position[1]) * f,
+            ];
+            let allowance = self.cfg.max_accel_mps2 * t1 * t2 / 2.0;
+            dist(xy(b), chord) <= 3.0 * (sig(a) + sig(b) + sig(c)).sqrt() + allowance
         })
     }
 
@@ -615,6 +658,28 @@ mod tests {
         let s = f.head().expect("state");
         assert!((s.position()[1] - 36.0).abs() < 1.5, "{:?}", s.position());
         assert!((s.velocity()[1] - 8.0).abs() < 2.0, "{:?}", s.velocity());
+    }
+
+    #[test]
+    fn a_turn_harder_than_the_model_restarts_the_filter_instead_of_coasting() {
+        let mut f = FixFilter::new(FilterConfig::default());
+        // 60 m/s east, then instantly 60 m/s north (far beyond 1 g): the fixes after the turn are
+        // gated, agree with each other on a line, and the filter restarts from them.
+        let pos = |t: f64| {
+            if t <= 3.0 {
+                [60.0 * t, 0.0, 50.0]
+            } else {
+                [180.0, 60.0 * (t - 3.0), 50.0]
+            }
+        };
+        for i in 0..14 {
+            let t = i as f64 * 0.5;
+            f.fuse(fix(t, pos(t), i as u64));
+        }
+        assert!(f.stats.resets >= 1, "{:?}", f.stats);
+        let s = f.head().expect("state");
+        let want = pos(6.5);
+        assert!((s.position()[1] - want[1]).abs() < 3.0, "{:?}", s.position());
     }
 
     #[test]
