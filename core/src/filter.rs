@@ -679,7 +679,11 @@ mod tests {
         assert!(f.stats.resets >= 1, "{:?}", f.stats);
         let s = f.head().expect("state");
         let want = pos(6.5);
-        assert!((s.position()[1] - want[1]).abs() < 3.0, "{:?}", s.position());
+        assert!(
+            (s.position()[1] - want[1]).abs() < 3.0,
+            "{:?}",
+            s.position()
+        );
     }
 
     #[test]
