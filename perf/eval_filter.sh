@@ -76,16 +76,17 @@ EOF
   "$G" launch --config "$d/pipeline.toml" >"$d/launch.log" 2>&1 || { echo "launch failed: $d/launch.log" >&2; kill $peer; return 1; }
   kill $peer 2>/dev/null || true
   "$G" profile "$d/out" >"$d/profile.txt"
-  "$PY" - "$d/out/mavlink_summary.json" "$d/profile.txt" "$d/peer.jsonl" "$name" "$rate" <<'EOF'
+  "$PY" - "$d/out/mavlink_summary.json" "$d/profile.txt" "$d/peer.jsonl" "$name" "$rate" "$d/out/summary.json" <<'EOF'
 import json, sys
 s = json.load(open(sys.argv[1]))
+p = json.load(open(sys.argv[6]))
 prof = open(sys.argv[2]).read().splitlines()
 lat = next((l.split()[2] for l in prof if "capture->mavlink message" in l), "-")
 gps = [json.loads(l) for l in open(sys.argv[3]) if '"GPS_INPUT"' in l]
 ts = [g["_t"] for g in gps]
 gap = max((b - a for a, b in zip(ts, ts[1:])), default=0) * 1000
 f = lambda v: "-" if v is None else f"{v:.2f}"
-print(f"| {sys.argv[4]} | {sys.argv[5]} Hz | {s['evaluated_fixes']} | {f(s['raw_rmse_h_m'])} | {f(s['filtered_rmse_h_m'])} | "
+print(f"| {sys.argv[4]} | {sys.argv[5]} Hz | {p['correct_accepts']} / {p['marginal_accepts']} / **{p['false_accepts']}** / {p['rejected']} | {s['evaluated_fixes']} | {f(s['raw_rmse_h_m'])} | {f(s['filtered_rmse_h_m'])} | "
       f"{s['raw_over_10m']} / {s['fused_over_10m']} / {s['filtered_over_10m']} | {s['gated']} | {s['resets']} | "
       f"{f(s['accuracy_ratio'])} | {f(s['output_rate_hz'])} Hz | {s['max_output_gap_ms']:.0f} ms (peer {gap:.0f} ms) | {lat} ms |")
 EOF
@@ -98,8 +99,8 @@ if [ -d "$W/calh.db" ] && [ ! -d "$W/caliterra-flight" ]; then
     --frames 40 --seed 5 --out "$W/caliterra-flight" >/dev/null)
 fi
 
-echo "| flight | capture | fixes | raw RMSE h (m) | filtered RMSE h (m) | > 10 m raw / fused / filtered | gated | resets | RMS error / RMS sigma | output | longest gap | capture->message p50 |"
-echo "|---|---|---|---|---|---|---|---|---|---|---|---|"
+echo "| flight | capture | pipeline: <= 5 m / 5-10 m / false > 10 m / rejected | fixes | raw RMSE h (m) | filtered RMSE h (m) | > 10 m raw / fused / filtered | gated | resets | RMS error / RMS sigma | output | longest gap | capture->message p50 |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 ONLY="${ONLY:-}"
 want() { [ -z "$ONLY" ] || [ "$ONLY" = "$1" ]; }
 want synthetic-small && run synthetic-small "$W/filter-small.db" "$W/filter-small-flight" 2.0
@@ -112,4 +113,12 @@ if want autzen-low-steep && [ -d "$W/autzenlow.db" ] && [ -d "$W/autzen-low-flig
 fi
 if want caliterra-hard-flight && [ -d "$W/calh.db" ]; then
   run caliterra-hard-flight "$W/calh.db" "$W/caliterra-flight" 1.0
+fi
+# The 15 real Caliterra photos as frames (one per second), against the easy and the hard database.
+CQ="$SHARED/data/caliterra/queries"
+if want caliterra-photos && [ -d "$W/cal.db" ]; then
+  run caliterra-photos "$W/cal.db" "$CQ" 1.0
+fi
+if want caliterra-photos-hard && [ -d "$W/calh.db" ]; then
+  run caliterra-photos-hard "$W/calh.db" "$CQ" 1.0
 fi

@@ -98,3 +98,19 @@ pub fn write_config(dir: &Path, text: &str) -> PathBuf {
     std::fs::write(&p, text).unwrap_or_else(|e| panic!("writing {}: {e}", p.display()));
     p
 }
+
+/// Builds the small synthetic SIFT database (`dir/db`) and a simulated flight over it (`dir/flight`).
+pub fn small_db_and_flight(dir: &Path, flight: geoloc_db_builder::simulate::FlightOptions) {
+    let cfg = geoloc_db_builder::AreaConfig::from_str(&small_synthetic_config("sift", ""), dir)
+        .expect("config");
+    geoloc_db_builder::build(
+        &cfg,
+        &geoloc_db_builder::BuildOptions {
+            out: dir.join("db"),
+            ..Default::default()
+        },
+    )
+    .expect("build");
+    geoloc_db_builder::simulate::simulate_flight(&cfg, &dir.join("flight"), &flight)
+        .expect("flight");
+}

@@ -12,8 +12,7 @@ use std::time::{Duration, Instant};
 
 use geoloc_core::db::Database;
 use geoloc_core::geodesy::EnuFrame;
-use geoloc_db_builder::simulate::{simulate_flight, FlightOptions};
-use geoloc_db_builder::{build, AreaConfig, BuildOptions};
+use geoloc_db_builder::simulate::FlightOptions;
 use geoloc_ipc_types::{AutopilotMsg, PoseMsg, ServiceNames};
 use geoloc_services::ipc::{fixed_service, now_ns, Attrs, PoseOut};
 use geoloc_tests::*;
@@ -30,25 +29,14 @@ fn fixture() -> &'static Fixture {
     F.get_or_init(|| {
         let tmp = tempfile::tempdir().expect("tmp");
         let dir = tmp.path().to_path_buf();
-        let cfg = AreaConfig::from_str(&small_synthetic_config("sift", ""), &dir).expect("config");
-        build(
-            &cfg,
-            &BuildOptions {
-                out: dir.join("db"),
-                ..Default::default()
-            },
-        )
-        .expect("build");
-        simulate_flight(
-            &cfg,
-            &dir.join("flight"),
-            &FlightOptions {
+        small_db_and_flight(
+            &dir,
+            FlightOptions {
                 frames: 80,
                 extent: 0.6,
                 ..Default::default()
             },
-        )
-        .expect("flight");
+        );
         Fixture { _tmp: tmp, dir }
     })
 }

@@ -18,24 +18,13 @@ struct Setup {
 fn setup(frames: usize) -> Setup {
     let tmp = tempfile::tempdir().expect("tmp");
     let dir = tmp.path().to_path_buf();
-    let cfg = AreaConfig::from_str(&small_synthetic_config("sift", ""), &dir).expect("config");
-    build(
-        &cfg,
-        &BuildOptions {
-            out: dir.join("db"),
-            ..Default::default()
-        },
-    )
-    .expect("build");
-    simulate_flight(
-        &cfg,
-        &dir.join("flight"),
-        &FlightOptions {
+    small_db_and_flight(
+        &dir,
+        FlightOptions {
             frames,
             ..Default::default()
         },
-    )
-    .expect("flight");
+    );
     Setup { _tmp: tmp, dir }
 }
 

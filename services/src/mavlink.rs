@@ -67,11 +67,14 @@ fn enu_ned() -> Matrix3<f64> {
     Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 }
 
+/// A fix's camera-to-ENU rotation from its (w, x, y, z) quaternion.
+fn camera_to_enu(q: [f64; 4]) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
+}
+
 /// The body attitude (roll, pitch, yaw in rad, NED) of a fix's camera-to-ENU quaternion.
 pub fn body_attitude(q_wxyz: [f64; 4], cam_to_body: &Matrix3<f64>) -> (f64, f64, f64) {
-    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        q_wxyz[0], q_wxyz[1], q_wxyz[2], q_wxyz[3],
-    ));
+    let q = camera_to_enu(q_wxyz);
     let r_nb = enu_ned() * q.to_rotation_matrix().matrix() * cam_to_body.transpose();
     let r = Rotation3::from_matrix_unchecked(r_nb);
     r.euler_angles()
@@ -86,10 +89,7 @@ pub fn predicted_axis(roll: f64, pitch: f64, yaw: f64, cam_to_body: &Matrix3<f64
 
 /// The optical axis (ENU) of a fix.
 pub fn fix_axis(q_wxyz: [f64; 4]) -> Vector3<f64> {
-    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        q_wxyz[0], q_wxyz[1], q_wxyz[2], q_wxyz[3],
-    ));
-    q * Vector3::z()
+    camera_to_enu(q_wxyz) * Vector3::z()
 }
 
 /// GPS week and milliseconds of the week of a UNIX time (us).
@@ -175,32 +175,32 @@ pub fn fused_message(
                 yaw: 0,
             }))
         }
-        "vision_position" if good => Some(MavMessage::VISION_POSITION_ESTIMATE(
-            mav::VISION_POSITION_ESTIMATE_DATA {
-                usec: ctx.local_us,
-                x: n as f32,
-                y: e as f32,
-                z: -u as f32,
-                roll: roll as f32,
-                pitch: pitch as f32,
-                yaw: yaw as f32,
-                covariance: covariance21(&p_ned, att_var),
-                reset_counter: ctx.resets,
-            },
-        )),
-        "global_vision" if good => Some(MavMessage::GLOBAL_VISION_POSITION_ESTIMATE(
-            mav::GLOBAL_VISION_POSITION_ESTIMATE_DATA {
-                usec: ctx.local_us,
-                x: n as f32,
-                y: e as f32,
-                z: -u as f32,
-                roll: roll as f32,
-                pitch: pitch as f32,
-                yaw: yaw as f32,
-                covariance: covariance21(&p_ned, att_var),
-                reset_counter: ctx.resets,
-            },
-        )),
+        // The same fields in two messages: local NED about the database origin.
+        "vision_position" | "global_vision" if good => {
+            macro_rules! local_vision {
+                ($variant:ident, $data:ident) => {
+                    MavMessage::$variant(mav::$data {
+                        usec: ctx.local_us,
+                        x: n as f32,
+                        y: e as f32,
+                        z: -u as f32,
+                        roll: roll as f32,
+                        pitch: pitch as f32,
+                        yaw: yaw as f32,
+                        covariance: covariance21(&p_ned, att_var),
+                        reset_counter: ctx.resets,
+                    })
+                };
+            }
+            Some(if cfg.output == "vision_position" {
+                local_vision!(VISION_POSITION_ESTIMATE, VISION_POSITION_ESTIMATE_DATA)
+            } else {
+                local_vision!(
+                    GLOBAL_VISION_POSITION_ESTIMATE,
+                    GLOBAL_VISION_POSITION_ESTIMATE_DATA
+                )
+            })
+        }
         "odometry" if good => {
             let q = ctx
                 .attitude
