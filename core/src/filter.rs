@@ -84,6 +84,11 @@ pub struct State {
     pub p: Matrix6<f64>,
     /// The newest fix this state has fused.
     pub last_sequence: u64,
+    /// Squared horizontal and vertical distance (m^2) from this state to a gated fix that no
+    /// fused fix has resolved since. A gated fix may be the right one (the vehicle moved more
+    /// than the model allows), so the claimed accuracy ([`State::sigma_h_m`],
+    /// [`State::sigma_v_m`]) covers it; the gate uses `p` alone, so this never lets a fix in.
+    pub conflict_m2: [f64; 2],
 }
 
 impl State {
@@ -99,12 +104,14 @@ impl State {
 
     /// 1-sigma horizontal position error (radial).
     pub fn sigma_h_m(&self) -> f64 {
-        (self.p[(0, 0)] + self.p[(1, 1)]).max(0.0).sqrt()
+        (self.p[(0, 0)] + self.p[(1, 1)] + self.conflict_m2[0])
+            .max(0.0)
+            .sqrt()
     }
 
     /// 1-sigma vertical position error.
     pub fn sigma_v_m(&self) -> f64 {
-        self.p[(2, 2)].max(0.0).sqrt()
+        (self.p[(2, 2)] + self.conflict_m2[1]).max(0.0).sqrt()
     }
 
     /// 1-sigma horizontal speed error (radial).
@@ -139,6 +146,7 @@ impl State {
             x: f * self.x,
             p: f * self.p * f.transpose() + q,
             last_sequence: self.last_sequence,
+            conflict_m2: self.conflict_m2,
         }
     }
 }
@@ -290,6 +298,8 @@ fn update(s: &State, m: &Measurement, cfg: &FilterConfig) -> State {
         x: s.x + k * y,
         p,
         last_sequence: s.last_sequence.max(m.sequence),
+        // A fused fix agrees with the state: whatever a gated one said is resolved.
+        conflict_m2: [0.0; 2],
     }
 }
 
@@ -310,10 +320,15 @@ fn widened(s: &State, dt_s: f64, cfg: &FilterConfig) -> State {
 fn apply(s: &State, m: &Measurement, d: Decision, cfg: &FilterConfig) -> State {
     let pred = s.predict(m.t_ns, cfg);
     match d {
-        Decision::Rejected { inflate } => State {
-            p: pred.p * inflate,
-            ..pred
-        },
+        Decision::Rejected { inflate } => {
+            let y = Vector3::from(m.position) - h() * pred.x;
+            let (yh, yv) = (y[0] * y[0] + y[1] * y[1], y[2] * y[2]);
+            State {
+                p: pred.p * inflate,
+                conflict_m2: [pred.conflict_m2[0].max(yh), pred.conflict_m2[1].max(yv)],
+                ..pred
+            }
+        }
         Decision::Nominal => update(&pred, m, cfg),
         Decision::Manoeuvre => {
             let dt = m.t_ns.saturating_sub(s.t_ns) as f64 * 1e-9;
@@ -335,6 +350,7 @@ fn initial(m: &Measurement, cfg: &FilterConfig) -> State {
         x: Vector6::new(e, n, u, 0.0, 0.0, 0.0),
         p,
         last_sequence: m.sequence,
+        conflict_m2: [0.0; 2],
     }
 }
 
@@ -635,6 +651,33 @@ mod tests {
             f.fuse(fix(5.5, noisy(11), 11)),
             Outcome::Fused { .. }
         ));
+    }
+
+    #[test]
+    fn a_gated_fix_widens_the_claimed_accuracy_until_a_fused_fix_resolves_it() {
+        let mut f = FixFilter::new(FilterConfig::default());
+        for i in 0..10 {
+            f.fuse(fix(i as f64 * 0.5, noisy(i), i as u64));
+        }
+        let before = f.predict(15 * S).expect("state").sigma_h_m();
+        let mut off = noisy(10);
+        off[1] += 40.0;
+        assert!(matches!(f.fuse(fix(5.0, off, 10)), Outcome::Gated { .. }));
+        // Not fused: the track stays, but it no longer claims metre accuracy, since the gated
+        // fix may be the right one.
+        let s = f.state_at(15 * S).expect("state");
+        assert!((s.position()[1] - 5.0).abs() < 2.0, "{:?}", s.position());
+        assert!(before < 5.0, "{before}");
+        assert!(s.sigma_h_m() >= 38.0, "{}", s.sigma_h_m());
+        let later = f.predict(15 * S + S / 2 - 1).expect("state");
+        assert!(later.sigma_h_m() >= s.sigma_h_m());
+        // A fix that agrees with the track resolves it.
+        assert!(matches!(
+            f.fuse(fix(5.5, noisy(11), 11)),
+            Outcome::Fused { .. }
+        ));
+        let h = f.head().expect("state");
+        assert!(h.sigma_h_m() < 5.0, "{}", h.sigma_h_m());
     }
 
     #[test]
