@@ -8,7 +8,7 @@ SUDO=""
 if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
 
 need_pkgs=()
-for p in libopencv-dev clang libclang-dev libgdal-dev pkg-config socat; do
+for p in libopencv-dev clang libclang-dev libgdal-dev pkg-config socat munge slurmctld slurmd slurm-client; do
   dpkg -s "$p" >/dev/null 2>&1 || need_pkgs+=("$p")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then

@@ -20,6 +20,7 @@ fn build_small(
             resume: false,
             shard,
             progress: false,
+            stop: None,
         },
     )
     .expect("build");

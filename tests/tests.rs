@@ -7,4 +7,5 @@ mod maps;
 mod mavlink;
 mod models;
 mod pipeline;
+mod slurm;
 mod trust;

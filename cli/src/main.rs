@@ -4,6 +4,8 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -23,7 +25,10 @@ use geoloc_db_builder::{build, config, load_map, AreaConfig, BuildError, BuildOp
 #[command(
     name = "geoloc",
     version,
-    about = "GPS-free 6-DOF drone localization against a database rendered from orthophotos and DEMs"
+    about = "GPS-free 6-DOF drone localization against a database rendered from orthophotos and DEMs",
+    after_help = "Exit codes: 0 done; 2 bad input or config (retrying will not help); 75 an I/O error that may \
+pass (disk full, a network file system): retry; 143 stopped by SIGTERM/SIGINT with checkpoints kept: run \
+again with --resume; 1 anything else."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -45,15 +50,39 @@ enum Cmd {
         /// Area config (TOML). See README.md for the keys.
         #[arg(long)]
         config: PathBuf,
-        /// Output database directory (must not exist).
-        #[arg(long)]
-        out: PathBuf,
-        /// Continue an interrupted build from its checkpoints (`OUT.partial`).
+        /// Output database directory (must not exist). With --shard, `{index}` and `{count}` in it are
+        /// replaced (e.g. `shards/part-{index}.db`); `--shard auto` requires `{index}`.
+        #[arg(long, required_unless_present = "plan")]
+        out: Option<PathBuf>,
+        /// Continue an interrupted build from its checkpoints (`OUT.partial`); starts afresh if there
+        /// are none, so a batch job can always pass it.
         #[arg(long)]
         resume: bool,
-        /// Build only slice I of N (e.g. `--shard 0/4`); join the slices with `merge-db`.
-        #[arg(long, value_parser = parse_shard)]
-        shard: Option<(usize, usize)>,
+        /// Build only slice I of N (e.g. `--shard 0/4`) and join the slices with `merge-db`; or `auto`:
+        /// from a Slurm job array (SLURM_ARRAY_TASK_ID, and GEOLOC_SHARD_COUNT or
+        /// SLURM_ARRAY_TASK_COUNT) or a Kubernetes Indexed Job (JOB_COMPLETION_INDEX and
+        /// GEOLOC_SHARD_COUNT), so one command line serves both engines.
+        #[arg(long, value_parser = parse_shard_arg)]
+        shard: Option<ShardArg>,
+        /// Plan instead of building: pose count, database bytes, CPU-hours measured on a sample of
+        /// views on this machine, memory, and the shard count for --target-hours.
+        #[arg(long)]
+        plan: bool,
+        /// With --plan: the wall time one shard job should take.
+        #[arg(long, default_value_t = 2.0, requires = "plan")]
+        target_hours: f64,
+        /// With --plan: the CPUs each shard job gets.
+        #[arg(long, default_value_t = 4, requires = "plan")]
+        cpus_per_task: usize,
+        /// With --plan: plan for this many shards instead of recommending a count.
+        #[arg(long, requires = "plan")]
+        shards: Option<usize>,
+        /// With --plan: views rendered and described to measure the cost of one.
+        #[arg(long, default_value_t = 16, requires = "plan")]
+        plan_sample: usize,
+        /// With --plan: print the plan as JSON (for job scripts).
+        #[arg(long, requires = "plan")]
+        json: bool,
     },
     /// Join shard databases built with `--shard I/N` into one database.
     #[command(allow_negative_numbers = true)]
@@ -242,6 +271,20 @@ enum Cmd {
     },
 }
 
+/// `--shard I/N` or `--shard auto`.
+#[derive(Debug, Clone, Copy)]
+enum ShardArg {
+    Fixed(usize, usize),
+    Auto,
+}
+
+fn parse_shard_arg(s: &str) -> Result<ShardArg, String> {
+    if s.trim() == "auto" {
+        return Ok(ShardArg::Auto);
+    }
+    parse_shard(s).map(|(i, n)| ShardArg::Fixed(i, n))
+}
+
 fn parse_shard(s: &str) -> Result<(usize, usize), String> {
     let (a, b) = s.split_once('/').ok_or("expected I/N, e.g. 0/4")?;
     let i: usize = a.trim().parse().map_err(|_| "I must be a number")?;
@@ -280,17 +323,31 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            let input = e.chain().any(|c| {
-                c.downcast_ref::<BuildError>()
-                    .is_some_and(|b| !matches!(b, BuildError::Core(geoloc_core::Error::Io { .. })))
-                    || c.downcast_ref::<geoloc_core::Error>()
-                        .is_some_and(|g| !matches!(g, geoloc_core::Error::Io { .. }))
-                    || c.downcast_ref::<geoloc_launch::LaunchError>()
-                        .is_some_and(|l| matches!(l, geoloc_launch::LaunchError::Config(_)))
-            });
-            ExitCode::from(if input { 2 } else { 1 })
+            ExitCode::from(exit_code(&e))
         }
     }
+}
+
+/// The exit code of a failed command (see `geoloc --help`): 2 bad input (do not retry), 75 an I/O
+/// error that may pass (retry), 143 stopped by SIGTERM/SIGINT with checkpoints kept, 1 otherwise.
+fn exit_code(e: &anyhow::Error) -> u8 {
+    for c in e.chain() {
+        if let Some(b) = c.downcast_ref::<BuildError>() {
+            return b.exit_code();
+        }
+        if let Some(g) = c.downcast_ref::<geoloc_core::Error>() {
+            return match g {
+                geoloc_core::Error::Io { source, .. } => geoloc_db_builder::io_exit_code(source),
+                _ => 2,
+            };
+        }
+        if let Some(l) = c.downcast_ref::<geoloc_launch::LaunchError>() {
+            if matches!(l, geoloc_launch::LaunchError::Config(_)) {
+                return 2;
+            }
+        }
+    }
+    1
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -300,8 +357,58 @@ fn run(cli: Cli) -> Result<()> {
             out,
             resume,
             shard,
+            plan,
+            target_hours,
+            cpus_per_task,
+            shards,
+            plan_sample,
+            json,
         } => {
             let cfg = AreaConfig::from_file(&config)?;
+            if plan {
+                let p = geoloc_db_builder::plan(
+                    &cfg,
+                    &geoloc_db_builder::PlanOptions {
+                        sample_views: plan_sample,
+                        target_hours,
+                        cpus_per_task,
+                        shards,
+                    },
+                )?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&p)?);
+                } else {
+                    print_plan(&p);
+                }
+                return Ok(());
+            }
+            let out = out.context("--out is required")?;
+            let (shard, auto) = match shard {
+                None => (None, false),
+                Some(ShardArg::Fixed(i, n)) => (Some((i, n)), false),
+                Some(ShardArg::Auto) => (
+                    Some(geoloc_db_builder::shard::shard_from_env(|k| {
+                        std::env::var(k).ok()
+                    })?),
+                    true,
+                ),
+            };
+            let out = geoloc_db_builder::shard::shard_out(&out, shard, auto)?;
+            // SIGTERM (Slurm/Kubernetes preemption, scancel: often delivered twice, to the job
+            // script and to this process) and Ctrl-C stop at the next checkpoint; a second Ctrl-C
+            // exits at once.
+            let stop = Arc::new(AtomicBool::new(false));
+            signal_hook::flag::register_conditional_shutdown(
+                signal_hook::consts::SIGINT,
+                130,
+                Arc::clone(&stop),
+            )?;
+            for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+                signal_hook::flag::register(sig, Arc::clone(&stop))?;
+            }
+            if let Some((i, n)) = shard {
+                eprintln!("build-db: shard {i}/{n} -> {}", out.display());
+            }
             let r = build(
                 &cfg,
                 &BuildOptions {
@@ -309,6 +416,7 @@ fn run(cli: Cli) -> Result<()> {
                     resume,
                     shard,
                     progress: true,
+                    stop: Some(stop),
                 },
             )?;
             print_build(&r);
@@ -454,9 +562,10 @@ fn run(cli: Cli) -> Result<()> {
 
 fn print_build(r: &geoloc_db_builder::BuildReport) {
     let m = &r.manifest;
+    let s = &r.steps;
     println!(
-        "built {} views ({} new, {} resumed) of {} poses in {:.1} s (render {:.1} s, features {:.1} s CPU-summed per stage)",
-        m.views, r.views_built, r.views_resumed, r.poses_total, r.seconds_total, r.seconds_render, r.seconds_features
+        "built {} views ({} new, {} resumed) of {} poses in {:.1} s (map {:.1} s, render {:.1} s, features {:.1} s, 3D points {:.1} s, global {:.1} s, I/O {:.1} s)",
+        m.views, r.views_built, r.views_resumed, r.poses_total, r.seconds_total, s.map, s.render, s.features, s.points, s.global, s.io
     );
     let bytes: u64 = m.files.values().map(|e| e.bytes).sum();
     println!(
@@ -475,6 +584,40 @@ fn print_build(r: &geoloc_db_builder::BuildReport) {
             r.min_keypoints
         );
     }
+}
+
+fn print_plan(p: &geoloc_db_builder::Plan) {
+    let s = &p.steps_per_view;
+    println!(
+        "poses: {} ({} positions at {:.1} m spacing)",
+        p.poses, p.positions, p.spacing_m
+    );
+    println!(
+        "database: {:.1} KB per view, {:.2} GB in all",
+        p.bytes_per_view / 1e3,
+        p.bytes_total / 1e9
+    );
+    println!(
+        "measured on {} views here ({} threads): {:.3} CPU-s per view, {:.3} s wall (render {:.1} ms, features {:.1} ms, 3D points {:.1} ms, global {:.1} ms per view); map load {:.1} s",
+        p.sample_views, p.threads, p.cpu_s_per_view, p.wall_s_per_view,
+        s.render * 1e3, s.features * 1e3, s.points * 1e3, s.global * 1e3, s.map
+    );
+    println!(
+        "every shard job: map load + {} codebook views + k-means = {:.0} CPU-s",
+        p.codebook_views, p.per_shard_overhead_cpu_s
+    );
+    println!(
+        "total: {:.2} CPU-hours; {} shards of at most {} views, {:.2} h each on {} CPUs (target {} h), memory {} MB per job (peak here {:.0} MB)",
+        p.cpu_hours_total, p.shards, p.views_per_shard_max, p.wall_hours_per_shard, p.cpus_per_task,
+        p.target_hours, p.mem_mb_per_task, p.peak_rss_mb
+    );
+    if let Some(n) = &p.note {
+        println!("note: {n}");
+    }
+    println!(
+        "slurm: deploy/slurm/submit.sh --config CONFIG --out OUT --shards {} --cpus-per-task {} --mem {}",
+        p.shards, p.cpus_per_task, p.mem_mb_per_task
+    );
 }
 
 fn db_info(dir: &Path, json: bool, verify: bool) -> Result<()> {
@@ -809,6 +952,7 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) 
             resume: false,
             shard: None,
             progress: true,
+            stop: None,
         },
     )?;
     print_build(&r);

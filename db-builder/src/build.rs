@@ -2,6 +2,8 @@
 //! global descriptor, checkpointed in chunks and assembled into a database at the end.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 use geoloc_core::camera::{Camera, Pose};
@@ -26,9 +28,10 @@ use crate::config::AreaConfig;
 use crate::grid::{make_grid, polygon_enu, PoseGrid};
 use crate::BuildError;
 
-const CHUNK: usize = 32;
+pub(crate) const CHUNK: usize = 32;
 const CODEBOOK_VIEWS: usize = 96;
-const CODEBOOK_SAMPLES: usize = 60_000;
+/// Most descriptor rows the VLAD codebook's k-means sees.
+pub(crate) const CODEBOOK_SAMPLES: usize = 60_000;
 
 /// How to run a build.
 #[derive(Debug, Clone, Default)]
@@ -38,6 +41,20 @@ pub struct BuildOptions {
     /// `(index, count)`: build only slice `index` of `count`.
     pub shard: Option<(usize, usize)>,
     pub progress: bool,
+    /// Set (by a signal handler) to stop at the next checkpoint with [`BuildError::Interrupted`].
+    pub stop: Option<Arc<AtomicBool>>,
+}
+
+/// Where a build's time went, summed over views (seconds of wall time per step; steps run one after
+/// another, each parallel inside).
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct StepTimes {
+    pub map: f64,
+    pub render: f64,
+    pub features: f64,
+    pub points: f64,
+    pub global: f64,
+    pub io: f64,
 }
 
 /// What a build did.
@@ -48,8 +65,7 @@ pub struct BuildReport {
     pub views_built: usize,
     pub views_resumed: usize,
     pub seconds_total: f64,
-    pub seconds_render: f64,
-    pub seconds_features: f64,
+    pub steps: StepTimes,
 }
 
 /// Loads the map of a config: the synthetic area, or the GDAL rasters cropped to the search area plus
@@ -177,7 +193,7 @@ fn lift(
     (recs, keep)
 }
 
-struct Backends {
+pub(crate) struct Backends {
     fc: FeatureConfig,
     /// One shared extractor for ONNX backends (they use ONNX Runtime's own threads).
     onnx_local: Option<Box<dyn LocalExtractor>>,
@@ -185,7 +201,7 @@ struct Backends {
 }
 
 impl Backends {
-    fn new(fc: &FeatureConfig) -> Result<Self, BuildError> {
+    pub(crate) fn new(fc: &FeatureConfig) -> Result<Self, BuildError> {
         let onnx_local = if features::parallel_extractors(fc.local) {
             None
         } else {
@@ -233,6 +249,103 @@ impl Backends {
     }
 }
 
+/// The fixed, shard-independent sample of the grid that trains the VLAD codebook.
+pub(crate) fn codebook_sample(poses: &[Pose]) -> Vec<Pose> {
+    let step = (poses.len() / CODEBOOK_VIEWS).max(1);
+    poses
+        .iter()
+        .step_by(step)
+        .take(CODEBOOK_VIEWS)
+        .copied()
+        .collect()
+}
+
+/// Trains the VLAD codebook on descriptor rows (`dim` wide) from the sample views.
+pub(crate) fn train_codebook(rows: &[f32], dim: usize, k: usize) -> Result<Codebook, BuildError> {
+    let n = rows.len() / dim.max(1);
+    let stride = (n / CODEBOOK_SAMPLES).max(1);
+    let sampled: Vec<f32> = (0..n)
+        .step_by(stride)
+        .flat_map(|i| rows[i * dim..(i + 1) * dim].iter().copied())
+        .collect();
+    Codebook::train(&sampled, dim, k, 0x6765_6f6c).ok_or_else(|| {
+        BuildError::State(format!(
+            "too few local features ({n}) in the sample views to train a {k}-word VLAD codebook: \
+             is the map textured, and does the camera see it?"
+        ))
+    })
+}
+
+/// Makes database views from poses: render -> keypoint mask -> local features -> 3D points ->
+/// global descriptor, timing each step.
+pub(crate) struct ViewMaker<'a> {
+    pub map: &'a MapData,
+    pub cam: &'a Camera,
+    pub ropts: RenderOptions,
+    pub backends: Backends,
+    pub enc: features::DescEncoding,
+    pub steps: StepTimes,
+}
+
+impl ViewMaker<'_> {
+    /// Rendered views (parallel) with their local features.
+    pub fn local(&mut self, poses: &[Pose]) -> Result<Vec<(Rendered, LocalFeatures)>, BuildError> {
+        let t = Instant::now();
+        let (map, cam, ropts) = (self.map, self.cam, &self.ropts);
+        let views: Vec<(Rendered, Vec<bool>)> = poses
+            .par_iter()
+            .map(|p| {
+                let r = render(map, cam, p, ropts);
+                let m = keypoint_mask(&r);
+                (r, m)
+            })
+            .collect();
+        self.steps.render += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let feats = self.backends.extract(&views)?;
+        self.steps.features += t.elapsed().as_secs_f64();
+        Ok(views.into_iter().map(|(r, _)| r).zip(feats).collect())
+    }
+
+    /// Complete database records of `poses`.
+    pub fn records(
+        &mut self,
+        poses: &[Pose],
+        codebook: Option<&Codebook>,
+    ) -> Result<Vec<ViewRecord>, BuildError> {
+        let views = self.local(poses)?;
+        let t = Instant::now();
+        let cam = self.cam;
+        let lifted: Vec<(Vec<KeypointRecord>, LocalFeatures)> = poses
+            .par_iter()
+            .zip(&views)
+            .map(|(pose, (r, f))| {
+                let (kps, keep) = lift(cam, pose, r, f);
+                (kps, f.select(&keep))
+            })
+            .collect();
+        self.steps.points += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let mut recs = Vec::with_capacity(poses.len());
+        for ((pose, (r, _)), (kps, f)) in poses.iter().zip(&views).zip(lifted) {
+            let global = match (codebook, self.backends.effnet.as_mut()) {
+                (Some(cb), _) => cb.aggregate(&f),
+                (None, Some(e)) => e.describe(&RgbImage::new(r.width, r.height, r.rgb.clone())?)?,
+                (None, None) => return Err(BuildError::State("no global backend".into())),
+            };
+            recs.push(ViewRecord {
+                pose: *pose,
+                global,
+                keypoints: kps,
+                descriptors: db::encode_descriptors(&f.descriptors, self.enc)?,
+                coverage: r.valid_fraction() as f32,
+            });
+        }
+        self.steps.global += t.elapsed().as_secs_f64();
+        Ok(recs)
+    }
+}
+
 fn build_hash(
     cfg: &AreaConfig,
     fc: &FeatureConfig,
@@ -258,7 +371,7 @@ fn build_hash(
     hex(&h.finalize())[..32].to_string()
 }
 
-/// A progress bar on a terminal; without one (logs, CI), a line every 10 %.
+/// A progress bar on a terminal; without one (batch logs, CI), a line every 10 % with rate and ETA.
 struct Progress {
     bar: ProgressBar,
     plain: bool,
@@ -266,6 +379,7 @@ struct Progress {
     pos: u64,
     msg: String,
     next_pct: u64,
+    start: Instant,
 }
 
 impl Progress {
@@ -293,6 +407,7 @@ impl Progress {
             pos: 0,
             msg: msg.to_string(),
             next_pct: 10,
+            start: Instant::now(),
         }
     }
 
@@ -302,7 +417,15 @@ impl Progress {
         if self.plain && self.len > 0 {
             let pct = self.pos * 100 / self.len;
             if pct >= self.next_pct {
-                eprintln!("{}: {}/{} views ({pct} %)", self.msg, self.pos, self.len);
+                let dt = self.start.elapsed().as_secs_f64();
+                let rate = self.pos as f64 / dt.max(1e-9);
+                eprintln!(
+                    "{}: {}/{} views ({pct} %), {rate:.1} views/s, eta {:.0} s",
+                    self.msg,
+                    self.pos,
+                    self.len,
+                    (self.len - self.pos) as f64 / rate.max(1e-9)
+                );
                 self.next_pct = (pct / 10 + 1) * 10;
             }
         }
@@ -333,8 +456,10 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
         models.insert(name, file_sha256(p)?);
     }
     // Load backends before the (possibly long) map step, so a bad model fails fast.
-    let mut backends = Backends::new(&fc)?;
+    let backends = Backends::new(&fc)?;
+    let t = Instant::now();
     let map = load_map(cfg, &cam)?;
+    let t_map = t.elapsed().as_secs_f64();
     let area = cfg.area_polygon();
     let g = &cfg.grid;
     let grid = make_grid(
@@ -426,21 +551,38 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
             .map_err(|e| geoloc_core::Error::io(&stamp, e))?;
     }
 
-    let ropts = RenderOptions {
-        max_range_m: cfg.render.max_range_m,
-        ..RenderOptions::default()
+    // One build of one path at a time: a second job given the same --out is refused, not interleaved.
+    let lock_path = work.join("lock");
+    let lock =
+        std::fs::File::create(&lock_path).map_err(|e| geoloc_core::Error::io(&lock_path, e))?;
+    if lock.try_lock().is_err() {
+        return Err(BuildError::State(format!(
+            "another build is writing {} (its lock {} is held): give each job its own --out",
+            opts.out.display(),
+            lock_path.display()
+        )));
+    }
+
+    let mut maker = ViewMaker {
+        map: &map,
+        cam: &cam,
+        ropts: RenderOptions {
+            max_range_m: cfg.render.max_range_m,
+            ..RenderOptions::default()
+        },
+        backends,
+        enc,
+        steps: StepTimes {
+            map: t_map,
+            ..StepTimes::default()
+        },
     };
-    let render_views = |poses: &[Pose]| -> Vec<(Rendered, Vec<bool>)> {
-        poses
-            .par_iter()
-            .map(|p| {
-                let r = render(&map, &cam, p, &ropts);
-                let m = keypoint_mask(&r);
-                (r, m)
-            })
-            .collect()
+    let stopped = || opts.stop.as_ref().is_some_and(|f| f.load(Ordering::SeqCst));
+    let interrupted = |done: usize| BuildError::Interrupted {
+        done,
+        total: last - first,
+        partial: work.clone(),
     };
-    let (mut t_render, mut t_feat) = (0.0, 0.0);
 
     // VLAD codebook from a fixed, shard-independent sample of the whole grid.
     let codebook = if fc.global == GlobalKind::Vlad {
@@ -459,26 +601,17 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 centroids: c,
             }
         } else {
-            let step = (total / CODEBOOK_VIEWS).max(1);
-            let sample: Vec<Pose> = grid
-                .poses
-                .iter()
-                .step_by(step)
-                .take(CODEBOOK_VIEWS)
-                .copied()
-                .collect();
+            let sample = codebook_sample(&grid.poses);
             let mut pb = Progress::new(opts.progress, sample.len() as u64, "codebook");
             let mut rows = Vec::new();
             let mut dim = 0;
             for part in sample.chunks(CHUNK) {
-                let t = Instant::now();
-                let views = render_views(part);
-                t_render += t.elapsed().as_secs_f64();
-                let t = Instant::now();
-                let feats = backends.extract(&views)?;
-                t_feat += t.elapsed().as_secs_f64();
+                if stopped() {
+                    return Err(interrupted(0));
+                }
+                let feats = maker.local(part)?;
                 let mut row = Vec::new();
-                for f in &feats {
+                for (_, f) in &feats {
                     for i in 0..f.descriptors.len() {
                         f.descriptors.row_f32(i, &mut row);
                         dim = row.len();
@@ -488,19 +621,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 pb.inc(part.len() as u64);
             }
             pb.finish();
-            let n = rows.len() / dim.max(1);
-            let stride = (n / CODEBOOK_SAMPLES).max(1);
-            let sampled: Vec<f32> = (0..n)
-                .step_by(stride)
-                .flat_map(|i| rows[i * dim..(i + 1) * dim].iter().copied())
-                .collect();
-            let cb = Codebook::train(&sampled, dim, fc.vlad_clusters, 0x6765_6f6c).ok_or_else(|| {
-                BuildError::State(format!(
-                    "too few local features ({n}) in the sample views to train a {}-word VLAD codebook: \
-                     is the map textured, and does the camera see it?",
-                    fc.vlad_clusters
-                ))
-            })?;
+            let cb = train_codebook(&rows, dim, fc.vlad_clusters)?;
             let tmp = cb_path.with_extension("tmp");
             std::fs::write(&tmp, bytemuck::cast_slice(&cb.centroids))
                 .map_err(|e| geoloc_core::Error::io(&tmp, e))?;
@@ -529,35 +650,23 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
             pb.inc(part.len() as u64);
             continue;
         }
-        let t = Instant::now();
-        let views = render_views(part);
-        t_render += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let feats = backends.extract(&views)?;
-        let mut recs = Vec::with_capacity(part.len());
-        for ((pose, (r, _)), f) in part.iter().zip(&views).zip(&feats) {
-            let (kps, keep) = lift(&cam, pose, r, f);
-            let f = f.select(&keep);
-            let global = match (&codebook, backends.effnet.as_mut()) {
-                (Some(cb), _) => cb.aggregate(&f),
-                (None, Some(e)) => e.describe(&RgbImage::new(r.width, r.height, r.rgb.clone())?)?,
-                (None, None) => return Err(BuildError::State("no global backend".into())),
-            };
-            global_dim = Some(global.len());
-            recs.push(ViewRecord {
-                pose: *pose,
-                global,
-                keypoints: kps,
-                descriptors: db::encode_descriptors(&f.descriptors, enc)?,
-                coverage: r.valid_fraction() as f32,
-            });
+        if stopped() {
+            pb.finish();
+            return Err(interrupted(built + resumed));
         }
-        t_feat += t.elapsed().as_secs_f64();
+        let recs = maker.records(part, codebook.as_ref())?;
+        global_dim = recs.first().map(|r| r.global.len()).or(global_dim);
+        let t = Instant::now();
         write_chunk(&path, &recs)?;
+        maker.steps.io += t.elapsed().as_secs_f64();
         built += recs.len();
         pb.inc(part.len() as u64);
     }
     pb.finish();
+    if stopped() {
+        return Err(interrupted(built + resumed));
+    }
+    let t_assemble = Instant::now();
 
     // Assemble the database.
     let global_dim = global_dim.unwrap_or(global_dim_est);
@@ -627,15 +736,16 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
         checksum: String::new(),
     };
     let manifest = w.finish(manifest, codebook.as_ref())?;
+    drop(lock);
     std::fs::remove_dir_all(&work).map_err(|e| geoloc_core::Error::io(&work, e))?;
+    maker.steps.io += t_assemble.elapsed().as_secs_f64();
     Ok(BuildReport {
         manifest,
         poses_total: total,
         views_built: built,
         views_resumed: resumed,
         seconds_total: t0.elapsed().as_secs_f64(),
-        seconds_render: t_render,
-        seconds_features: t_feat,
+        steps: maker.steps,
     })
 }
 

@@ -158,6 +158,7 @@ fn main() -> Result<()> {
                 resume: false,
                 shard: None,
                 progress: false,
+                stop: None,
             },
         )
         .context(name)?;
