@@ -203,3 +203,180 @@ fn an_interrupted_build_resumes_to_the_same_database() {
     assert_eq!(a.manifest.files, b.manifest.files);
     assert!(!partial.exists(), "checkpoints are removed after success");
 }
+
+#[test]
+fn the_plan_measures_a_sample_and_predicts_the_build() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let cfg_path = write_config(tmp.path(), &small_synthetic_config("orb", ""));
+    let c = cfg_path.to_str().expect("utf8");
+    let o = geoloc(&[
+        "build-db",
+        "--config",
+        c,
+        "--plan",
+        "--json",
+        "--target-hours",
+        "0.5",
+        "--cpus-per-task",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let p: serde_json::Value = serde_json::from_slice(&o.stdout).expect("plan json");
+    assert_eq!(p["poses"], 36, "{p}");
+    assert!(p["cpu_s_per_view"].as_f64() > Some(0.0), "{p}");
+    assert_eq!(p["shards"], 1, "a 36-view build fits one shard: {p}");
+    assert!(p["mem_mb_per_task"].as_u64() > Some(100), "{p}");
+    let out = tmp.path().join("db");
+    let o = geoloc(&[
+        "build-db",
+        "--config",
+        c,
+        "--out",
+        out.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let db = Database::open(&out).expect("db");
+    let per_view = db.total_bytes() as f64 / db.len() as f64;
+    let planned = p["bytes_per_view"].as_f64().expect("bytes");
+    assert!(
+        (planned / per_view - 1.0).abs() < 0.25,
+        "planned {planned:.0} B per view, built {per_view:.0}"
+    );
+    // Forced to more shards than one: the plan says what each costs.
+    let o = geoloc(&[
+        "build-db", "--config", c, "--plan", "--json", "--shards", "4",
+    ]);
+    let p: serde_json::Value = serde_json::from_slice(&o.stdout).expect("plan json");
+    assert_eq!(p["shards"], 4);
+    assert_eq!(p["views_per_shard_max"], 9);
+}
+
+#[test]
+fn batch_jobs_get_their_shard_from_the_engine_and_exit_codes_that_say_whether_to_retry() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let cfg_path = write_config(tmp.path(), &small_synthetic_config("orb", ""));
+    let c = cfg_path.to_str().expect("utf8");
+    let run = |env: &[(&str, &str)], out: &str| {
+        let mut cmd = std::process::Command::new(geoloc_bin());
+        cmd.args(["build-db", "--config", c, "--out", out, "--shard", "auto"]);
+        for k in [
+            "SLURM_ARRAY_TASK_ID",
+            "SLURM_ARRAY_TASK_COUNT",
+            "JOB_COMPLETION_INDEX",
+            "GEOLOC_SHARD_COUNT",
+        ] {
+            cmd.env_remove(k);
+        }
+        cmd.envs(env.iter().copied());
+        cmd.output().expect("run geoloc")
+    };
+    let parts = tmp.path().join("part-{index}.db");
+    let parts = parts.to_str().expect("utf8");
+    // Not in a batch job: a clear error, exit 2 (do not retry).
+    let o = run(&[], parts);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("SLURM_ARRAY_TASK_ID"));
+    // One path for every task of the array: refused.
+    let o = run(
+        &[("JOB_COMPLETION_INDEX", "1"), ("GEOLOC_SHARD_COUNT", "2")],
+        tmp.path().join("one.db").to_str().expect("utf8"),
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("{index}"));
+    // Kubernetes index 1 of 2 and Slurm task 0 of 2 build the two halves, each in its own path.
+    let o = run(
+        &[("JOB_COMPLETION_INDEX", "1"), ("GEOLOC_SHARD_COUNT", "2")],
+        parts,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(
+        &[
+            ("SLURM_ARRAY_TASK_ID", "0"),
+            ("SLURM_ARRAY_TASK_COUNT", "2"),
+        ],
+        parts,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let a = Database::open(&tmp.path().join("part-0.db")).expect("shard 0");
+    let b = Database::open(&tmp.path().join("part-1.db")).expect("shard 1");
+    assert_eq!((a.manifest.shard.index, b.manifest.shard.index), (0, 1));
+    assert_eq!(a.len() + b.len(), 36);
+    // A missing config is bad input (2), not a transient error.
+    let o = geoloc(&[
+        "build-db",
+        "--config",
+        "/nonexistent/area.toml",
+        "--out",
+        "/tmp/x.db",
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn sigterm_stops_a_build_at_a_checkpoint_and_a_second_build_of_the_same_path_is_refused() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    // 7 x 7 positions x 4 headings: 196 views, 7 checkpoints.
+    let text = synthetic_config("orb", (47.3769, 8.5417), 91.0, 600.0, "");
+    let cfg_path = write_config(tmp.path(), &text);
+    let out = tmp.path().join("db");
+    let args = [
+        "build-db",
+        "--config",
+        cfg_path.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+    ];
+    let mut child = std::process::Command::new(geoloc_bin())
+        .args(args)
+        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn geoloc");
+    let partial = tmp.path().join("db.partial");
+    let t0 = std::time::Instant::now();
+    while !partial.join("chunk-000000.bin").exists() {
+        assert!(t0.elapsed().as_secs() < 120, "no checkpoint appeared");
+        assert!(
+            child.try_wait().expect("wait").is_none(),
+            "build ended early"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    // While it runs, a second build of the same path is refused (the lock), exit 2.
+    let mut again = args.to_vec();
+    again.push("--resume");
+    let o = geoloc(&again);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("another build"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(child.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    )
+    .expect("SIGTERM");
+    let o = child.wait_with_output().expect("wait");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(143), "{err}");
+    assert!(err.contains("--resume"), "{err}");
+    assert!(!out.exists() && partial.join("chunk-000000.bin").exists());
+    let o = geoloc(&again);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!String::from_utf8_lossy(&o.stdout).contains(" 0 resumed"));
+    Database::open(&out)
+        .expect("resumed database")
+        .verify()
+        .expect("checksums");
+}
