@@ -7,6 +7,8 @@ cd "$(dirname "$0")/.."
 SUDO=""
 if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
 
+# munge, slurmctld, slurmd, slurm-client: the real single-node Slurm cluster of tests/slurm.rs
+# (deploy/slurm/cluster.sh starts it in a state folder; nothing is enabled system-wide).
 need_pkgs=()
 for p in libopencv-dev clang libclang-dev libgdal-dev pkg-config socat munge slurmctld slurmd slurm-client; do
   dpkg -s "$p" >/dev/null 2>&1 || need_pkgs+=("$p")
@@ -39,4 +41,12 @@ PYMAVLINK_VERSION="${GEOLOC_PYMAVLINK_VERSION:-2.4.50}"
 if ! .venv/bin/python -c "import pymavlink, serial, importlib.metadata as m, sys; sys.exit(0 if m.version('pymavlink') == '$PYMAVLINK_VERSION' else 1)" 2>/dev/null; then
   echo "setup: installing pymavlink==$PYMAVLINK_VERSION and pyserial into .venv"
   .venv/bin/pip install -q "pymavlink==$PYMAVLINK_VERSION" "pyserial==3.5"
+fi
+
+# The Kubernetes API models (official Python client) and PyYAML: deploy/k8s/validate.py checks the
+# build's Job manifests against them without a cluster.
+K8S_CLIENT_VERSION="${GEOLOC_K8S_CLIENT_VERSION:-31.0.0}"
+if ! .venv/bin/python -c "import yaml, importlib.metadata as m, sys; sys.exit(0 if m.version('kubernetes') == '$K8S_CLIENT_VERSION' else 1)" 2>/dev/null; then
+  echo "setup: installing the kubernetes client $K8S_CLIENT_VERSION and PyYAML into .venv"
+  .venv/bin/pip install -q "kubernetes==$K8S_CLIENT_VERSION" "PyYAML==6.0.2"
 fi

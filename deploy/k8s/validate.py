@@ -1,0 +1,151 @@
+#!/usr/bin/env python3
+"""Checks the Kubernetes manifests of the sharded database build without a cluster.
+
+Every field name is checked against the Kubernetes API models of the official Python client (pinned by
+scripts/setup.sh; it knows batch/v1 up to backoffLimitPerIndex), so a typo or a misplaced field fails;
+then the rules the build depends on: an Indexed Job whose completions, parallelism and GEOLOC_SHARD_COUNT
+agree, `--shard auto` with `{index}` in --out, a retry limit per index, exit 2 failing the index, resource
+requests, restartPolicy Never, and a merge Job on the same volume with the same count.
+
+Usage: .venv/bin/python deploy/k8s/validate.py [build-job.yaml merge-job.yaml]   (exit 1 on any problem)
+"""
+import re
+import sys
+from pathlib import Path
+
+import yaml
+from kubernetes import client
+
+PRIMITIVE = {"str", "int", "bool", "float", "object", "date", "datetime"}
+
+
+def check_fields(value, type_name, path, problems):
+    """Walks `value` against the client's model `type_name` (e.g. 'V1Job', 'list[V1Container]')."""
+    if value is None:
+        return
+    m = re.fullmatch(r"list\[(.+)\]", type_name)
+    if m:
+        if not isinstance(value, list):
+            problems.append(f"{path}: expected a list")
+            return
+        for i, v in enumerate(value):
+            check_fields(v, m.group(1), f"{path}[{i}]", problems)
+        return
+    m = re.fullmatch(r"dict\((\w+), (.+)\)", type_name)
+    if m:
+        if not isinstance(value, dict):
+            problems.append(f"{path}: expected a map")
+            return
+        for k, v in value.items():
+            check_fields(v, m.group(2), f"{path}.{k}", problems)
+        return
+    if type_name in PRIMITIVE:
+        return
+    model = getattr(client, type_name, None)
+    if model is None:
+        problems.append(f"{path}: unknown model {type_name}")
+        return
+    if not isinstance(value, dict):
+        problems.append(f"{path}: expected an object ({type_name})")
+        return
+    by_json = {j: py for py, j in model.attribute_map.items()}
+    for k, v in value.items():
+        if k not in by_json:
+            problems.append(f"{path}.{k}: no such field in {type_name}")
+            continue
+        check_fields(v, model.openapi_types[by_json[k]], f"{path}.{k}", problems)
+
+
+def env_of(container):
+    return {e["name"]: e.get("value") for e in container.get("env", [])}
+
+
+def volume_claims(spec):
+    return {v["name"]: v.get("persistentVolumeClaim", {}).get("claimName") for v in spec.get("volumes", [])}
+
+
+def check(build_path, merge_path):
+    problems = []
+    docs = {}
+    for p in (build_path, merge_path):
+        try:
+            d = yaml.safe_load(Path(p).read_text())
+        except (OSError, yaml.YAMLError) as e:
+            return [f"{p}: {e}"]
+        if not isinstance(d, dict) or d.get("apiVersion") != "batch/v1" or d.get("kind") != "Job":
+            problems.append(f"{p}: not a batch/v1 Job")
+            continue
+        check_fields(d, "V1Job", Path(p).name, problems)
+        docs[p] = d
+    if problems:
+        return problems
+    b, m = docs[build_path]["spec"], docs[merge_path]["spec"]
+    where = Path(build_path).name
+    if b.get("completionMode") != "Indexed":
+        problems.append(f"{where}: completionMode must be Indexed (the index is the shard)")
+    n = b.get("completions")
+    if not isinstance(n, int) or n < 1:
+        problems.append(f"{where}: completions must be the shard count")
+    if not isinstance(b.get("parallelism"), int) or not 1 <= b["parallelism"] <= (n or 0):
+        problems.append(f"{where}: parallelism must be 1..completions")
+    if not isinstance(b.get("backoffLimitPerIndex"), int):
+        problems.append(f"{where}: backoffLimitPerIndex must limit retries per shard")
+    pod = b["template"]["spec"]
+    if pod.get("restartPolicy") != "Never":
+        problems.append(f"{where}: restartPolicy must be Never (podFailurePolicy needs it)")
+    rules = b.get("podFailurePolicy", {}).get("rules", [])
+    if not any(r.get("action") in ("FailIndex", "FailJob") and 2 in r.get("onExitCodes", {}).get("values", [])
+               and r["onExitCodes"].get("operator") == "In" for r in rules):
+        problems.append(f"{where}: exit code 2 (bad input) must fail the index, not be retried")
+    cs = pod.get("containers", [])
+    if len(cs) != 1:
+        problems.append(f"{where}: one container expected")
+        return problems
+    c = cs[0]
+    cmd = c.get("command", []) + c.get("args", [])
+    if cmd[:2] != ["geoloc", "build-db"]:
+        problems.append(f"{where}: the container must run `geoloc build-db`")
+    def arg(flag):
+        return cmd[cmd.index(flag) + 1] if flag in cmd and cmd.index(flag) + 1 < len(cmd) else None
+    if arg("--shard") != "auto":
+        problems.append(f"{where}: --shard auto (the index from JOB_COMPLETION_INDEX)")
+    if "{index}" not in (arg("--out") or ""):
+        problems.append(f"{where}: --out must contain {{index}} (one path per shard)")
+    if "--resume" not in cmd:
+        problems.append(f"{where}: --resume, so that a retried pod continues from its checkpoints")
+    if env_of(c).get("GEOLOC_SHARD_COUNT") != str(n):
+        problems.append(f"{where}: GEOLOC_SHARD_COUNT must equal completions ({n})")
+    req = c.get("resources", {}).get("requests", {})
+    if "cpu" not in req or "memory" not in req:
+        problems.append(f"{where}: resources.requests needs cpu and memory (build-db --plan gives them)")
+    mc = m["template"]["spec"]["containers"][0]
+    mwhere = Path(merge_path).name
+    if env_of(mc).get("GEOLOC_SHARD_COUNT") != str(n):
+        problems.append(f"{mwhere}: GEOLOC_SHARD_COUNT must equal the build's completions ({n})")
+    if "merge-db" not in " ".join(mc.get("command", []) + mc.get("args", [])):
+        problems.append(f"{mwhere}: the merge Job must run geoloc merge-db")
+    claims_b, claims_m = set(volume_claims(pod).values()) - {None}, set(volume_claims(m["template"]["spec"]).values()) - {None}
+    if not claims_b or claims_b != claims_m:
+        problems.append(f"{mwhere}: must mount the build's volume ({sorted(claims_b)}), has {sorted(claims_m)}")
+    out_dir = str(Path(arg("--out") or "").parent)
+    if out_dir not in " ".join(mc.get("command", [])):
+        problems.append(f"{mwhere}: must read the shards from {out_dir}")
+    return problems
+
+
+def main():
+    here = Path(__file__).resolve().parent
+    args = sys.argv[1:] or [str(here / "build-job.yaml"), str(here / "merge-job.yaml")]
+    if len(args) != 2:
+        print(__doc__, file=sys.stderr)
+        return 2
+    problems = check(*args)
+    for p in problems:
+        print(f"validate.py: {p}", file=sys.stderr)
+    if not problems:
+        print(f"validate.py: {args[0]} and {args[1]} are valid")
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
