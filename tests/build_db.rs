@@ -380,3 +380,34 @@ fn sigterm_stops_a_build_at_a_checkpoint_and_a_second_build_of_the_same_path_is_
         .verify()
         .expect("checksums");
 }
+
+#[test]
+fn a_gpu_execution_provider_that_does_not_load_is_an_error_not_a_cpu_build() {
+    let Some(shared) = shared() else {
+        eprintln!("../shared is missing: skipped");
+        return;
+    };
+    let tmp = tempfile::tempdir().expect("tmp");
+    let models = shared.join("models");
+    let extra = format!("models_dir = {:?}", models.to_str().expect("utf8"));
+    let cfg_path = write_config(tmp.path(), &small_synthetic_config("xfeat", &extra));
+    let out = tmp.path().join("db");
+    let o = geoloc(&[
+        "build-db",
+        "--config",
+        cfg_path.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+        "--execution-provider",
+        "cuda",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    // On a machine whose ONNX Runtime has CUDA the build runs on it; here (CPU wheel) it must refuse.
+    if o.status.success() {
+        assert!(Database::open(&out).is_ok());
+    } else {
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains("no fallback to CPU"), "{err}");
+        assert!(!out.exists());
+    }
+}

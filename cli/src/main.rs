@@ -83,6 +83,13 @@ enum Cmd {
         /// With --plan: print the plan as JSON (for job scripts).
         #[arg(long, requires = "plan")]
         json: bool,
+        /// ONNX Runtime execution provider of the feature models, as for the onboard stages: cpu,
+        /// cuda or tensorrt. A provider that does not load is an error, never a silent CPU fallback.
+        #[arg(long, env = "GEOLOC_EXECUTION_PROVIDER", default_value = "cpu", value_parser = ["cpu", "cuda", "tensorrt"])]
+        execution_provider: String,
+        /// TensorRT engine cache folder (with --execution-provider tensorrt).
+        #[arg(long, env = "GEOLOC_TRT_CACHE")]
+        trt_cache: Option<PathBuf>,
     },
     /// Join shard databases built with `--shard I/N` into one database.
     #[command(allow_negative_numbers = true)]
@@ -363,8 +370,11 @@ fn run(cli: Cli) -> Result<()> {
             shards,
             plan_sample,
             json,
+            execution_provider,
+            trt_cache,
         } => {
             let cfg = AreaConfig::from_file(&config)?;
+            geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache)?;
             if plan {
                 let p = geoloc_db_builder::plan(
                     &cfg,
