@@ -36,6 +36,15 @@ pub fn set_execution_provider(name: &str, trt_cache: Option<PathBuf>) -> Result<
     }
     Ok(())
 }
+/// The execution provider this process selected ("cpu" unless [`set_execution_provider`] chose another).
+pub fn execution_provider() -> String {
+    PROVIDER
+        .lock()
+        .ok()
+        .and_then(|g| g.as_ref().map(|p| p.0.clone()))
+        .unwrap_or_else(|| "cpu".into())
+}
+
 static INIT: OnceLock<Result<(PathBuf, ort::environment::Environment), String>> = OnceLock::new();
 
 /// Sets the ONNX Runtime library path from configuration (used when `ORT_DYLIB_PATH` is not set).

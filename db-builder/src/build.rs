@@ -14,7 +14,7 @@ use geoloc_core::features::{self, FeatureConfig, GlobalKind, LocalExtractor, Loc
 use geoloc_core::geodesy::Geodetic;
 use geoloc_core::image::RgbImage;
 use geoloc_core::map::MapData;
-use geoloc_core::onnx::{file_sha256, hex, EffnetDescriptor};
+use geoloc_core::onnx::{file_sha256, hex, EffnetDescriptor, OnnxExtractor};
 use geoloc_core::render::{back_project, render, RenderOptions, Rendered};
 use geoloc_core::synth::{generate, SynthParams};
 use geoloc_core::vlad::Codebook;
@@ -195,17 +195,33 @@ fn lift(
 
 pub(crate) struct Backends {
     fc: FeatureConfig,
-    /// One shared extractor for ONNX backends (they use ONNX Runtime's own threads).
-    onnx_local: Option<Box<dyn LocalExtractor>>,
+    /// ONNX local extractors (empty for OpenCV backends). On the CPU: one single-threaded session per
+    /// configured thread, each describing its share of a chunk's views (measured faster than one
+    /// session with all threads: the model's small convolutions scale poorly across threads). On a
+    /// GPU: one session.
+    onnx_local: Vec<OnnxExtractor>,
     effnet: Option<EffnetDescriptor>,
 }
 
 impl Backends {
     pub(crate) fn new(fc: &FeatureConfig) -> Result<Self, BuildError> {
         let onnx_local = if features::parallel_extractors(fc.local) {
-            None
+            Vec::new()
         } else {
-            Some(features::local_extractor(fc)?)
+            let path = fc.local_model.as_ref().ok_or_else(|| {
+                BuildError::Config(format!(
+                    "{:?} needs a model (features.models_dir)",
+                    fc.local
+                ))
+            })?;
+            let (sessions, threads) = if geoloc_core::onnx::execution_provider() == "cpu" {
+                (fc.threads.max(1), 1)
+            } else {
+                (1, fc.threads.max(1))
+            };
+            (0..sessions)
+                .map(|_| OnnxExtractor::new(path, fc.local, fc.max_keypoints, threads))
+                .collect::<Result<Vec<_>, _>>()?
         };
         let effnet = match (&fc.global, &fc.global_model) {
             (GlobalKind::Effnet, Some(p)) => Some(EffnetDescriptor::new(p, fc.threads)?),
@@ -221,17 +237,29 @@ impl Backends {
         })
     }
 
-    /// Local features of rendered views (parallel for OpenCV backends).
+    /// Local features of rendered views, in order (parallel over views in every backend).
     fn extract(
         &mut self,
         views: &[(Rendered, Vec<bool>)],
     ) -> Result<Vec<LocalFeatures>, BuildError> {
         let img = |r: &Rendered| RgbImage::new(r.width, r.height, r.rgb.clone());
-        if let Some(e) = self.onnx_local.as_mut() {
-            return views
-                .iter()
-                .map(|(r, m)| Ok(e.extract(&img(r)?, Some(m))?))
+        if !self.onnx_local.is_empty() {
+            let per = views.len().div_ceil(self.onnx_local.len()).max(1);
+            let parts: Vec<Result<Vec<LocalFeatures>, BuildError>> = self
+                .onnx_local
+                .par_iter_mut()
+                .zip(views.par_chunks(per))
+                .map(|(e, part)| {
+                    part.iter()
+                        .map(|(r, m)| Ok(e.extract(&img(r)?, Some(m))?))
+                        .collect()
+                })
                 .collect();
+            let mut out = Vec::with_capacity(views.len());
+            for p in parts {
+                out.extend(p?);
+            }
+            return Ok(out);
         }
         let fc = self.fc.clone();
         views
