@@ -16,7 +16,18 @@ done
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   echo "setup: installing system packages: ${need_pkgs[*]}"
   $SUDO apt-get update -q
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q --no-install-recommends "${need_pkgs[@]}"
+  # Do not let the packages start system daemons (munged, slurmctld, slurmd): the tests start their own
+  # in a folder, and an init script failing without a config would abort the install. A temporary
+  # policy-rc.d ("deny") only where the machine has none.
+  policy=/usr/sbin/policy-rc.d
+  own_policy=0
+  if [ ! -e "$policy" ]; then
+    printf '#!/bin/sh\nexit 101\n' | $SUDO tee "$policy" >/dev/null && $SUDO chmod 755 "$policy" && own_policy=1
+  fi
+  rc=0
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q --no-install-recommends "${need_pkgs[@]}" || rc=$?
+  if [ "$own_policy" = 1 ]; then $SUDO rm -f "$policy"; fi
+  [ "$rc" -eq 0 ] || { echo "setup: apt-get install failed ($rc)" >&2; exit "$rc"; }
 fi
 
 # ONNX Runtime shared library, from the PyPI wheel, into a project-local virtualenv (.venv).

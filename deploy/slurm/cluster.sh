@@ -86,6 +86,10 @@ SlurmdTimeout=60
 NodeName=$host NodeAddr=127.0.0.1 $node State=UNKNOWN
 PartitionName=build Nodes=$host Default=YES MaxTime=INFINITE State=UP
 CONF
+  # Nothing here uses cgroups (proctrack/linuxproc, task/none), but slurmd 22.05 always loads a cgroup
+  # plugin, and the automatic choice fails where /sys/fs/cgroup is not mounted (chroots, some
+  # containers); the v1 plugin loads with or without it (tested both ways).
+  echo "CgroupPlugin=cgroup/v1" >"$state/cgroup.conf"
   export SLURM_CONF="$conf"
   slurmctld -f "$conf"
   slurmd -f "$conf"
