@@ -3,7 +3,6 @@
 
 pub mod camera;
 pub mod error;
-pub mod fastmath;
 pub mod geodesy;
 pub mod map;
 pub mod maploader;

@@ -71,7 +71,7 @@ impl Grid<f32> {
     #[inline]
     pub fn sample(&self, x: f64, y: f64) -> Option<f64> {
         let (fc, fr) = self.frac(x, y);
-        let (c0, r0) = (crate::fastmath::floor(fc), crate::fastmath::floor(fr));
+        let (c0, r0) = (fc.floor(), fr.floor());
         if c0 < 0.0 || r0 < 0.0 || c0 + 1.0 >= self.width as f64 || r0 + 1.0 >= self.height as f64 {
             return None;
         }
@@ -98,7 +98,7 @@ impl Grid<[u8; 4]> {
     #[inline]
     pub fn sample_rgb(&self, x: f64, y: f64) -> Option<[f32; 3]> {
         let (fc, fr) = self.frac(x, y);
-        let (c0, r0) = (crate::fastmath::floor(fc), crate::fastmath::floor(fr));
+        let (c0, r0) = (fc.floor(), fr.floor());
         if c0 < 0.0 || r0 < 0.0 || c0 + 1.0 >= self.width as f64 || r0 + 1.0 >= self.height as f64 {
             return None;
         }

@@ -12,7 +12,6 @@ use std::path::Path;
 use nalgebra::Vector3;
 
 use crate::camera::{Camera, Pose};
-use crate::fastmath;
 use crate::map::MapData;
 use crate::Error;
 
@@ -69,7 +68,7 @@ impl Rendered {
         if !nearest.is_finite() {
             return None;
         }
-        let (x0, y0) = (fastmath::floor(x) as i64, fastmath::floor(y) as i64);
+        let (x0, y0) = (x.floor() as i64, y.floor() as i64);
         if x0 >= 0 && y0 >= 0 && x0 + 1 < w && y0 + 1 < h {
             let d = |xx: i64, yy: i64| self.depth[(yy * w + xx) as usize] as f64;
             let q = [d(x0, y0), d(x0 + 1, y0), d(x0, y0 + 1), d(x0 + 1, y0 + 1)];
@@ -242,7 +241,7 @@ pub fn render(map: &MapData, cam: &Camera, pose: &Pose, opts: &RenderOptions) ->
             if let Some(rgb) = map.texture.sample_rgb(p.x, p.y) {
                 out.depth[pix] = depth as f32;
                 for k in 0..3 {
-                    out.rgb[pix * 3 + k] = fastmath::round_f32(rgb[k]).clamp(0.0, 255.0) as u8;
+                    out.rgb[pix * 3 + k] = rgb[k].round().clamp(0.0, 255.0) as u8;
                 }
             }
         }
@@ -266,10 +265,10 @@ fn raster_triangle(
     if area.abs() < 1e-12 {
         return;
     }
-    let minx = fastmath::ceil(v0[0].min(v1[0]).min(v2[0])).max(0.0);
-    let maxx = fastmath::floor(v0[0].max(v1[0]).max(v2[0])).min(w as f64 - 1.0);
-    let miny = fastmath::ceil(v0[1].min(v1[1]).min(v2[1])).max(0.0);
-    let maxy = fastmath::floor(v0[1].max(v1[1]).max(v2[1])).min(h as f64 - 1.0);
+    let minx = v0[0].min(v1[0]).min(v2[0]).ceil().max(0.0);
+    let maxx = v0[0].max(v1[0]).max(v2[0]).floor().min(w as f64 - 1.0);
+    let miny = v0[1].min(v1[1]).min(v2[1]).ceil().max(0.0);
+    let maxy = v0[1].max(v1[1]).max(v2[1]).floor().min(h as f64 - 1.0);
     if minx > maxx || miny > maxy {
         return;
     }
