@@ -335,6 +335,25 @@ impl ViewMaker<'_> {
         Ok(views.into_iter().map(|(r, _)| r).zip(feats).collect())
     }
 
+    /// Renders `poses` and appends their local descriptors, as f32 rows, to `rows` (the VLAD
+    /// codebook's training data); returns the row width (None without any keypoint).
+    pub fn descriptor_rows(
+        &mut self,
+        poses: &[Pose],
+        rows: &mut Vec<f32>,
+    ) -> Result<Option<usize>, BuildError> {
+        let mut dim = None;
+        let mut row = Vec::new();
+        for (_, f) in self.local(poses)? {
+            for i in 0..f.descriptors.len() {
+                f.descriptors.row_f32(i, &mut row);
+                dim = Some(row.len());
+                rows.extend_from_slice(&row);
+            }
+        }
+        Ok(dim)
+    }
+
     /// Complete database records of `poses`.
     pub fn records(
         &mut self,
@@ -637,15 +656,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 if stopped() {
                     return Err(interrupted(0));
                 }
-                let feats = maker.local(part)?;
-                let mut row = Vec::new();
-                for (_, f) in &feats {
-                    for i in 0..f.descriptors.len() {
-                        f.descriptors.row_f32(i, &mut row);
-                        dim = row.len();
-                        rows.extend_from_slice(&row);
-                    }
-                }
+                dim = maker.descriptor_rows(part, &mut rows)?.unwrap_or(dim);
                 pb.inc(part.len() as u64);
             }
             pb.finish();

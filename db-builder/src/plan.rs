@@ -147,15 +147,8 @@ pub fn plan(cfg: &AreaConfig, opts: &PlanOptions) -> Result<Plan, BuildError> {
     let (codebook, kmeans_cpu_s, codebook_views) = if fc.global == GlobalKind::Vlad {
         let mut rows = Vec::new();
         let mut dim = 0;
-        let mut row = Vec::new();
         for part in sample.chunks(CHUNK) {
-            for (_, f) in maker.local(part)? {
-                for i in 0..f.descriptors.len() {
-                    f.descriptors.row_f32(i, &mut row);
-                    dim = row.len();
-                    rows.extend_from_slice(&row);
-                }
-            }
+            dim = maker.descriptor_rows(part, &mut rows)?.unwrap_or(dim);
         }
         let c = cpu_s();
         let cb = train_codebook(&rows, dim, fc.vlad_clusters)?;
