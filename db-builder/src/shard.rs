@@ -77,16 +77,22 @@ pub fn shard_out(
     shard: Option<(usize, usize)>,
     required: bool,
 ) -> Result<PathBuf, BuildError> {
-    let text = out.to_string_lossy();
-    let has = text.contains("{index}");
+    let lossy = out.to_string_lossy();
     let Some((i, n)) = shard else {
-        if has || text.contains("{count}") {
+        if lossy.contains("{index}") || lossy.contains("{count}") {
             return Err(BuildError::Config(format!(
-                "--out {text}: {{index}}/{{count}} need --shard"
+                "--out {lossy}: {{index}}/{{count}} need --shard"
             )));
         }
         return Ok(out.to_path_buf());
     };
+    // Expanding {index} rewrites the path as text: refuse one that is not UTF-8 rather than alter it.
+    let text = out.to_str().ok_or_else(|| {
+        BuildError::Config(format!(
+            "--out {lossy}: with --shard the path must be UTF-8"
+        ))
+    })?;
+    let has = text.contains("{index}");
     if !has && required && n > 1 {
         return Err(BuildError::Config(format!(
             "--out {text}: with --shard auto every task of the array would write this one path; put \
@@ -179,5 +185,10 @@ mod tests {
             PathBuf::from("out/db")
         );
         assert!(shard_out(p, None, false).is_err());
+        use std::os::unix::ffi::OsStrExt;
+        let bad = Path::new(std::ffi::OsStr::from_bytes(b"out/\xff-{index}.db"));
+        assert!(shard_out(bad, Some((0, 2)), true).is_err());
+        let plain = Path::new(std::ffi::OsStr::from_bytes(b"out/\xff.db"));
+        assert_eq!(shard_out(plain, None, false).expect("untouched"), plain);
     }
 }
