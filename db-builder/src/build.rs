@@ -14,7 +14,7 @@ use geoloc_core::features::{self, FeatureConfig, GlobalKind, LocalExtractor, Loc
 use geoloc_core::geodesy::Geodetic;
 use geoloc_core::image::RgbImage;
 use geoloc_core::map::MapData;
-use geoloc_core::onnx::{file_sha256, hex, EffnetDescriptor, OnnxExtractor};
+use geoloc_core::onnx::{file_sha256, hex, EffnetDescriptor};
 use geoloc_core::render::{back_project, render, RenderOptions, Rendered};
 use geoloc_core::synth::{generate, SynthParams};
 use geoloc_core::vlad::Codebook;
@@ -199,7 +199,7 @@ pub(crate) struct Backends {
     /// configured thread, each describing its share of a chunk's views (measured faster than one
     /// session with all threads: the model's small convolutions scale poorly across threads). On a
     /// GPU: one session.
-    onnx_local: Vec<OnnxExtractor>,
+    onnx_local: Vec<Box<dyn LocalExtractor>>,
     effnet: Option<EffnetDescriptor>,
 }
 
@@ -208,19 +208,17 @@ impl Backends {
         let onnx_local = if features::parallel_extractors(fc.local) {
             Vec::new()
         } else {
-            let path = fc.local_model.as_ref().ok_or_else(|| {
-                BuildError::Config(format!(
-                    "{:?} needs a model (features.models_dir)",
-                    fc.local
-                ))
-            })?;
             let (sessions, threads) = if geoloc_core::onnx::execution_provider() == "cpu" {
                 (fc.threads.max(1), 1)
             } else {
                 (1, fc.threads.max(1))
             };
+            let one = FeatureConfig {
+                threads,
+                ..fc.clone()
+            };
             (0..sessions)
-                .map(|_| OnnxExtractor::new(path, fc.local, fc.max_keypoints, threads))
+                .map(|_| features::local_extractor(&one))
                 .collect::<Result<Vec<_>, _>>()?
         };
         let effnet = match (&fc.global, &fc.global_model) {
@@ -315,7 +313,46 @@ pub(crate) struct ViewMaker<'a> {
     pub steps: StepTimes,
 }
 
-impl ViewMaker<'_> {
+/// The pose grid of a config over its loaded map.
+pub(crate) fn pose_grid(
+    cfg: &AreaConfig,
+    map: &MapData,
+    cam: &Camera,
+) -> Result<PoseGrid, BuildError> {
+    let g = &cfg.grid;
+    make_grid(
+        map,
+        cam,
+        &cfg.area_polygon(),
+        &g.altitudes_agl_m,
+        &g.tilts_deg,
+        g.heading_step_deg,
+        g.spacing_m,
+    )
+}
+
+impl<'a> ViewMaker<'a> {
+    /// A view maker with the config's render settings and no time spent yet.
+    pub fn new(
+        cfg: &AreaConfig,
+        map: &'a MapData,
+        cam: &'a Camera,
+        backends: Backends,
+        enc: features::DescEncoding,
+    ) -> Self {
+        Self {
+            map,
+            cam,
+            ropts: RenderOptions {
+                max_range_m: cfg.render.max_range_m,
+                ..RenderOptions::default()
+            },
+            backends,
+            enc,
+            steps: StepTimes::default(),
+        }
+    }
+
     /// Rendered views (parallel) with their local features.
     pub fn local(&mut self, poses: &[Pose]) -> Result<Vec<(Rendered, LocalFeatures)>, BuildError> {
         let t = Instant::now();
@@ -509,15 +546,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
     let t_map = t.elapsed().as_secs_f64();
     let area = cfg.area_polygon();
     let g = &cfg.grid;
-    let grid = make_grid(
-        &map,
-        &cam,
-        &area,
-        &g.altitudes_agl_m,
-        &g.tilts_deg,
-        g.heading_step_deg,
-        g.spacing_m,
-    )?;
+    let grid = pose_grid(cfg, &map, &cam)?;
     let total = grid.poses.len();
     let (si, sn) = opts.shard.unwrap_or((0, 1));
     if sn == 0 || si >= sn {
@@ -610,20 +639,8 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
         )));
     }
 
-    let mut maker = ViewMaker {
-        map: &map,
-        cam: &cam,
-        ropts: RenderOptions {
-            max_range_m: cfg.render.max_range_m,
-            ..RenderOptions::default()
-        },
-        backends,
-        enc,
-        steps: StepTimes {
-            map: t_map,
-            ..StepTimes::default()
-        },
-    };
+    let mut maker = ViewMaker::new(cfg, &map, &cam, backends, enc);
+    maker.steps.map = t_map;
     let stopped = || opts.stop.as_ref().is_some_and(|f| f.load(Ordering::SeqCst));
     let interrupted = |done: usize| BuildError::Interrupted {
         done,

@@ -9,10 +9,10 @@ use nix::sys::resource::{getrusage, UsageWho};
 use serde::Serialize;
 
 use crate::build::{
-    codebook_sample, train_codebook, Backends, StepTimes, ViewMaker, CHUNK, CODEBOOK_SAMPLES,
+    codebook_sample, pose_grid, train_codebook, Backends, StepTimes, ViewMaker, CHUNK,
+    CODEBOOK_SAMPLES,
 };
 use crate::config::AreaConfig;
-use crate::grid::make_grid;
 use crate::{load_map, BuildError};
 
 /// What to plan for.
@@ -112,16 +112,7 @@ pub fn plan(cfg: &AreaConfig, opts: &PlanOptions) -> Result<Plan, BuildError> {
     let map = load_map(cfg, &cam)?;
     let map_cpu_s = cpu_s() - c0;
     let map_wall = t0.elapsed().as_secs_f64();
-    let g = &cfg.grid;
-    let grid = make_grid(
-        &map,
-        &cam,
-        &cfg.area_polygon(),
-        &g.altitudes_agl_m,
-        &g.tilts_deg,
-        g.heading_step_deg,
-        g.spacing_m,
-    )?;
+    let grid = pose_grid(cfg, &map, &cam)?;
     let poses = grid.poses.len();
     let step = (poses / opts.sample_views).max(1);
     let sample: Vec<Pose> = grid
@@ -132,17 +123,7 @@ pub fn plan(cfg: &AreaConfig, opts: &PlanOptions) -> Result<Plan, BuildError> {
         .copied()
         .collect();
     let (enc, _) = fc.local.encoding();
-    let mut maker = ViewMaker {
-        map: &map,
-        cam: &cam,
-        ropts: geoloc_core::render::RenderOptions {
-            max_range_m: cfg.render.max_range_m,
-            ..Default::default()
-        },
-        backends,
-        enc,
-        steps: StepTimes::default(),
-    };
+    let mut maker = ViewMaker::new(cfg, &map, &cam, backends, enc);
     // A codebook from the sample itself, only so that the sample's records are complete.
     let (codebook, kmeans_cpu_s, codebook_views) = if fc.global == GlobalKind::Vlad {
         let mut rows = Vec::new();
