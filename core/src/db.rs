@@ -473,13 +473,62 @@ pub struct Database {
     coverage: Vec<f32>,
     /// Views that retrieval may return ([`RetrievalRule`]), ascending.
     retrievable: Vec<usize>,
+    /// The files as they were when mapped (see [`Database::check_files`]).
+    watched: Vec<Watched>,
 }
 
-fn map_file(dir: &Path, name: &str, entry: Option<&FileEntry>) -> Result<Mmap, Error> {
+/// One mapped file: its open handle and its identity when it was opened.
+struct Watched {
+    name: &'static str,
+    file: Option<File>,
+    id: FileId,
+}
+
+/// What identifies a file's contents cheaply: device, inode, size and modification time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct FileId {
+    dev: u64,
+    ino: u64,
+    len: u64,
+    mtime_ns: i128,
+}
+
+impl FileId {
+    fn of(m: &std::fs::Metadata) -> Self {
+        use std::os::unix::fs::MetadataExt;
+        Self {
+            dev: m.dev(),
+            ino: m.ino(),
+            len: m.len(),
+            mtime_ns: m.mtime() as i128 * 1_000_000_000 + m.mtime_nsec() as i128,
+        }
+    }
+}
+
+/// How the database on disk relates to an open [`Database`] ([`Database::check_files`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FileCheck {
+    /// Every path still names the files that are mapped, unchanged.
+    Unchanged,
+    /// A path no longer names a readable file (moved away, removed, no permission). The mapped
+    /// files are untouched and stay valid; a restart would fail until the database is back.
+    Detached(String),
+    /// A different file was installed at a path (e.g. a new database renamed into place): the mapped
+    /// files are still valid, and a restart picks up the new database.
+    Replaced(String),
+}
+
+fn map_file(
+    dir: &Path,
+    name: &'static str,
+    entry: Option<&FileEntry>,
+    watched: &mut Vec<Watched>,
+) -> Result<Mmap, Error> {
     let p = dir.join(name);
     let e = entry.ok_or_else(|| db_err(dir, format!("manifest does not list {name}")))?;
     let f = File::open(&p).map_err(|e| db_err(dir, format!("{name}: {e}")))?;
-    let len = f.metadata().map_err(|e| Error::io(&p, e))?.len();
+    let meta = f.metadata().map_err(|e| Error::io(&p, e))?;
+    let len = meta.len();
     if len != e.bytes {
         return Err(db_err(
             dir,
@@ -490,11 +539,62 @@ fn map_file(dir: &Path, name: &str, entry: Option<&FileEntry>) -> Result<Mmap, E
         ));
     }
     // SAFETY: database files are never modified in place (writers publish new directories by rename),
-    // so the mapping stays valid for the lifetime of `Database`.
-    unsafe { Mmap::map(&f) }.map_err(|e| Error::io(&p, e))
+    // so the mapping stays valid for the lifetime of `Database`; `Database::check_files` detects a
+    // file that was modified anyway before the pipeline reads it again.
+    let m = unsafe { Mmap::map(&f) }.map_err(|e| Error::io(&p, e))?;
+    watched.push(Watched {
+        name,
+        id: FileId::of(&meta),
+        file: Some(f),
+    });
+    Ok(m)
 }
 
 impl Database {
+    /// Compares the mapped files with what is on disk now, cheaply (one `fstat` and one `stat` per
+    /// file, no reads). `Err` when a mapped file itself was modified in place (its size or
+    /// modification time changed): reading it could give wrong data or SIGBUS, so the caller must
+    /// stop using this database. Databases are immutable by rule; a new one is installed by
+    /// building it elsewhere and renaming it into place, which gives [`FileCheck::Replaced`].
+    pub fn check_files(&self) -> Result<FileCheck, Error> {
+        let mut state = FileCheck::Unchanged;
+        for w in &self.watched {
+            if let Some(f) = &w.file {
+                let now = f
+                    .metadata()
+                    .map(|m| FileId::of(&m))
+                    .map_err(|e| Error::io(self.dir.join(w.name), e))?;
+                if now.len != w.id.len || now.mtime_ns != w.id.mtime_ns {
+                    return Err(db_err(
+                        &self.dir,
+                        format!(
+                            "{} was modified in place while mapped ({} -> {} bytes): stopping before reading it (databases are immutable; install a new one by renaming it into place)",
+                            w.name, w.id.len, now.len
+                        ),
+                    ));
+                }
+            }
+            if state != FileCheck::Unchanged {
+                continue;
+            }
+            match std::fs::metadata(self.dir.join(w.name)) {
+                Err(e) => {
+                    state = FileCheck::Detached(format!("{}: {e}", self.dir.join(w.name).display()))
+                }
+                Ok(m) => {
+                    let id = FileId::of(&m);
+                    if id.dev != w.id.dev || id.ino != w.id.ino {
+                        state = FileCheck::Replaced(format!(
+                            "{} is a different file now",
+                            self.dir.join(w.name).display()
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(state)
+    }
+
     /// Opens and structurally checks a database (sizes, counts, offsets); see [`Database::verify`]
     /// for the full checksum pass.
     pub fn open(dir: &Path) -> Result<Self, Error> {
@@ -526,11 +626,21 @@ impl Database {
             ));
         }
         let f = &manifest.files;
-        let poses = map_file(dir, "poses.bin", f.get("poses.bin"))?;
-        let global = map_file(dir, "global.bin", f.get("global.bin"))?;
-        let offsets = map_file(dir, "kp_offsets.bin", f.get("kp_offsets.bin"))?;
-        let kps = map_file(dir, "keypoints.bin", f.get("keypoints.bin"))?;
-        let desc = map_file(dir, "descriptors.bin", f.get("descriptors.bin"))?;
+        let mut watched = Vec::new();
+        if let Ok(m) = std::fs::metadata(&mp) {
+            // The manifest was read into memory: only its path's identity is watched.
+            watched.push(Watched {
+                name: "manifest.json",
+                file: None,
+                id: FileId::of(&m),
+            });
+        }
+        let w = &mut watched;
+        let poses = map_file(dir, "poses.bin", f.get("poses.bin"), w)?;
+        let global = map_file(dir, "global.bin", f.get("global.bin"), w)?;
+        let offsets = map_file(dir, "kp_offsets.bin", f.get("kp_offsets.bin"), w)?;
+        let kps = map_file(dir, "keypoints.bin", f.get("keypoints.bin"), w)?;
+        let desc = map_file(dir, "descriptors.bin", f.get("descriptors.bin"), w)?;
         let n = manifest.views;
         let fi = &manifest.features;
         let db = desc_bytes(fi.desc_encoding, fi.desc_dim);
@@ -556,7 +666,7 @@ impl Database {
         }
         let codebook = match f.get("codebook.bin") {
             Some(_) => {
-                let m = map_file(dir, "codebook.bin", f.get("codebook.bin"))?;
+                let m = map_file(dir, "codebook.bin", f.get("codebook.bin"), &mut watched)?;
                 let cent: Vec<f32> = m
                     .chunks_exact(4)
                     .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
@@ -578,7 +688,7 @@ impl Database {
         };
         let coverage: Vec<f32> = match f.get("coverage.bin") {
             Some(e) => {
-                let m = map_file(dir, "coverage.bin", Some(e))?;
+                let m = map_file(dir, "coverage.bin", Some(e), &mut watched)?;
                 if m.len() != n * 4 {
                     return Err(db_err(
                         dir,
@@ -602,6 +712,7 @@ impl Database {
             codebook,
             coverage,
             retrievable: Vec::new(),
+            watched,
         };
         let offs = this.offsets();
         if offs.first() != Some(&0)

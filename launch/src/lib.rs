@@ -1,7 +1,10 @@
 //! The supervising launcher: validates a pipeline config before anything starts, cleans stale
 //! iceoryx2 resources with iceoryx2's own dead-node mechanism, starts the stage processes (the
 //! capture last, once every other stage has reported ready), restarts stages that die or hang
-//! (policy, back-off, limits per stage), reaps children, shuts down in data-flow order, and reports.
+//! (policy, back-off, limits per stage and time window), reaps children, shuts down in data-flow
+//! order, and reports (`OUT/launch.json`: starts, restarts, exits and restart times of every stage).
+//! Stages die with the launcher (the kernel's parent-death signal), so a supervisor that is killed
+//! leaves no orphans.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -36,14 +39,20 @@ pub fn stage_binary(s: Stage) -> &'static str {
     }
 }
 
+/// The environment variable through which a stage learns its launcher's pid (it then dies with it).
+pub const LAUNCHER_PID_ENV: &str = geoloc_services::LAUNCHER_PID_ENV;
+
 /// What happened to one stage.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct StageReport {
     pub name: String,
     pub starts: u32,
     pub restarts: u32,
     pub hangs: u32,
     pub exits: Vec<String>,
+    /// Per restart: milliseconds from the moment the stage was seen dead (or killed as hung) to the
+    /// first heartbeat of its replacement (back-off included).
+    pub restart_ms: Vec<f64>,
 }
 
 /// What a launch did.
@@ -59,6 +68,12 @@ struct Running {
     child: Option<Child>,
     started: Instant,
     restart_at: Option<Instant>,
+    /// When the stage was seen dead; cleared at the first heartbeat of its replacement.
+    down_since: Option<Instant>,
+    /// Restart times within the policy's window (back-off and the limit count only these).
+    recent: Vec<Instant>,
+    /// The stage has reported ready at least once in this launch.
+    was_ready: bool,
     report: StageReport,
 }
 
@@ -67,6 +82,7 @@ fn spawn(bin_dir: &Path, cfg_path: &Path, s: Stage) -> Result<Child, LaunchError
     Command::new(&bin)
         .arg("--config")
         .arg(cfg_path)
+        .env(LAUNCHER_PID_ENV, std::process::id().to_string())
         .stdin(Stdio::null())
         .spawn()
         .map_err(|e| LaunchError::Runtime(format!("starting {}: {e}", bin.display())))
@@ -148,6 +164,9 @@ pub fn launch(
             child: None,
             started: Instant::now(),
             restart_at: None,
+            down_since: None,
+            recent: Vec::new(),
+            was_ready: false,
             report: StageReport {
                 name: s.name().into(),
                 ..Default::default()
@@ -170,17 +189,47 @@ pub fn launch(
     let mut failure: Option<String> = None;
     let mut refused = false;
     let mut finished = false;
+    let mut last_turn = Instant::now();
     while !finished {
         if node.wait(Duration::ZERO).is_err() {
             log("termination requested");
             break;
         }
+        // The launcher itself was not running for a while (stopped, starved): the stages' silence
+        // in that time is ours, not theirs, so nobody is declared hung for it.
+        if last_turn.elapsed() > Duration::from_secs(1) {
+            log(&format!(
+                "the launcher was not scheduled for {:.1} s; heartbeat clocks restarted",
+                last_turn.elapsed().as_secs_f64()
+            ));
+            let now = Instant::now();
+            for b in beats.values_mut() {
+                *b = now;
+            }
+            for r in run.iter_mut() {
+                r.started = r.started.max(now - Duration::from_millis(1));
+            }
+        }
+        last_turn = Instant::now();
         let _ = listener.timed_wait(
             |e| {
                 beats.insert(e.id.as_value(), Instant::now());
             },
             Duration::from_millis(20),
         );
+        for r in run.iter_mut() {
+            if r.child.is_some() && beats.contains_key(&(r.stage as usize)) {
+                r.was_ready = true;
+                if let Some(t) = r.down_since.take() {
+                    let ms = t.elapsed().as_secs_f64() * 1e3;
+                    r.report.restart_ms.push(ms);
+                    log(&format!(
+                        "{} ready again {ms:.0} ms after it stopped",
+                        r.stage.name()
+                    ));
+                }
+            }
+        }
         if !capture_started {
             let ready = processes
                 .iter()
@@ -242,12 +291,16 @@ pub fn launch(
                 ));
                 signal(child, Signal::SIGKILL);
                 r.report.hangs += 1;
-                beats.insert(r.stage as usize, Instant::now());
+                r.down_since = Some(Instant::now());
+                beats.remove(&(r.stage as usize));
+                r.started = Instant::now();
             }
             let Ok(Some(status)) = child.try_wait() else {
                 continue;
             };
             r.child = None;
+            r.down_since.get_or_insert_with(Instant::now);
+            beats.remove(&(r.stage as usize));
             let desc = match (
                 status.code(),
                 std::os::unix::process::ExitStatusExt::signal(&status),
@@ -267,29 +320,35 @@ pub fn launch(
                 RestartPolicy::OnFailure => !status.success(),
                 RestartPolicy::Always => true,
             };
-            if status.code() == Some(2) {
+            let window = Duration::from_secs_f64(st.restart_window_s.max(0.0));
+            r.recent.retain(|t| t.elapsed() < window);
+            if status.code() == Some(2) && !r.was_ready {
+                // Refused at its first start: the config, database or model is wrong, and a
+                // restart would not change that. (A stage that ran before and now refuses, e.g.
+                // because its database is being replaced, is restarted like any other failure.)
                 failure = Some(format!(
                     "{} refused to run (bad config, database, model or execution provider): see its error above",
                     r.stage.name()
                 ));
                 refused = true;
-            } else if restart && r.report.restarts < st.max_restarts {
-                let backoff = Duration::from_millis(
-                    st.backoff_ms.saturating_mul(1 << r.report.restarts.min(5)),
-                )
-                .min(Duration::from_secs(5));
+            } else if restart && (r.recent.len() as u32) < st.max_restarts {
+                let backoff =
+                    Duration::from_millis(st.backoff_ms.saturating_mul(1 << r.recent.len().min(5)))
+                        .min(Duration::from_secs(5));
                 log(&format!(
                     "{} died ({desc}); restarting in {} ms",
                     r.stage.name(),
                     backoff.as_millis()
                 ));
+                r.recent.push(Instant::now());
                 r.restart_at = Some(Instant::now() + backoff);
             } else {
                 failure = Some(format!(
-                    "{} stopped ({desc}) and is not restarted (policy {:?}, {} restarts)",
+                    "{} stopped ({desc}) and is not restarted (policy {:?}, {} restarts within {:.0} s)",
                     r.stage.name(),
                     st.restart,
-                    r.report.restarts
+                    r.recent.len(),
+                    st.restart_window_s
                 ));
             }
         }
@@ -367,6 +426,15 @@ pub fn launch(
         out,
         dead_nodes_cleaned: cleaned + cleaned_end,
     };
+    let json = serde_json::json!({
+        "stages": report.stages,
+        "dead_nodes_cleaned": report.dead_nodes_cleaned,
+        "failure": failure.clone(),
+    });
+    let path = report.out.join("launch.json");
+    if let Err(e) = std::fs::write(&path, format!("{json:#}\n")) {
+        log(&format!("could not write {}: {e}", path.display()));
+    }
     match failure {
         Some(f) if refused => Err(LaunchError::Config(f)),
         Some(f) => Err(LaunchError::Runtime(f)),

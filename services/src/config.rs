@@ -34,6 +34,10 @@ pub struct PipelineSection {
     pub camera: Option<PathBuf>,
     /// Stop after this many frames.
     pub max_frames: Option<usize>,
+    /// Replay a `dir` source from its first image after its last, forever (soak tests and
+    /// benchmarks); sequence numbers keep increasing, image indices wrap.
+    #[serde(default)]
+    pub repeat: bool,
     /// `fast`: as fast as the pipeline goes, at most `max_in_flight` frames in the pipeline, none
     /// dropped; `realtime`: frames at `rate_hz`, a stage that falls behind drops the oldest.
     #[serde(default = "default_mode")]
@@ -118,9 +122,15 @@ pub struct StageSection {
     pub cores: Vec<usize>,
     #[serde(default = "default_restart")]
     pub restart: RestartPolicy,
+    /// At most this many restarts within `restart_window_s`; one more failure stops the pipeline.
     #[serde(default = "default_max_restarts")]
     pub max_restarts: u32,
-    /// First restart delay; doubles per restart up to 5 s.
+    /// The window of `max_restarts` and of the back-off: a stage that has run without failing for
+    /// this long starts again from the first delay (a vehicle runs for hours; rare faults must
+    /// never add up to a stop).
+    #[serde(default = "default_restart_window")]
+    pub restart_window_s: f64,
+    /// First restart delay; doubles per restart within the window, up to 5 s.
     #[serde(default = "default_backoff")]
     pub backoff_ms: u64,
     /// A stage silent (no heartbeat) this long is considered hung and restarted.
@@ -146,6 +156,9 @@ fn default_restart() -> RestartPolicy {
 fn default_max_restarts() -> u32 {
     5
 }
+fn default_restart_window() -> f64 {
+    60.0
+}
 fn default_backoff() -> u64 {
     200
 }
@@ -162,6 +175,7 @@ impl Default for StageSection {
             cores: Vec::new(),
             restart: default_restart(),
             max_restarts: default_max_restarts(),
+            restart_window_s: default_restart_window(),
             backoff_ms: default_backoff(),
             hang_timeout_s: default_hang(),
             execution_provider: default_ep(),
@@ -429,6 +443,12 @@ impl PipelineConfig {
         }
         if !(p.rate_hz > 0.0 && p.rate_hz <= 1000.0) {
             return Err("[pipeline] rate_hz must be in (0, 1000]".into());
+        }
+        if p.repeat && p.source_kind != "dir" {
+            return Err(format!(
+                "[pipeline] repeat = true needs source_kind = \"dir\" (a {} source cannot be replayed)",
+                p.source_kind
+            ));
         }
         if p.max_in_flight == 0 || p.max_in_flight > geoloc_ipc_types::BUFFER {
             return Err(format!(

@@ -17,6 +17,28 @@ use geoloc_ipc_types::Stage;
 
 pub use config::PipelineConfig;
 
+/// The environment variable through which `geoloc launch` tells a stage its pid: the stage then
+/// asks the kernel for SIGTERM when the launcher dies, so a killed supervisor leaves no orphans.
+pub const LAUNCHER_PID_ENV: &str = "GEOLOC_LAUNCHER_PID";
+
+/// Ties this process's life to the launcher named in [`LAUNCHER_PID_ENV`] (no-op without it).
+/// `Err` when the launcher is already gone.
+fn die_with_launcher() -> Result<(), String> {
+    let Some(pid) = std::env::var(LAUNCHER_PID_ENV)
+        .ok()
+        .and_then(|v| v.parse::<i32>().ok())
+    else {
+        return Ok(());
+    };
+    nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM)
+        .map_err(|e| format!("parent-death signal: {e}"))?;
+    // The launcher may have died between our fork and the call above.
+    if nix::unistd::getppid().as_raw() != pid {
+        return Err(format!("the launcher (pid {pid}) is gone"));
+    }
+    Ok(())
+}
+
 /// Pins the calling process to `cores` (no-op when empty).
 pub fn pin_to_cores(cores: &[usize]) -> Result<(), String> {
     if cores.is_empty() {
@@ -54,6 +76,10 @@ pub fn stage_main(stage: Stage) -> ExitCode {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
+    if let Err(e) = die_with_launcher() {
+        eprintln!("{}: error: {e}", stage.name());
+        return ExitCode::from(1);
+    }
     let args: Vec<String> = std::env::args().collect();
     let Some(path) = args
         .iter()

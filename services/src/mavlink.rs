@@ -611,7 +611,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         if wake.timed_wait(|_| {}, wait).is_err() {
             break;
         }
-        ctx.beat();
+        ctx.beat()?;
         let (ap, unix_offset_ns, boot_offset) = {
             let s = link.shared.lock().map_err(|_| io("link state poisoned"))?;
             let mut m = s.msg;

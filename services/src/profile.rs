@@ -14,25 +14,37 @@ pub fn write_timings<'a>(
     path: &Path,
     msgs: impl Iterator<Item = &'a PoseMsg>,
 ) -> Result<(), StageError> {
+    let mut s = timings_header();
+    for m in msgs {
+        s.push_str(&timings_row(m));
+    }
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, s).map_err(|e| StageError::Io(format!("{}: {e}", tmp.display())))?;
+    std::fs::rename(&tmp, path).map_err(|e| StageError::Io(format!("{}: {e}", path.display())))
+}
+
+/// The header line of `timings.csv`.
+pub fn timings_header() -> String {
     let mut s = String::from("sequence,image_index,total_frames,capture_ns,error,ok");
     for st in Stage::ALL {
         s.push_str(&format!(",{0}_start_ns,{0}_end_ns", st.name()));
     }
     s.push('\n');
-    for m in msgs {
-        let h = &m.header;
-        s.push_str(&format!(
-            "{},{},{},{},{},{}",
-            h.sequence, h.image_index, h.total_frames, h.capture_ns, h.error, m.ok
-        ));
-        for k in 0..STAGES {
-            s.push_str(&format!(",{},{}", h.stage_start_ns[k], h.stage_end_ns[k]));
-        }
-        s.push('\n');
+    s
+}
+
+/// One line of `timings.csv` (the sink appends these while it runs).
+pub fn timings_row(m: &PoseMsg) -> String {
+    let h = &m.header;
+    let mut s = format!(
+        "{},{},{},{},{},{}",
+        h.sequence, h.image_index, h.total_frames, h.capture_ns, h.error, m.ok
+    );
+    for k in 0..STAGES {
+        s.push_str(&format!(",{},{}", h.stage_start_ns[k], h.stage_end_ns[k]));
     }
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, s).map_err(|e| StageError::Io(format!("{}: {e}", tmp.display())))?;
-    std::fs::rename(&tmp, path).map_err(|e| StageError::Io(format!("{}: {e}", path.display())))
+    s.push('\n');
+    s
 }
 
 struct Frame {

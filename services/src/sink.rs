@@ -101,6 +101,123 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
     }
 }
 
+/// The sink's append-only files: `sink.state` (every pose, read back by a restarted sink) and
+/// `timings.csv` (one row per pose; rewritten in sequence order at shutdown).
+struct Records {
+    state: Appender,
+    timings: Appender,
+    /// Poses that could not be written (disk full or failing).
+    lost: u64,
+}
+
+/// An append-only file that reopens itself after a failure and reports state changes once.
+/// A write cut short (disk full) is cut back to the last whole record when the file is reopened:
+/// `record` bytes for a binary file, a line for a text file.
+struct Appender {
+    path: std::path::PathBuf,
+    file: Option<std::fs::File>,
+    failing: bool,
+    record: Option<u64>,
+}
+
+/// The length of the whole records at the start of `f` (`len` bytes).
+fn whole_records(f: &std::fs::File, len: u64, record: Option<u64>) -> std::io::Result<u64> {
+    use std::io::{Read, Seek, SeekFrom};
+    if let Some(r) = record {
+        return Ok(len - len % r);
+    }
+    let tail = len.min(4096);
+    let mut buf = vec![0u8; tail as usize];
+    let mut f = f;
+    f.seek(SeekFrom::Start(len - tail))?;
+    f.read_exact(&mut buf)?;
+    Ok(match buf.iter().rposition(|&b| b == b'\n') {
+        Some(p) => len - tail + p as u64 + 1,
+        None if tail == len => 0,
+        None => len, // a line longer than 4 KiB: not ours, leave it
+    })
+}
+
+impl Appender {
+    fn new(path: &std::path::Path, record: Option<u64>) -> Self {
+        Self {
+            path: path.to_path_buf(),
+            file: None,
+            failing: false,
+            record,
+        }
+    }
+
+    /// Appends `bytes` (and `header` first when the file is new or empty).
+    fn write(&mut self, header: &[u8], bytes: &[u8]) -> bool {
+        use std::io::Write;
+        let r = (|| -> std::io::Result<()> {
+            if self.file.is_none() {
+                let f = std::fs::OpenOptions::new()
+                    .create(true)
+                    .read(true)
+                    .append(true)
+                    .open(&self.path)?;
+                let len = f.metadata()?.len();
+                let keep = whole_records(&f, len, self.record)?;
+                if keep < len {
+                    f.set_len(keep)?;
+                }
+                if keep == 0 {
+                    (&f).write_all(header)?;
+                }
+                self.file = Some(f);
+            }
+            match self.file.as_mut() {
+                Some(f) => f.write_all(bytes),
+                None => Ok(()),
+            }
+        })();
+        match r {
+            Ok(()) => {
+                if self.failing {
+                    eprintln!("sink: {} writable again", self.path.display());
+                    self.failing = false;
+                }
+                true
+            }
+            Err(e) => {
+                if !self.failing {
+                    eprintln!(
+                        "sink: warning: {}: {e} (fixes are still published; records are lost until it is writable)",
+                        self.path.display()
+                    );
+                    self.failing = true;
+                }
+                // A partial write may have left half a record: start a clean file handle later.
+                self.file = None;
+                false
+            }
+        }
+    }
+}
+
+impl Records {
+    fn open(state: &std::path::Path, timings: &std::path::Path) -> Self {
+        Self {
+            state: Appender::new(state, Some(std::mem::size_of::<PoseMsg>() as u64)),
+            timings: Appender::new(timings, None),
+            lost: 0,
+        }
+    }
+
+    fn append(&mut self, m: &PoseMsg) {
+        let a = self.state.write(&[], bytemuck::bytes_of(m));
+        let b = self.timings.write(
+            crate::profile::timings_header().as_bytes(),
+            crate::profile::timings_row(m).as_bytes(),
+        );
+        if !(a && b) {
+            self.lost += 1;
+        }
+    }
+}
+
 /// Runs the sink until shutdown, then writes the final outputs.
 pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
     let qs = crate::source::source_set(&ctx.cfg)?;
@@ -132,11 +249,10 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
             got.insert(m.header.sequence, m);
         }
     }
-    let mut state_file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&state)
-        .map_err(|e| StageError::Io(format!("{}: {e}", state.display())))?;
+    // What the sink writes while it runs goes to disk as it comes; a disk that is full or failing
+    // never stops the fixes (they are republished first), it only costs records, which are
+    // counted and reported.
+    let mut records = Records::open(&state, &out.join("timings.csv"));
     loop {
         if ctx.node.wait(Duration::ZERO).is_err()
             || listener
@@ -145,8 +261,7 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
         {
             break;
         }
-        ctx.beat();
-        let mut new = false;
+        ctx.beat()?;
         while let Some(p) = sub.receive().map_err(|e| IpcError {
             what: "receive pose".into(),
             msg: format!("{e:?}"),
@@ -157,14 +272,15 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
             if let std::collections::btree_map::Entry::Vacant(v) = got.entry(m.header.sequence) {
                 v.insert(m);
                 fixes.send(m)?;
-                std::io::Write::write_all(&mut state_file, bytemuck::bytes_of(&m))
-                    .map_err(|e| StageError::Io(format!("{}: {e}", state.display())))?;
-                new = true;
+                records.append(&m);
             }
         }
-        if new {
-            write_timings(&out.join("timings.csv"), got.values())?;
-        }
+    }
+    if records.lost > 0 {
+        eprintln!(
+            "sink: {} poses could not be recorded on disk (they were published)",
+            records.lost
+        );
     }
     let frame = EnuFrame::new(ctx.db.manifest.origin);
     let by_index: BTreeMap<usize, &PoseMsg> = got

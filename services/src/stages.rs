@@ -34,6 +34,10 @@ pub enum StageError {
     Core(#[from] geoloc_core::Error),
     #[error("I/O: {0}")]
     Io(String),
+    /// A new database was installed at the configured path: the stage exits so that its restart
+    /// maps the new one (the old mapping stays valid until then).
+    #[error("database replaced: {0}; exiting so that the restart uses the new one")]
+    DatabaseReplaced(String),
 }
 
 const WAIT: Duration = Duration::from_millis(100);
@@ -49,6 +53,8 @@ pub struct Ctx {
     heartbeat: Notifier<Svc>,
     last_beat: Instant,
     poll: bool,
+    /// The database's path has been unreadable since this was set (reported once).
+    db_detached: bool,
 }
 
 impl Ctx {
@@ -79,16 +85,46 @@ impl Ctx {
             heartbeat,
             last_beat: Instant::now() - Duration::from_secs(1),
             poll,
+            db_detached: false,
         })
     }
 
-    /// Tells the launcher this stage is alive (at most every 200 ms).
-    pub fn beat(&mut self) {
+    /// Tells the launcher this stage is alive (at most every 200 ms), checking the database files
+    /// each time ([`Ctx::check_db`]).
+    pub fn beat(&mut self) -> Result<(), StageError> {
         if self.last_beat.elapsed() >= Duration::from_millis(200) {
+            self.check_db()?;
             let _ = self
                 .heartbeat
                 .notify_with_custom_event_id(EventId::new(self.stage as usize));
             self.last_beat = Instant::now();
+        }
+        Ok(())
+    }
+
+    /// Before the database is read: `Err` when a mapped file was modified in place (never read
+    /// it), or when a new database was installed at the path (restart to use it); a database
+    /// that was moved away or made unreadable is still mapped and is used on, with a warning.
+    pub fn check_db(&mut self) -> Result<(), StageError> {
+        match self.db.check_files()? {
+            geoloc_core::db::FileCheck::Unchanged => {
+                if self.db_detached {
+                    eprintln!("{}: database path readable again", self.stage.name());
+                    self.db_detached = false;
+                }
+                Ok(())
+            }
+            geoloc_core::db::FileCheck::Detached(why) => {
+                if !self.db_detached {
+                    eprintln!(
+                        "{}: warning: database path unreadable ({why}); going on with the mapped copy (a restart would fail until it is back)",
+                        self.stage.name()
+                    );
+                    self.db_detached = true;
+                }
+                Ok(())
+            }
+            geoloc_core::db::FileCheck::Replaced(why) => Err(StageError::DatabaseReplaced(why)),
         }
     }
 
@@ -195,11 +231,16 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
         .and_then(|s| s.trim().parse().ok())
         .unwrap_or(0);
     src.seek(start)?;
-    let total = src.total();
+    let images = src.total();
+    let repeat = ctx.cfg.pipeline.repeat && images.is_some_and(|n| n > 0);
+    let total = if repeat { None } else { images };
     let timeout = Duration::from_secs_f64(ctx.cfg.pipeline.frame_timeout_s);
     let mut in_flight: BTreeMap<u64, Instant> = BTreeMap::new();
     let t0 = Instant::now();
     let period = Duration::from_secs_f64(1.0 / ctx.cfg.pipeline.rate_hz);
+    // In realtime mode a capture that fell behind the clock by more than this (stopped, starved)
+    // skips the frames it missed, as a camera would, instead of sending a burst of stale ones.
+    let max_behind = Duration::from_secs(1).max(period * 2);
     let drain = |in_flight: &mut BTreeMap<u64, Instant>| -> Result<(), StageError> {
         while let Some(p) = poses.receive().map_err(|e| IpcError {
             what: "receive pose".into(),
@@ -210,17 +251,34 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
         in_flight.retain(|_, t| t.elapsed() < timeout);
         Ok(())
     };
-    for i in start.. {
+    let mut progress_failing = false;
+    let mut i = start;
+    loop {
         if total.is_some_and(|t| i >= t) || ctx.node.wait(Duration::ZERO).is_err() {
             break;
         }
         if ctx.realtime() {
-            let due = t0 + period * (i - start) as u32;
+            let due = t0 + period.mul_f64((i - start) as f64);
+            let now = Instant::now();
+            if now > due + max_behind {
+                let at =
+                    start + (now.duration_since(t0).as_secs_f64() / period.as_secs_f64()) as usize;
+                let missed = at.saturating_sub(i);
+                eprintln!(
+                    "capture: {:.1} s behind the frame clock; skipped {missed} frames",
+                    now.duration_since(due).as_secs_f64()
+                );
+                i = at;
+                if total.is_some_and(|t| i >= t) {
+                    break;
+                }
+            }
+            let due = t0 + period.mul_f64((i - start) as f64);
             while Instant::now() < due {
                 if ctx.node.wait(Duration::from_millis(2)).is_err() {
                     return Ok(());
                 }
-                ctx.beat();
+                ctx.beat()?;
             }
         } else {
             loop {
@@ -228,12 +286,16 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
                 if in_flight.len() < ctx.cfg.pipeline.max_in_flight {
                     break;
                 }
-                ctx.beat();
+                ctx.beat()?;
                 if ctx.node.wait(Duration::from_millis(1)).is_err() {
                     return Ok(());
                 }
             }
         }
+        let index = match images {
+            Some(n) if repeat => i % n,
+            _ => i,
+        };
         let mut meta = FrameMeta {
             width: w as u32,
             height: h as u32,
@@ -242,10 +304,10 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
         let hd = &mut meta.header;
         hd.sequence = i as u64 + 1;
         hd.capture_ns = now_ns();
-        hd.image_index = i as u32;
-        hd.total_frames = total.unwrap_or(0) as u32;
+        hd.image_index = index as u32;
+        hd.total_frames = images.unwrap_or(0) as u32;
         stamp_start(hd, Stage::Capture);
-        let Some(frame) = src.read(i) else { break };
+        let Some(frame) = src.read(index) else { break };
         let prepared = frame
             .map_err(|_| ErrorCode::Unreadable)
             .and_then(|img| prep.prepare(&img).map_err(|_| ErrorCode::WrongSize));
@@ -258,14 +320,29 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
             }
         }
         in_flight.insert(i as u64 + 1, Instant::now());
-        std::fs::write(&progress, (i + 1).to_string())
-            .map_err(|e| StageError::Io(e.to_string()))?;
-        ctx.beat();
+        // The progress file lets a restarted capture resume; a full or failing disk must not stop
+        // the frames (a restart would then replay from the last recorded frame).
+        match std::fs::write(&progress, (i + 1).to_string()) {
+            Ok(()) if progress_failing => {
+                eprintln!("capture: {} writable again", progress.display());
+                progress_failing = false;
+            }
+            Err(e) if !progress_failing => {
+                eprintln!(
+                    "capture: warning: {}: {e} (frames go on; a restart would resume from the last recorded frame)",
+                    progress.display()
+                );
+                progress_failing = true;
+            }
+            _ => {}
+        }
+        ctx.beat()?;
+        i += 1;
     }
     // Wait for the frames still in the pipeline (or their timeout), then finish.
     while !in_flight.is_empty() {
         drain(&mut in_flight)?;
-        ctx.beat();
+        ctx.beat()?;
         if ctx.node.wait(Duration::from_millis(5)).is_err() {
             break;
         }
@@ -333,7 +410,7 @@ fn encode(mut ctx: Ctx) -> Result<(), StageError> {
     )?;
     let mut dropped = 0;
     while input.wait(&ctx.node, WAIT, ctx.poll) {
-        ctx.beat();
+        ctx.beat()?;
         for s in take(&input, ctx.realtime(), &mut dropped)? {
             let fm = *s.user_header();
             let mut meta = FeaturesMeta {
@@ -388,7 +465,7 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut prior: Option<(u64, [f64; 3])> = None;
     let mut dropped = 0;
     while input.wait(&ctx.node, WAIT, ctx.poll) {
-        ctx.beat();
+        ctx.beat()?;
         // The newest fix is the tracking prior; a failed frame clears it (bootstrap again).
         while let Some(p) = poses.receive().map_err(|e| IpcError {
             what: "receive pose".into(),
@@ -399,6 +476,7 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
             }
         }
         for s in take(&input, ctx.realtime(), &mut dropped)? {
+            ctx.check_db()?;
             let mut meta = *s.user_header();
             stamp_start(&mut meta.header, Stage::Retrieve);
             if meta.header.error == 0 {
@@ -449,8 +527,9 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
     let mut matcher = CandidateMatcher::new(&ctx.db, &ctx.localizer_config())?;
     let mut dropped = 0;
     while input.wait(&ctx.node, WAIT, ctx.poll) {
-        ctx.beat();
+        ctx.beat()?;
         for s in take(&input, ctx.realtime(), &mut dropped)? {
+            ctx.check_db()?;
             let fm = *s.user_header();
             let mut meta = MatchesMeta {
                 header: fm.header,
@@ -495,8 +574,9 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
     let frame = geoloc_core::geodesy::EnuFrame::new(ctx.db.manifest.origin);
     let mut dropped = 0;
     while input.wait(&ctx.node, WAIT, ctx.poll) {
-        ctx.beat();
+        ctx.beat()?;
         for s in take(&input, ctx.realtime(), &mut dropped)? {
+            ctx.check_db()?;
             let mm = *s.user_header();
             let mut msg = PoseMsg {
                 header: mm.header,
