@@ -287,6 +287,57 @@ fn a_hung_stage_is_detected_and_restarted() {
     assert!(rows.iter().filter(|r| r.1 == "ok").count() >= 5, "{rows:?}");
 }
 
+/// A stage (or the launcher) stopped and continued (SIGSTOP/SIGCONT, below the hang timeout: job
+/// control, a debugger, a starved CPU) carries on: nothing exits, nothing is restarted, every frame
+/// gets its pose. (iceoryx2's waits return early with EINTR then, which once ended the stages.)
+#[test]
+fn stages_stopped_and_continued_carry_on() {
+    let s = setup(14);
+    let inst = instance("cont");
+    let cfg = pipeline_config(
+        &s.dir,
+        &inst,
+        "mode = \"realtime\"\nrate_hz = 2.0",
+        "hang_timeout_s = 5.0",
+    );
+    let _ = std::fs::remove_dir_all(s.dir.join("out"));
+    let child = start_launch(&cfg);
+    let t0 = Instant::now();
+    while poses_so_far(&s.dir) < 1 && t0.elapsed() < Duration::from_secs(60) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let launcher = nix::unistd::Pid::from_raw(child.id() as i32);
+    for bin in [
+        "geoloc-capture",
+        "geoloc-encode",
+        "geoloc-retrieve",
+        "geoloc-match",
+        "geoloc-pnp",
+        "geoloc-sink",
+        "launcher",
+    ] {
+        let pid = if bin == "launcher" {
+            launcher
+        } else {
+            nix::unistd::Pid::from_raw(pid_of(bin, &cfg).expect("stage runs"))
+        };
+        nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGSTOP).expect("stop");
+        std::thread::sleep(Duration::from_millis(300));
+        nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGCONT).expect("cont");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let (ok, log) = finish(child);
+    assert!(ok, "{log}");
+    assert!(!log.contains("died"), "{log}");
+    assert!(!log.contains("restarts 1"), "{log}");
+    let rows = poses(&s.dir.join("out/poses.csv"));
+    assert_eq!(rows.len(), 14, "{rows:?}");
+    assert!(
+        rows.iter().all(|r| r.1 != "dropped"),
+        "a frame was lost: {rows:?}"
+    );
+}
+
 #[test]
 fn bad_pipeline_configs_fail_before_anything_starts() {
     let s = setup(1);
@@ -432,30 +483,40 @@ fn a_video_file_source_localizes() {
     assert!(rows.iter().filter(|r| r.1 == "ok").count() >= 4, "{rows:?}");
 }
 
-/// A stage started against another database than the running pipeline's refuses to connect (the
-/// services' attributes differ) with a clear message, instead of producing wrong poses.
+/// A stage started against another database, or a stage of another build, than the running
+/// pipeline's refuses to connect (the services' attributes differ) with a clear message, instead
+/// of producing wrong poses.
 #[test]
-fn a_stage_of_another_database_refuses_to_connect() {
+fn a_stage_of_another_database_or_build_refuses_to_connect() {
     let s = setup(1);
-    let inst = instance("attr");
-    // The running pipeline: a publisher on the frames service with the attributes of another database.
-    let node = geoloc_services::ipc::node(&inst, "other").expect("node");
-    let names = geoloc_ipc_types::ServiceNames::new(&inst);
-    let other = geoloc_services::ipc::Attrs {
+    let db = geoloc_core::db::Database::open(&s.dir.join("db")).expect("db");
+    let ours = geoloc_services::ipc::Attrs::of_database(&db);
+    let other_db = geoloc_services::ipc::Attrs {
         db_id: "0123456789abcdef".into(),
         image: "320x240".into(),
         descriptors: "U8/128/4096".into(),
+        build: ours.build.clone(),
     };
-    let _out: geoloc_services::ipc::Out<geoloc_ipc_types::FrameMeta> =
-        geoloc_services::ipc::Out::open(&node, &names.frames, &other, 320 * 240 * 3)
-            .expect("publisher");
-    let cfg = pipeline_config(&s.dir, &inst, "", "");
-    let bin = geoloc_bin().with_file_name("geoloc-encode");
-    let o = Command::new(&bin)
-        .args(["--config", cfg.to_str().expect("utf8")])
-        .output()
-        .expect("run stage");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("another database"), "{err}");
+    let other_build = geoloc_services::ipc::Attrs {
+        build: "0.0.0-0123456789abcdef".into(),
+        ..ours.clone()
+    };
+    for (k, other) in [other_db, other_build].into_iter().enumerate() {
+        let inst = instance(&format!("attr{k}"));
+        // The running pipeline: a publisher on the frames service with other attributes.
+        let node = geoloc_services::ipc::node(&inst, "other").expect("node");
+        let names = geoloc_ipc_types::ServiceNames::new(&inst);
+        let _out: geoloc_services::ipc::Out<geoloc_ipc_types::FrameMeta> =
+            geoloc_services::ipc::Out::open(&node, &names.frames, &other, 320 * 240 * 3)
+                .expect("publisher");
+        let cfg = pipeline_config(&s.dir, &inst, "", "");
+        let bin = geoloc_bin().with_file_name("geoloc-encode");
+        let o = Command::new(&bin)
+            .args(["--config", cfg.to_str().expect("utf8")])
+            .output()
+            .expect("run stage");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{other:?}: {err}");
+        assert!(err.contains("another database, camera or build"), "{err}");
+    }
 }

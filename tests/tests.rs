@@ -8,5 +8,6 @@ mod maps;
 mod mavlink;
 mod models;
 mod pipeline;
+mod security;
 mod slurm;
 mod trust;

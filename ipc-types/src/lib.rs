@@ -354,7 +354,14 @@ pub mod attr {
     pub const IMAGE: &str = "geoloc.image";
     /// Descriptor `dim/global_dim/binary`.
     pub const DESCRIPTORS: &str = "geoloc.descriptors";
+    /// The build id ([`crate::BUILD_ID`]).
+    pub const BUILD: &str = "geoloc.build";
 }
+
+/// The id of this build: the package version and a hash of the sources that define and read
+/// the messages (see `build.rs`). Services carry it as an attribute, so stages of different
+/// builds never exchange data.
+pub const BUILD_ID: &str = env!("GEOLOC_BUILD_ID");
 
 #[cfg(test)]
 mod tests {

@@ -79,6 +79,9 @@ struct Running {
 
 fn spawn(bin_dir: &Path, cfg_path: &Path, s: Stage) -> Result<Child, LaunchError> {
     let bin = bin_dir.join(stage_binary(s));
+    // The launcher's own iceoryx2 files (its node's liveness lock among them) must not live on in
+    // the stages.
+    geoloc_services::ipc::close_on_exec_all();
     Command::new(&bin)
         .arg("--config")
         .arg(cfg_path)
@@ -131,11 +134,13 @@ pub fn launch(
             "cleaned {cleaned} dead iceoryx2 nodes of instance '{instance}'"
         ));
     }
-    let alive = geoloc_services::ipc::alive_nodes(&instance)
+    let alive = geoloc_services::ipc::alive_node_names(&instance)
         .map_err(|e| LaunchError::Runtime(e.to_string()))?;
-    if alive > 0 {
+    if !alive.is_empty() {
         return Err(LaunchError::Config(format!(
-            "{alive} processes of pipeline instance '{instance}' are already running"
+            "{} processes of pipeline instance '{instance}' are already running: {}",
+            alive.len(),
+            alive.join(", ")
         )));
     }
     let out = cfg.resolve(&cfg.pipeline.out);
@@ -191,7 +196,7 @@ pub fn launch(
     let mut finished = false;
     let mut last_turn = Instant::now();
     while !finished {
-        if node.wait(Duration::ZERO).is_err() {
+        if geoloc_services::ipc::stop_requested(&node, Duration::ZERO) {
             log("termination requested");
             break;
         }

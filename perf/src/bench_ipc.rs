@@ -21,6 +21,7 @@ fn attrs() -> Attrs {
         db_id: "bench".into(),
         image: format!("{W}x{H}"),
         descriptors: "-".into(),
+        build: geoloc_ipc_types::BUILD_ID.into(),
     }
 }
 

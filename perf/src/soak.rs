@@ -373,6 +373,8 @@ fn percentile(v: &[f64], p: f64) -> Option<f64> {
 
 impl Soak {
     fn start_launch(&mut self, epoch: u32) -> Result<Launch> {
+        geoloc_services::ipc::close_on_exec_all();
+        let from = self.log.lock().map(|l| l.len()).unwrap_or(0);
         let mut child = Command::new(self.bin.join("geoloc"))
             .args(["launch", "--config"])
             .arg(&self.cfg)
@@ -403,9 +405,8 @@ impl Soak {
         loop {
             let ready = self.log.lock().map(|l| {
                 l.iter()
-                    .rev()
-                    .take_while(|x| !x.text.contains("launch: started sink"))
-                    .any(|x| x.text.contains("started capture"))
+                    .skip(from)
+                    .any(|x| x.text.contains("all stages ready; started capture"))
             });
             if ready.unwrap_or(false) {
                 break;

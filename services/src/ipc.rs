@@ -4,6 +4,7 @@
 use std::time::Duration;
 
 use geoloc_ipc_types::{attr, ServiceNames, BUFFER, MAX_LOANS, MAX_PUBLISHERS, MAX_SUBSCRIBERS};
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -56,6 +57,8 @@ pub struct Attrs {
     pub db_id: String,
     pub image: String,
     pub descriptors: String,
+    /// [`geoloc_ipc_types::BUILD_ID`] of the process.
+    pub build: String,
 }
 
 impl Attrs {
@@ -67,6 +70,7 @@ impl Attrs {
             db_id: m.db_id.clone(),
             image: format!("{}x{}", m.camera.width, m.camera.height),
             descriptors: format!("{:?}/{}/{}", f.desc_encoding, f.desc_dim, f.global_dim),
+            build: geoloc_ipc_types::BUILD_ID.to_string(),
         }
     }
 
@@ -82,6 +86,7 @@ impl Attrs {
             kv(attr::DB_ID, &self.db_id)?,
             kv(attr::IMAGE, &self.image)?,
             kv(attr::DESCRIPTORS, &self.descriptors)?,
+            kv(attr::BUILD, &self.build)?,
         ] {
             a = a.require(&k, &v).map_err(|e| err("attribute", e))?;
         }
@@ -141,7 +146,7 @@ fn slice_service<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static>(
         .open_or_create_with_attributes(&attrs.verifier()?)
         .map_err(|e| {
             err(
-                format!("service {name} (a stage of another database, camera or geoloc version is running, or the service is stale)"),
+                format!("service {name} (a stage of another database, camera or build is running, or the service is stale)"),
                 e,
             )
         })
@@ -205,17 +210,29 @@ impl<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static> In<H> {
         })
     }
 
-    /// Waits for a wake-up (at most `timeout`; `poll` spins instead). `false` on shutdown.
+    /// Waits for a wake-up (at most `timeout`; `poll` spins instead). `false` on shutdown only: a
+    /// wait cut short by a signal (EINTR, e.g. after SIGSTOP/SIGCONT) is a spurious wake-up.
     pub fn wait(&self, node: &Node<Svc>, timeout: Duration, poll: bool) -> bool {
-        if node.wait(Duration::ZERO).is_err() {
+        if stop_requested(node, Duration::ZERO) {
             return false;
         }
         if poll {
             std::thread::yield_now();
             return true;
         }
-        self.listener.timed_wait(|_| {}, timeout).is_ok()
+        let _ = self.listener.timed_wait(|_| {}, timeout);
+        !stop_requested(node, Duration::ZERO)
     }
+}
+
+/// Sleeps on the node for up to `timeout`; `true` when a termination (SIGTERM or SIGINT) was
+/// requested. A sleep interrupted by another signal (EINTR: a process stopped and continued, a
+/// debugger) is not a termination request and returns `false` early.
+pub fn stop_requested(node: &Node<Svc>, timeout: Duration) -> bool {
+    matches!(
+        node.wait(timeout),
+        Err(iceoryx2::node::NodeWaitFailure::TerminationRequest)
+    )
 }
 
 /// A fixed-size message service (poses, autopilot state): a restarting subscriber first receives
@@ -312,16 +329,45 @@ pub fn cleanup_dead_nodes(instance: &str) -> Result<usize, IpcError> {
 
 /// Nodes of an instance that are alive.
 pub fn alive_nodes(instance: &str) -> Result<usize, IpcError> {
+    Ok(alive_node_names(instance)?.len())
+}
+
+/// The living nodes of an instance as "name (pid N)".
+pub fn alive_node_names(instance: &str) -> Result<Vec<String>, IpcError> {
     let cfg = iox_config(instance)?;
-    let mut n = 0;
+    let mut v = Vec::new();
     Node::<Svc>::list(&cfg, |state| {
-        if let NodeState::Alive(_) = state {
-            n += 1;
+        if let NodeState::Alive(a) = state {
+            v.push(match a.details() {
+                Some(d) => format!("{} (pid {})", d.name(), d.process_id().value()),
+                None => "a node without details".into(),
+            });
         }
         CallbackProgression::Continue
     })
     .map_err(|e| err("listing nodes", e))?;
-    Ok(n)
+    Ok(v)
+}
+
+/// Marks every open descriptor of this process above stderr close-on-exec. iceoryx2 opens its
+/// node, lock and shared-memory files without `O_CLOEXEC`, so without this a child process
+/// inherits them (and with them the parent node's liveness lock and shared memory). Call before
+/// spawning processes from a process that has a node.
+pub fn close_on_exec_all() {
+    let Ok(rd) = std::fs::read_dir("/proc/self/fd") else {
+        return;
+    };
+    let fds: Vec<i32> = rd
+        .flatten()
+        .filter_map(|e| e.file_name().to_string_lossy().parse().ok())
+        .filter(|&fd| fd > 2)
+        .collect();
+    for fd in fds {
+        let _ = nix::fcntl::fcntl(
+            fd,
+            nix::fcntl::FcntlArg::F_SETFD(nix::fcntl::FdFlag::FD_CLOEXEC),
+        );
+    }
 }
 
 /// Monotonic clock in nanoseconds (the same clock in every process).

@@ -601,16 +601,16 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut eval = Evaluation::new(crate::source::source_set(&ctx.cfg).ok());
     let mut outputs = OutputStats::default();
     loop {
-        if ctx.node.wait(Duration::ZERO).is_err() {
+        if crate::ipc::stop_requested(&ctx.node, Duration::ZERO) {
             break;
         }
         // (A zero timeout would block: wait at least 1 ms.)
         let wait = next_out
             .saturating_duration_since(Instant::now())
             .max(Duration::from_millis(1));
-        if wake.timed_wait(|_| {}, wait).is_err() {
-            break;
-        }
+        // A wait cut short by a signal (EINTR) is a spurious wake-up; the loop's top ends on a
+        // termination request.
+        let _ = wake.timed_wait(|_| {}, wait);
         ctx.beat()?;
         let (ap, unix_offset_ns, boot_offset) = {
             let s = link.shared.lock().map_err(|_| io("link state poisoned"))?;

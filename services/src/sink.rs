@@ -254,11 +254,9 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
     // counted and reported.
     let mut records = Records::open(&state, &out.join("timings.csv"));
     loop {
-        if ctx.node.wait(Duration::ZERO).is_err()
-            || listener
-                .timed_wait(|_| {}, Duration::from_millis(100))
-                .is_err()
-        {
+        // A wait cut short by a signal (EINTR) is a spurious wake-up; only a termination ends it.
+        let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
+        if crate::ipc::stop_requested(&ctx.node, Duration::ZERO) {
             break;
         }
         ctx.beat()?;

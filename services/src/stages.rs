@@ -254,7 +254,7 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
     let mut progress_failing = false;
     let mut i = start;
     loop {
-        if total.is_some_and(|t| i >= t) || ctx.node.wait(Duration::ZERO).is_err() {
+        if total.is_some_and(|t| i >= t) || crate::ipc::stop_requested(&ctx.node, Duration::ZERO) {
             break;
         }
         if ctx.realtime() {
@@ -275,7 +275,7 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
             }
             let due = t0 + period.mul_f64((i - start) as f64);
             while Instant::now() < due {
-                if ctx.node.wait(Duration::from_millis(2)).is_err() {
+                if crate::ipc::stop_requested(&ctx.node, Duration::from_millis(2)) {
                     return Ok(());
                 }
                 ctx.beat()?;
@@ -287,7 +287,7 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
                     break;
                 }
                 ctx.beat()?;
-                if ctx.node.wait(Duration::from_millis(1)).is_err() {
+                if crate::ipc::stop_requested(&ctx.node, Duration::from_millis(1)) {
                     return Ok(());
                 }
             }
@@ -343,7 +343,7 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
     while !in_flight.is_empty() {
         drain(&mut in_flight)?;
         ctx.beat()?;
-        if ctx.node.wait(Duration::from_millis(5)).is_err() {
+        if crate::ipc::stop_requested(&ctx.node, Duration::from_millis(5)) {
             break;
         }
     }

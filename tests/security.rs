@@ -1,0 +1,162 @@
+//! Who may talk to the pipeline: everything iceoryx2 creates for a running pipeline is owner-only
+//! (except iceoryx2's own 16-byte node counter, world-writable by its design), and another user on
+//! the same machine can neither read the frames nor publish a pose. The probe runs as uid 65534
+//! (`nobody`; the test needs root to switch users and says so when it cannot); the same probe as
+//! the owner succeeds, so a probe that could not connect at all would fail the test.
+
+use std::os::unix::fs::PermissionsExt;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use geoloc_db_builder::simulate::FlightOptions;
+use geoloc_tests::*;
+
+fn walk(dir: &Path, needle: &str, out: &mut Vec<PathBuf>) {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in rd.flatten() {
+        let p = e.path();
+        let name = e.file_name().to_string_lossy().to_string();
+        if p.is_dir() && !p.is_symlink() {
+            walk(&p, needle, out);
+        }
+        if name.contains(needle) && !name.ends_with("global_mgmt") {
+            out.push(p);
+        }
+    }
+}
+
+fn probe(uid: Option<u32>, args: &[String]) -> serde_json::Value {
+    let bin = geoloc_bin().with_file_name("geoloc-intruder");
+    let mut c = Command::new(&bin);
+    c.args(args).stdin(Stdio::null());
+    if let Some(u) = uid {
+        c.uid(u).gid(u).env_clear();
+    }
+    let o = c
+        .output()
+        .unwrap_or_else(|e| panic!("{}: {e}", bin.display()));
+    let text = String::from_utf8_lossy(&o.stdout);
+    serde_json::from_str(text.trim()).unwrap_or_else(|e| {
+        panic!(
+            "probe output {text:?} ({e}); stderr {}",
+            String::from_utf8_lossy(&o.stderr)
+        )
+    })
+}
+
+#[test]
+fn another_user_can_neither_read_frames_nor_publish_poses() {
+    if !nix::unistd::getuid().is_root() {
+        eprintln!("skipped: switching to another uid needs root (CI runs as root)");
+        return;
+    }
+    let tmp = tempfile::tempdir().expect("tmp");
+    let dir = tmp.path();
+    small_db_and_flight(
+        dir,
+        FlightOptions {
+            frames: 40,
+            ..Default::default()
+        },
+    );
+    let inst = format!("t{}_sec", std::process::id());
+    let mut cfg = format!("[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{inst}\"\nmode = \"realtime\"\nrate_hz = 2.0\n");
+    for st in [
+        "capture",
+        "global-encode",
+        "retrieve",
+        "local-match",
+        "pnp",
+        "sink",
+    ] {
+        cfg.push_str(&format!("[stages.{st}]\n"));
+    }
+    let cfg_path = dir.join("pipeline.toml");
+    std::fs::write(&cfg_path, cfg).expect("config");
+    let mut launch = Command::new(geoloc_bin())
+        .args(["launch", "--config", cfg_path.to_str().expect("utf8")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("launch");
+    let t = Instant::now();
+    while std::fs::read_to_string(dir.join("out/timings.csv"))
+        .map(|s| s.lines().count() < 2)
+        .unwrap_or(true)
+    {
+        assert!(
+            t.elapsed() < Duration::from_secs(90),
+            "the pipeline produced no pose"
+        );
+        assert!(launch.try_wait().expect("wait").is_none(), "launch ended");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // Everything iceoryx2 created for this pipeline, and its modes.
+    let mut files = Vec::new();
+    let needle = format!("geoloc_{inst}_");
+    walk(Path::new("/dev/shm"), &needle, &mut files);
+    walk(Path::new("/tmp/iceoryx2"), &needle, &mut files);
+    assert!(files.len() > 10, "too few iceoryx2 files found: {files:?}");
+    let mut open_to_others = Vec::new();
+    for f in &files {
+        let Ok(m) = std::fs::symlink_metadata(f) else {
+            continue; // gone meanwhile
+        };
+        if m.permissions().mode() & 0o077 != 0 && !m.is_dir() {
+            open_to_others.push(format!("{} {:o}", f.display(), m.permissions().mode()));
+        }
+    }
+    assert!(
+        open_to_others.is_empty(),
+        "files readable or writable by others: {open_to_others:?}"
+    );
+    let db = geoloc_core::db::Database::open(&dir.join("db")).expect("db");
+    let a = geoloc_services::ipc::Attrs::of_database(&db);
+    let mut args: Vec<String> = vec![
+        "--instance".into(),
+        inst.clone(),
+        "--db-id".into(),
+        a.db_id,
+        "--image".into(),
+        a.image,
+        "--descriptors".into(),
+        a.descriptors,
+        "--build".into(),
+        a.build,
+    ];
+    args.extend(files.iter().map(|f| f.to_string_lossy().to_string()));
+    // Another user.
+    let other = probe(Some(65534), &args);
+    assert_eq!(other["uid"], 65534, "{other}");
+    for kind in ["read", "write"] {
+        let opened: Vec<&String> = other[kind]
+            .as_object()
+            .map(|m| {
+                m.iter()
+                    .filter(|(_, v)| *v == "ok")
+                    .map(|(k, _)| k)
+                    .collect()
+            })
+            .unwrap_or_default();
+        assert!(opened.is_empty(), "uid 65534 could {kind}: {opened:?}");
+    }
+    for what in ["subscribe_frames", "publish_pose"] {
+        assert_ne!(other[what], "ok", "uid 65534 could {what}: {other}");
+    }
+    assert_ne!(other["node"], serde_json::Value::Null, "{other}");
+    // The owner, with the same probe (no fake pose): it connects.
+    args.push("--no-publish".into());
+    let owner = probe(None, &args);
+    assert_eq!(owner["node"], "ok", "{owner}");
+    assert_eq!(owner["subscribe_frames"], "ok", "{owner}");
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(launch.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    );
+    let o = launch.wait_with_output().expect("wait");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
