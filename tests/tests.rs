@@ -2,6 +2,7 @@
 
 mod build_db;
 mod cli;
+mod fuzz;
 mod kubernetes;
 mod localize;
 mod maps;

@@ -214,17 +214,29 @@ pub fn read_truth(path: &Path) -> Result<BTreeMap<String, Truth>, Error> {
                 .map_err(|e| qerr(path, format!("line {}: {e}", n + 2)))
         };
         let o = |s: &str| opt(s).map_err(|e| qerr(path, format!("line {}: {e}", n + 2)));
-        out.insert(
-            f[0].trim().to_string(),
-            Truth {
-                lat: num(f[1])?,
-                lon: num(f[2])?,
-                alt_m: num(f[3])?,
-                heading_deg: o(f[4])?,
-                tilt_deg: o(f[5])?,
-                roll_deg: o(f[6])?,
-            },
-        );
+        let t = Truth {
+            lat: num(f[1])?,
+            lon: num(f[2])?,
+            alt_m: num(f[3])?,
+            heading_deg: o(f[4])?,
+            tilt_deg: o(f[5])?,
+            roll_deg: o(f[6])?,
+        };
+        let angles = [t.heading_deg, t.tilt_deg, t.roll_deg];
+        if !(t.lat.is_finite() && t.lat.abs() <= 90.0)
+            || !(t.lon.is_finite() && t.lon.abs() <= 360.0)
+            || !t.alt_m.is_finite()
+            || angles.iter().flatten().any(|a| !a.is_finite())
+        {
+            return Err(qerr(
+                path,
+                format!(
+                    "line {}: lat must be in [-90, 90], lon in [-360, 360], and every value finite",
+                    n + 2
+                ),
+            ));
+        }
+        out.insert(f[0].trim().to_string(), t);
     }
     Ok(out)
 }

@@ -179,13 +179,16 @@ impl FeaturesMeta {
         if self.binary == 1 {
             self.dim as usize
         } else {
-            self.dim as usize * 4
+            (self.dim as usize).saturating_mul(4)
         }
     }
 
-    /// Payload length in bytes.
-    pub fn payload_len(&self) -> usize {
-        self.n as usize * (8 + self.desc_bytes()) + self.global_dim as usize * 4
+    /// Payload length in bytes; `None` when the header's counts overflow (never from a correct
+    /// encoder: a hostile or corrupted header).
+    pub fn payload_len(&self) -> Option<usize> {
+        (self.n as usize)
+            .checked_mul(self.desc_bytes().checked_add(8)?)?
+            .checked_add((self.global_dim as usize).checked_mul(4)?)
     }
 }
 
@@ -387,7 +390,7 @@ mod tests {
             global_dim: 100,
             ..Default::default()
         };
-        assert_eq!(m.payload_len(), 10 * (8 + 256) + 400);
+        assert_eq!(m.payload_len(), Some(10 * (8 + 256) + 400));
         assert_eq!(
             reject_reason(reject_code("too_few_inliers")),
             "too_few_inliers"

@@ -470,6 +470,26 @@ impl PipelineConfig {
         {
             return Err("[pipeline] instance must be letters, digits, '_' or '-'".into());
         }
+        if !(p.frame_timeout_s.is_finite() && p.frame_timeout_s > 0.0) {
+            return Err("[pipeline] frame_timeout_s must be a positive number of seconds".into());
+        }
+        for s in Stage::ALL.into_iter().chain([Stage::Mavlink]) {
+            let st = c.stages.get(s);
+            let name = s.name();
+            if !(st.hang_timeout_s.is_finite() && st.hang_timeout_s > 0.0) {
+                return Err(format!(
+                    "[stages.{name}] hang_timeout_s must be a positive number of seconds"
+                ));
+            }
+            if !(st.restart_window_s.is_finite() && st.restart_window_s >= 0.0) {
+                return Err(format!(
+                    "[stages.{name}] restart_window_s must be a number of seconds >= 0"
+                ));
+            }
+            if st.threads == Some(0) {
+                return Err(format!("[stages.{name}] threads must be at least 1"));
+            }
+        }
         if let Some(m) = c.mavlink.as_mut() {
             // `udp:`/`tcp:` (as ground stations write them) mean sending to that address.
             for (short, long) in [("udp:", "udpout:"), ("tcp:", "tcpout:")] {

@@ -368,9 +368,22 @@ fn serialize_features(f: &LocalFeatures, g: &[f32]) -> (u32, u32, u32, Vec<u8>) 
     (n as u32, dim, binary, b)
 }
 
-/// Query features and global descriptor from a features payload.
-fn parse_features(m: &FeaturesMeta, p: &[u8]) -> Option<(Vec<[f32; 2]>, Descriptors, Vec<f32>)> {
-    if p.len() != m.payload_len() {
+/// Query keypoints, descriptors and global descriptor of a features message.
+pub type QueryFeatures = (Vec<[f32; 2]>, Descriptors, Vec<f32>);
+
+/// Reads a features message (`FeaturesMeta` + payload) in the database's layout. `None` for
+/// anything a correct encoder never sends: a payload of another length than the header says, more
+/// keypoints than `MAX_KEYPOINTS`, another descriptor layout than the database's, non-finite
+/// coordinates or values. The receiving stage turns `None` into an error frame, never a crash.
+pub fn parse_features(m: &FeaturesMeta, p: &[u8], db: &Database) -> Option<QueryFeatures> {
+    let f = &db.manifest.features;
+    let binary = u32::from(f.desc_encoding == geoloc_core::features::DescEncoding::Bits);
+    if m.binary != binary
+        || m.dim as usize != f.desc_dim
+        || m.global_dim as usize != f.global_dim
+        || m.n as usize > MAX_KEYPOINTS
+        || Some(p.len()) != m.payload_len()
+    {
         return None;
     }
     let n = m.n as usize;
@@ -383,13 +396,72 @@ fn parse_features(m: &FeaturesMeta, p: &[u8]) -> Option<(Vec<[f32; 2]>, Descript
             data: d.to_vec(),
         }
     } else {
+        let v: Vec<f32> = bytemuck::pod_collect_to_vec(d);
+        if !v.iter().all(|x| x.is_finite()) {
+            return None;
+        }
         Descriptors::Float {
             dim: m.dim as usize,
-            data: bytemuck::pod_collect_to_vec(d),
+            data: v,
         }
     };
     let g: Vec<f32> = bytemuck::pod_collect_to_vec(&p[n * 8 + n * db..]);
+    if !kp.iter().flatten().chain(&g).all(|x| x.is_finite()) {
+        return None;
+    }
     Some((kp, desc, g))
+}
+
+/// The candidates' correspondences of a matches message (`MatchesMeta` + rows of u, v, x, y, z).
+/// `None` for a message a correct matcher never sends: more candidates than `MAX_CANDIDATES`, a
+/// view id outside the database (`views`), counts that do not add up to the payload, or non-finite
+/// values.
+pub fn parse_matches(
+    mm: &MatchesMeta,
+    payload: &[u8],
+    views: usize,
+) -> Option<Vec<Correspondences>> {
+    let k = mm.n_candidates as usize;
+    if k > MAX_CANDIDATES || !payload.len().is_multiple_of(40) {
+        return None;
+    }
+    let rows: Vec<f64> = bytemuck::pod_collect_to_vec(payload);
+    if !rows.iter().all(|x| x.is_finite()) {
+        return None;
+    }
+    let total: usize = mm.counts[..k].iter().map(|&c| c as usize).sum();
+    if total * 5 != rows.len() {
+        return None;
+    }
+    let mut at = 0;
+    let mut out = Vec::with_capacity(k);
+    for j in 0..k {
+        let cnt = mm.counts[j] as usize;
+        let view = mm.candidates[j] as usize;
+        if view >= views {
+            return None;
+        }
+        let chunk = &rows[at * 5..(at + cnt) * 5];
+        at += cnt;
+        out.push(Correspondences {
+            view,
+            pts2: chunk.chunks_exact(5).map(|r| [r[0], r[1]]).collect(),
+            pts3: chunk.chunks_exact(5).map(|r| [r[2], r[3], r[4]]).collect(),
+            match_ms: mm.match_ms[j] as f64,
+        });
+    }
+    Some(out)
+}
+
+/// The candidate view ids of a candidates message, `None` when one lies outside the database or
+/// there are more than `MAX_CANDIDATES`.
+pub fn parse_candidates(m: &FeaturesMeta, views: usize) -> Option<Vec<usize>> {
+    let k = m.n_candidates as usize;
+    if k > MAX_CANDIDATES {
+        return None;
+    }
+    let v: Vec<usize> = m.candidates[..k].iter().map(|&c| c as usize).collect();
+    v.iter().all(|&c| c < views).then_some(v)
 }
 
 fn features_capacity(db: &Database) -> usize {
@@ -419,6 +491,7 @@ fn encode(mut ctx: Ctx) -> Result<(), StageError> {
             };
             stamp_start(&mut meta.header, Stage::GlobalEncode);
             if fm.header.error != 0
+                || (fm.width, fm.height) != (cam.width, cam.height)
                 || s.payload().len() != fm.width as usize * fm.height as usize * 3
             {
                 if meta.header.error == 0 {
@@ -480,7 +553,7 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
             let mut meta = *s.user_header();
             stamp_start(&mut meta.header, Stage::Retrieve);
             if meta.header.error == 0 {
-                let Some((kp, desc, g)) = parse_features(&meta, s.payload()) else {
+                let Some((kp, desc, g)) = parse_features(&meta, s.payload(), &ctx.db) else {
                     meta.header.error = ErrorCode::Internal as u32;
                     stamp_end(&mut meta.header, Stage::Retrieve);
                     out.send(meta, &[])?;
@@ -538,14 +611,11 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
             stamp_start(&mut meta.header, Stage::LocalMatch);
             let mut rows: Vec<f64> = Vec::new();
             if fm.header.error == 0 {
-                if let Some((kp, desc, _)) = parse_features(&fm, s.payload()) {
-                    let n = (fm.n_candidates as usize).min(MAX_CANDIDATES);
-                    meta.n_candidates = n as u32;
-                    for k in 0..n {
-                        let view = fm.candidates[k] as usize;
-                        if view >= ctx.db.len() {
-                            continue;
-                        }
+                let parsed = parse_features(&fm, s.payload(), &ctx.db)
+                    .zip(parse_candidates(&fm, ctx.db.len()));
+                if let Some(((kp, desc, _), views)) = parsed {
+                    meta.n_candidates = views.len() as u32;
+                    for (k, &view) in views.iter().enumerate() {
                         let c = matcher.match_view(&ctx.db, &kp, &desc, view)?;
                         meta.candidates[k] = view as u32;
                         meta.counts[k] = c.pts2.len() as u32;
@@ -584,23 +654,23 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
             };
             stamp_start(&mut msg.header, Stage::Pnp);
             if mm.header.error == 0 {
-                let rows: Vec<f64> = bytemuck::pod_collect_to_vec(s.payload());
-                let mut at = 0;
+                let Some(cands) = parse_matches(&mm, s.payload(), ctx.db.len()) else {
+                    msg.header.error = ErrorCode::Internal as u32;
+                    drop(s);
+                    stamp_end(&mut msg.header, Stage::Pnp);
+                    poses.send(msg)?;
+                    continue;
+                };
                 let mut results = Vec::new();
-                for k in 0..(mm.n_candidates as usize).min(MAX_CANDIDATES) {
-                    let cnt = mm.counts[k] as usize;
-                    let Some(chunk) = rows.get(at * 5..(at + cnt) * 5) else {
-                        break;
-                    };
-                    at += cnt;
-                    let c = Correspondences {
-                        view: mm.candidates[k] as usize,
-                        pts2: chunk.chunks_exact(5).map(|r| [r[0], r[1]]).collect(),
-                        pts3: chunk.chunks_exact(5).map(|r| [r[2], r[3], r[4]]).collect(),
-                        match_ms: mm.match_ms[k] as f64,
-                    };
-                    if c.view < ctx.db.len() {
-                        results.push(solve_candidate(&ctx.db, &lcfg, &c)?);
+                for c in &cands {
+                    // A candidate whose solve fails (degenerate points) is one rejected
+                    // candidate, never the end of the stage.
+                    match solve_candidate(&ctx.db, &lcfg, c) {
+                        Ok(r) => results.push(r),
+                        Err(e) => eprintln!(
+                            "pnp: frame {}: candidate view {} not solved: {e}",
+                            mm.header.sequence, c.view
+                        ),
                     }
                 }
                 let fix = choose(&ctx.db, &lcfg, &frame, results, StageTimes::default());
