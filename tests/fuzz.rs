@@ -520,3 +520,22 @@ fn features_header_with_huge_counts_has_no_payload_length() {
     let db = Database::open(database()).expect("db");
     assert!(parse_features(&m, &[0u8; 64], &db).is_none());
 }
+
+/// Found by the bad-input table (`tests/bad_input.rs`): OpenCV decodes a JPEG cut short without
+/// an error (grey where the data stops), so a partial frame was localized as if it were whole.
+#[test]
+fn a_cut_jpeg_is_refused() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let b = std::fs::read(repo_root().join("tests/corpus/image/frame.jpg")).expect("corpus");
+    let p = tmp.path().join("cut.jpg");
+    for keep in [b.len() - 2, b.len() * 9 / 10, b.len() / 2] {
+        std::fs::write(&p, &b[..keep]).expect("write");
+        let e = geoloc_core::image::RgbImage::read(&p).expect_err("cut JPEG");
+        assert!(e.to_string().contains("truncated JPEG"), "{e}");
+    }
+    // Data after the end marker (as some cameras write) is fine.
+    let mut longer = b.clone();
+    longer.extend_from_slice(&[0u8; 1000]);
+    std::fs::write(&p, &longer).expect("write");
+    assert!(geoloc_core::image::RgbImage::read(&p).is_ok());
+}

@@ -1,5 +1,6 @@
 //! End-to-end tests of the database builder and the `geoloc` command (one test binary).
 
+mod bad_input;
 mod build_db;
 mod cli;
 mod fuzz;
@@ -11,4 +12,5 @@ mod models;
 mod pipeline;
 mod security;
 mod slurm;
+mod soak;
 mod trust;

@@ -764,7 +764,11 @@ fn render_one(
     });
     let ground = map
         .ground_height(e[0], e[1], (alt_agl * 0.5).max(5.0))
-        .context("no ground below that position (outside the DEM)")?;
+        .ok_or_else(|| {
+            geoloc_core::Error::Config(format!(
+                "no ground below {lat:.6}, {lon:.6} (outside the map's DEM)"
+            ))
+        })?;
     let pose = Pose {
         position: [e[0], e[1], ground + alt_agl],
         heading_deg: heading,

@@ -69,11 +69,20 @@ impl RgbImage {
         )
     }
 
-    /// Reads a PNG/JPEG/... file; unreadable or empty files are errors.
+    /// Reads a PNG/JPEG/... file; unreadable, empty or truncated (JPEG without its end marker)
+    /// files are errors.
     pub fn read(path: &Path) -> Result<Self, Error> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         if bytes.is_empty() {
             return Err(Error::Image(format!("{}: empty file", path.display())));
+        }
+        if jpeg_is_truncated(&bytes) {
+            // libjpeg decodes a cut file without an error, filling the rest with grey: a frame
+            // that is partly not the scene must not be localized.
+            return Err(Error::Image(format!(
+                "{}: truncated JPEG (no end-of-image marker)",
+                path.display()
+            )));
         }
         let buf = Vector::<u8>::from_slice(&bytes);
         let m = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_COLOR)
@@ -136,4 +145,15 @@ impl RgbImage {
         )?;
         Self::new(width, height, dst.data_bytes()?.to_vec())
     }
+}
+
+/// A JPEG (starts with SOI) whose last end-of-image marker is not near its end: the file was cut.
+/// (Cameras may append data after the image, and an EXIF thumbnail has its own marker near the
+/// start, so "near" is the last 10 % or 64 KiB.)
+fn jpeg_is_truncated(b: &[u8]) -> bool {
+    if !b.starts_with(&[0xFF, 0xD8]) {
+        return false;
+    }
+    let tail = (b.len() / 10).max(64 * 1024).min(b.len());
+    !b[b.len() - tail..].windows(2).any(|w| w == [0xFF, 0xD9])
 }

@@ -66,7 +66,13 @@ pub struct LaunchReport {
 struct Running {
     stage: Stage,
     child: Option<Child>,
+    /// Start of the current process, for hang detection (moved on when the launcher itself
+    /// was not scheduled).
     started: Instant,
+    /// When the current process was spawned (its first heartbeat after this makes it ready).
+    spawned: Instant,
+    /// Deaths in a row soon after a start (a crash loop): the back-off doubles with each.
+    quick_deaths: u32,
     restart_at: Option<Instant>,
     /// When the stage was seen dead; cleared at the first heartbeat of its replacement.
     down_since: Option<Instant>,
@@ -76,6 +82,9 @@ struct Running {
     was_ready: bool,
     report: StageReport,
 }
+
+/// A stage that dies within this time of its start is in a crash loop (its back-off grows).
+const QUICK_DEATH: Duration = Duration::from_secs(10);
 
 fn spawn(bin_dir: &Path, cfg_path: &Path, s: Stage) -> Result<Child, LaunchError> {
     let bin = bin_dir.join(stage_binary(s));
@@ -168,6 +177,8 @@ pub fn launch(
             stage: s,
             child: None,
             started: Instant::now(),
+            spawned: Instant::now(),
+            quick_deaths: 0,
             restart_at: None,
             down_since: None,
             recent: Vec::new(),
@@ -182,6 +193,7 @@ pub fn launch(
     for r in run.iter_mut().rev().filter(|r| r.stage != Stage::Capture) {
         r.child = Some(spawn(bin_dir, &cfg_path, r.stage)?);
         r.started = Instant::now();
+        r.spawned = r.started;
         r.report.starts += 1;
         log(&format!(
             "started {} (pid {})",
@@ -200,8 +212,15 @@ pub fn launch(
             log("termination requested");
             break;
         }
-        // The launcher itself was not running for a while (stopped, starved): the stages' silence
-        // in that time is ours, not theirs, so nobody is declared hung for it.
+        let _ = listener.timed_wait(
+            |e| {
+                beats.insert(e.id.as_value(), Instant::now());
+            },
+            Duration::from_millis(20),
+        );
+        // The launcher itself was not running for a while (stopped, starved; checked after the
+        // wait, where a stop usually lands): the stages' silence in that time is ours, not theirs,
+        // so nobody is declared hung for it.
         if last_turn.elapsed() > Duration::from_secs(1) {
             log(&format!(
                 "the launcher was not scheduled for {:.1} s; heartbeat clocks restarted",
@@ -215,15 +234,10 @@ pub fn launch(
                 r.started = r.started.max(now - Duration::from_millis(1));
             }
         }
-        last_turn = Instant::now();
-        let _ = listener.timed_wait(
-            |e| {
-                beats.insert(e.id.as_value(), Instant::now());
-            },
-            Duration::from_millis(20),
-        );
         for r in run.iter_mut() {
-            if r.child.is_some() && beats.contains_key(&(r.stage as usize)) {
+            // Ready: a heartbeat that came after this process was spawned.
+            let beat = beats.get(&(r.stage as usize)).copied();
+            if r.child.is_some() && beat.is_some_and(|b| b >= r.spawned) {
                 r.was_ready = true;
                 if let Some(t) = r.down_since.take() {
                     let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -244,6 +258,7 @@ pub fn launch(
                 let r = &mut run[0];
                 r.child = Some(spawn(bin_dir, &cfg_path, Stage::Capture)?);
                 r.started = Instant::now();
+                r.spawned = r.started;
                 r.report.starts += 1;
                 capture_started = true;
                 log(&format!(
@@ -270,6 +285,7 @@ pub fn launch(
                     }
                     r.child = Some(spawn(bin_dir, &cfg_path, r.stage)?);
                     r.started = Instant::now();
+                    r.spawned = r.started;
                     r.restart_at = None;
                     r.report.starts += 1;
                     r.report.restarts += 1;
@@ -337,9 +353,18 @@ pub fn launch(
                 ));
                 refused = true;
             } else if restart && (r.recent.len() as u32) < st.max_restarts {
-                let backoff =
-                    Duration::from_millis(st.backoff_ms.saturating_mul(1 << r.recent.len().min(5)))
-                        .min(Duration::from_secs(5));
+                // A stage that ran for a while and died restarts after the first delay; one that
+                // keeps dying right after its start waits twice as long each time (up to 5 s).
+                if r.spawned.elapsed() < QUICK_DEATH {
+                    r.quick_deaths += 1;
+                } else {
+                    r.quick_deaths = 0;
+                }
+                let backoff = Duration::from_millis(
+                    st.backoff_ms
+                        .saturating_mul(1 << r.quick_deaths.saturating_sub(1).min(5)),
+                )
+                .min(Duration::from_secs(5));
                 log(&format!(
                     "{} died ({desc}); restarting in {} ms",
                     r.stage.name(),
@@ -360,6 +385,7 @@ pub fn launch(
         if failure.is_some() {
             break;
         }
+        last_turn = Instant::now();
     }
     // A stage still starting up has not installed iceoryx2's signal handling yet: a SIGTERM then would
     // kill it half-way through creating its node. Let starting stages reach their first heartbeat

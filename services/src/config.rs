@@ -130,7 +130,7 @@ pub struct StageSection {
     /// never add up to a stop).
     #[serde(default = "default_restart_window")]
     pub restart_window_s: f64,
-    /// First restart delay; doubles per restart within the window, up to 5 s.
+    /// Restart delay; doubles with every death within 10 s of a start (a crash loop), up to 5 s.
     #[serde(default = "default_backoff")]
     pub backoff_ms: u64,
     /// A stage silent (no heartbeat) this long is considered hung and restarted.

@@ -1,0 +1,62 @@
+//! The short soak (the long one is `perf/soak.sh`): the `soak` binary replays a flight in a loop
+//! through `geoloc launch` in realtime mode for 3 minutes while it injects 20 seeded faults
+//! (SIGKILL and SIGSTOP of stages and of the launcher, a stalled camera, an exiting stage, a full
+//! output disk, the database moved away and replaced). It must end with every pose belonging to its
+//! frame, no false accept, no orphaned process, no shared memory left, poses after the last fault,
+//! no restart for a stop shorter than the hang timeout, and a clean exit.
+
+use std::process::Command;
+
+use geoloc_tests::*;
+
+#[test]
+fn soak_with_faults_keeps_every_pose_with_its_frame() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let bin = geoloc_bin().with_file_name("soak");
+    assert!(
+        bin.is_file(),
+        "{} is missing: build the workspace",
+        bin.display()
+    );
+    let o = Command::new(&bin)
+        .args(["--minutes", "3", "--faults", "20", "--seed", "5", "--work"])
+        .arg(tmp.path())
+        .output()
+        .expect("run soak");
+    let log = String::from_utf8_lossy(&o.stderr);
+    let text = std::fs::read_to_string(tmp.path().join("soak.json"))
+        .unwrap_or_else(|e| panic!("no soak.json ({e}):\n{log}"));
+    let r: serde_json::Value = serde_json::from_str(&text).expect("json");
+    let show = || format!("{text}\n{log}");
+    assert_eq!(r["faults"], 20, "{}", show());
+    assert_eq!(r["wrong_image_index"], 0, "{}", show());
+    assert_eq!(r["pose_of_another_frame"], 0, "{}", show());
+    assert_eq!(r["false_accepts"], 0, "{}", show());
+    assert_eq!(r["orphans"].as_array().map(Vec::len), Some(0), "{}", show());
+    assert_eq!(
+        r["processes_left"].as_array().map(Vec::len),
+        Some(0),
+        "{}",
+        show()
+    );
+    assert_eq!(
+        r["shm_left"].as_array().map(Vec::len),
+        Some(0),
+        "{}",
+        show()
+    );
+    assert_eq!(r["restarts_after_short_pauses"], 0, "{}", show());
+    assert!(
+        r["restarts"].as_u64().unwrap_or(0) > 0,
+        "no fault restarted anything: {}",
+        show()
+    );
+    assert!(
+        r["poses_after_last_fault"].as_u64().unwrap_or(0) > 0,
+        "{}",
+        show()
+    );
+    assert_eq!(r["clean_exit"], true, "{}", show());
+    assert_eq!(r["passed"], true, "{}", show());
+    assert!(o.status.success(), "{}", show());
+}
