@@ -533,9 +533,17 @@ fn a_cut_jpeg_is_refused() {
         let e = geoloc_core::image::RgbImage::read(&p).expect_err("cut JPEG");
         assert!(e.to_string().contains("truncated JPEG"), "{e}");
     }
-    // Data after the end marker (as some cameras write) is fine.
+    // Data after the end marker (as some cameras write: motion photos, previews) is fine.
     let mut longer = b.clone();
-    longer.extend_from_slice(&[0u8; 1000]);
+    longer.extend_from_slice(&vec![7u8; 200_000]);
     std::fs::write(&p, &longer).expect("write");
     assert!(geoloc_core::image::RgbImage::read(&p).is_ok());
+    // Real camera photos (with EXIF, thumbnails) are whole.
+    if let Some(sh) = shared() {
+        let dir = sh.join("data/caliterra/queries/images");
+        for e in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+            let r = geoloc_core::image::RgbImage::read(&e.path());
+            assert!(r.is_ok(), "{}: {:?}", e.path().display(), r.err());
+        }
+    }
 }

@@ -3,6 +3,7 @@
 mod bad_input;
 mod build_db;
 mod cli;
+mod db_safety;
 mod fuzz;
 mod kubernetes;
 mod localize;

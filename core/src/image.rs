@@ -147,13 +147,40 @@ impl RgbImage {
     }
 }
 
-/// A JPEG (starts with SOI) whose last end-of-image marker is not near its end: the file was cut.
-/// (Cameras may append data after the image, and an EXIF thumbnail has its own marker near the
-/// start, so "near" is the last 10 % or 64 KiB.)
+/// A JPEG (starts with SOI) without the end-of-image marker of its first image: the file was cut.
+/// The segments before the scan are skipped by their lengths (an EXIF thumbnail has its own end
+/// marker there); in the scan data a 0xFF byte is always stuffed, so 0xFF 0xD9 after the start of
+/// scan can only be the marker. Data after the image (motion photos, MPF previews) does not matter.
+/// Structures this does not follow are left to the decoder.
 fn jpeg_is_truncated(b: &[u8]) -> bool {
     if !b.starts_with(&[0xFF, 0xD8]) {
         return false;
     }
-    let tail = (b.len() / 10).max(64 * 1024).min(b.len());
-    !b[b.len() - tail..].windows(2).any(|w| w == [0xFF, 0xD9])
+    let mut i = 2;
+    loop {
+        if i + 4 > b.len() {
+            return true; // cut inside the headers
+        }
+        if b[i] != 0xFF {
+            return false;
+        }
+        let m = b[i + 1];
+        if m == 0xFF {
+            i += 1; // fill byte
+            continue;
+        }
+        if m == 0x01 || m == 0xD8 || (0xD0..=0xD7).contains(&m) {
+            i += 2; // markers without a length
+            continue;
+        }
+        if m == 0xD9 {
+            return false;
+        }
+        let len = u16::from_be_bytes([b[i + 2], b[i + 3]]) as usize;
+        if m == 0xDA {
+            let scan = (i + 2 + len).min(b.len());
+            return !b[scan..].windows(2).any(|w| w == [0xFF, 0xD9]);
+        }
+        i += 2 + len;
+    }
 }

@@ -223,11 +223,13 @@ pub fn read_truth(path: &Path) -> Result<BTreeMap<String, Truth>, Error> {
             roll_deg: o(f[6])?,
         };
         let angles = [t.heading_deg, t.tilt_deg, t.roll_deg];
-        if !(t.lat.is_finite() && t.lat.abs() <= 90.0)
-            || !(t.lon.is_finite() && t.lon.abs() <= 360.0)
-            || !t.alt_m.is_finite()
-            || angles.iter().flatten().any(|a| !a.is_finite())
-        {
+        let valid = t.lat.is_finite()
+            && t.lat.abs() <= 90.0
+            && t.lon.is_finite()
+            && t.lon.abs() <= 360.0
+            && t.alt_m.is_finite()
+            && angles.iter().flatten().all(|a| a.is_finite());
+        if !valid {
             return Err(qerr(
                 path,
                 format!(
