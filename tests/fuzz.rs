@@ -547,3 +547,153 @@ fn a_cut_jpeg_is_refused() {
         }
     }
 }
+
+/// A buggy or hostile publisher of the same user and build on the pipeline's own services (features,
+/// candidates, matches): seeded garbage headers and payloads between the real frames. No stage dies
+/// or restarts, every real frame still gets its pose, and no garbage message becomes an accepted fix.
+#[test]
+fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
+    use geoloc_ipc_types::{ServiceNames, MAX_KEYPOINTS};
+    use geoloc_services::ipc::{Attrs, Out};
+    use std::process::{Command, Stdio};
+    use std::time::{Duration, Instant};
+    let tmp = tempfile::tempdir().expect("tmp");
+    let d = tmp.path();
+    small_db_and_flight(
+        d,
+        geoloc_db_builder::simulate::FlightOptions {
+            frames: 10,
+            ..Default::default()
+        },
+    );
+    let inst = format!("t{}_garbage", std::process::id());
+    let mut cfg = format!("[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{inst}\"\nmode = \"realtime\"\nrate_hz = 2.0\n");
+    for st in [
+        "capture",
+        "global-encode",
+        "retrieve",
+        "local-match",
+        "pnp",
+        "sink",
+    ] {
+        cfg.push_str(&format!("[stages.{st}]\n"));
+    }
+    std::fs::write(d.join("pipeline.toml"), cfg).expect("cfg");
+    let mut child = Command::new(geoloc_bin())
+        .args(["launch", "--config"])
+        .arg(d.join("pipeline.toml"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("launch");
+    let t = Instant::now();
+    while std::fs::read_to_string(d.join("out/timings.csv"))
+        .map(|s| s.lines().count() < 2)
+        .unwrap_or(true)
+    {
+        assert!(t.elapsed() < Duration::from_secs(90), "no first pose");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let db = Database::open(&d.join("db")).expect("db");
+    let attrs = Attrs::of_database(&db);
+    let node = geoloc_services::ipc::node(&inst, "garbage").expect("node");
+    let names = ServiceNames::new(&inst);
+    let cap = MAX_KEYPOINTS * (8 + 512) + 8192;
+    let feats: Out<FeaturesMeta> = Out::open(&node, &names.features, &attrs, cap).expect("pub");
+    let cands: Out<FeaturesMeta> = Out::open(&node, &names.candidates, &attrs, cap).expect("pub");
+    let matches: Out<MatchesMeta> = Out::open(&node, &names.matches, &attrs, 1 << 16).expect("pub");
+    let mut rng = fastrand::Rng::with_seed(21);
+    let f = &db.manifest.features;
+    let mut sent = 0;
+    while child.try_wait().expect("wait").is_none() && sent < 600 {
+        // Near-valid features: the database's layout, a payload that may or may not fit.
+        let n = rng.u32(0..64);
+        let mut fm = FeaturesMeta {
+            n,
+            dim: if rng.bool() {
+                f.desc_dim as u32
+            } else {
+                rng.u32(..)
+            },
+            binary: rng.u32(0..2),
+            global_dim: if rng.bool() {
+                f.global_dim as u32
+            } else {
+                rng.u32(0..9000)
+            },
+            n_candidates: rng.u32(0..12),
+            ..Default::default()
+        };
+        fm.header.sequence = 1_000_000 + sent as u64;
+        fm.header.image_index = rng.u32(0..20);
+        for c in fm.candidates.iter_mut() {
+            *c = rng.u32(0..(db.len() as u32 + 5));
+        }
+        let len = fm.payload_len().unwrap_or(64).min(cap) + if rng.bool() { 0 } else { 4 };
+        let mut payload: Vec<f32> = (0..len / 4)
+            .map(|_| match rng.u8(0..10) {
+                0 => f32::NAN,
+                1 => f32::INFINITY,
+                _ => rng.f32() * 300.0,
+            })
+            .collect();
+        payload.truncate(len / 4);
+        let bytes = bytemuck::cast_slice::<f32, u8>(&payload);
+        feats.send(fm, bytes).expect("send");
+        cands.send(fm, bytes).expect("send");
+        let mut mm = MatchesMeta {
+            n_candidates: rng.u32(0..10),
+            ..Default::default()
+        };
+        mm.header.sequence = 2_000_000 + sent as u64;
+        let mut rows = 0;
+        for k in 0..MAX_CANDIDATES {
+            mm.candidates[k] = rng.u32(0..(db.len() as u32 + 5));
+            mm.counts[k] = rng.u32(0..30);
+            rows += mm.counts[k] as usize;
+        }
+        let vals: Vec<f64> = (0..rows * 5 + rng.usize(0..2))
+            .map(|_| {
+                if rng.u8(0..50) == 0 {
+                    f64::NAN
+                } else {
+                    rng.f64() * 200.0 - 100.0
+                }
+            })
+            .collect();
+        matches.send(mm, bytemuck::cast_slice(&vals)).expect("send");
+        sent += 1;
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    drop((feats, cands, matches));
+    drop(node);
+    let o = child.wait_with_output().expect("wait");
+    let log = format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "{log}");
+    assert!(!log.contains("died"), "a stage died: {log}");
+    assert!(sent > 50, "only {sent} garbage messages were sent");
+    let timings = std::fs::read_to_string(d.join("out/timings.csv")).expect("timings");
+    let (mut real, mut garbage) = (0, 0);
+    for l in timings.lines().skip(1) {
+        let v: Vec<&str> = l.split(',').collect();
+        let seq: u64 = v[0].parse().expect("seq");
+        let ok = v[5] == "1";
+        if seq >= 1_000_000 {
+            garbage += 1;
+            assert!(!ok, "a garbage message became a fix: {l}");
+        } else {
+            real += 1;
+            assert_eq!(v[1].parse::<u64>().expect("index"), seq - 1, "{l}");
+        }
+    }
+    assert!(real >= 8, "real frames with a pose: {real}\n{timings}");
+    // The garbage went through the stages (as error frames) rather than being lost on the way.
+    assert!(
+        garbage > 50,
+        "only {garbage} garbage messages reached the sink"
+    );
+}
