@@ -30,7 +30,18 @@ fn walk(dir: &Path, needle: &str, out: &mut Vec<PathBuf>) {
 }
 
 fn probe(uid: Option<u32>, args: &[String]) -> serde_json::Value {
-    let bin = geoloc_bin().with_file_name("geoloc-intruder");
+    // Another user may not be able to reach the build folder (a checkout under /root): run a copy
+    // from a folder everybody can enter.
+    let built = geoloc_bin().with_file_name("geoloc-intruder");
+    let dir = tempfile::Builder::new()
+        .prefix("geoloc-intruder")
+        .tempdir_in("/tmp")
+        .expect("tmp");
+    let bin = dir.path().join("geoloc-intruder");
+    std::fs::copy(&built, &bin).unwrap_or_else(|e| panic!("{}: {e}", built.display()));
+    for p in [dir.path(), bin.as_path()] {
+        std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    }
     let mut c = Command::new(&bin);
     c.args(args).stdin(Stdio::null());
     if let Some(u) = uid {
@@ -131,6 +142,13 @@ fn another_user_can_neither_read_frames_nor_publish_poses() {
     args.extend(files.iter().map(|f| f.to_string_lossy().to_string()));
     // Another user.
     let other = probe(Some(65534), &args);
+    eprintln!(
+        "uid 65534: node {}, subscribe {}, publish {}; {} files tried",
+        other["node"],
+        other["subscribe_frames"],
+        other["publish_pose"],
+        files.len()
+    );
     assert_eq!(other["uid"], 65534, "{other}");
     for kind in ["read", "write"] {
         let opened: Vec<&String> = other[kind]
