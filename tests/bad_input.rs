@@ -27,17 +27,6 @@ fn edit(path: &Path, from: &str, to: &str) {
     std::fs::write(path, t.replacen(from, to, 1)).expect("write");
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).expect("mkdir");
-    for e in std::fs::read_dir(from).expect("read").flatten() {
-        if e.path().is_dir() {
-            copy_dir(&e.path(), &to.join(e.file_name()));
-        } else {
-            std::fs::copy(e.path(), to.join(e.file_name())).expect("copy");
-        }
-    }
-}
-
 fn area(d: &Path, extra_edit: Option<(&str, &str)>) {
     std::fs::write(d.join("area.toml"), small_synthetic_config("sift", "")).expect("area");
     if let Some((a, b)) = extra_edit {
@@ -56,20 +45,7 @@ fn db_copy(d: &Path) {
 }
 
 fn pipeline(d: &Path, extra: &str) {
-    let mut s = format!(
-        "[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"badinput\"\n{extra}\n"
-    );
-    for st in [
-        "capture",
-        "global-encode",
-        "retrieve",
-        "local-match",
-        "pnp",
-        "sink",
-    ] {
-        s.push_str(&format!("[stages.{st}]\n"));
-    }
-    std::fs::write(d.join("pipeline.toml"), s).expect("pipeline");
+    pipeline_config(d, "badinput", extra, "");
 }
 
 const CASES: &[Case] = &[

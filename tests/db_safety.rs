@@ -3,19 +3,11 @@
 //! never read (no SIGBUS, no wrong pose); a database moved away is used on from its mapping.
 
 use std::path::Path;
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use geoloc_core::db::{Database, FileCheck};
 use geoloc_db_builder::simulate::FlightOptions;
 use geoloc_tests::*;
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).expect("mkdir");
-    for e in std::fs::read_dir(from).expect("read").flatten() {
-        std::fs::copy(e.path(), to.join(e.file_name())).expect("copy");
-    }
-}
 
 #[test]
 fn check_files_tells_replaced_moved_and_modified_apart() {
@@ -57,34 +49,9 @@ fn check_files_tells_replaced_moved_and_modified_apart() {
     assert!(e.to_string().contains("modified in place"), "{e}");
 }
 
-fn pipeline_cfg(dir: &Path, inst: &str) -> std::path::PathBuf {
-    let mut s = format!("[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{inst}\"\nmode = \"realtime\"\nrate_hz = 2.0\nrepeat = true\n");
-    for st in [
-        "capture",
-        "global-encode",
-        "retrieve",
-        "local-match",
-        "pnp",
-        "sink",
-    ] {
-        s.push_str(&format!(
-            "[stages.{st}]\nbackoff_ms = 100\nmax_restarts = 3\nrestart_window_s = 30\n"
-        ));
-    }
-    let p = dir.join("pipeline.toml");
-    std::fs::write(&p, s).expect("cfg");
-    p
-}
-
-fn poses(dir: &Path) -> usize {
-    std::fs::read_to_string(dir.join("out/timings.csv"))
-        .map(|t| t.lines().count().saturating_sub(1))
-        .unwrap_or(0)
-}
-
 fn wait_for(dir: &Path, n: usize, what: &str) {
     let t = Instant::now();
-    while poses(dir) < n {
+    while poses_so_far(dir) < n {
         assert!(t.elapsed() < Duration::from_secs(90), "no {what}");
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -101,19 +68,18 @@ fn a_running_pipeline_restarts_onto_a_replaced_database_and_never_reads_an_alter
             ..Default::default()
         },
     );
-    let cfg = pipeline_cfg(d, &format!("t{}_dbswap", std::process::id()));
-    let mut child = Command::new(geoloc_bin())
-        .args(["launch", "--config", cfg.to_str().expect("utf8")])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("launch");
-    wait_for(d, 2, "pose before the swap");
+    let cfg = pipeline_config(
+        d,
+        &format!("t{}_dbswap", std::process::id()),
+        "mode = \"realtime\"\nrate_hz = 2.0\nrepeat = true",
+        "max_restarts = 3\nrestart_window_s = 30",
+    );
+    let mut child = launch_until_poses(&cfg, d, 2);
     // Install a copy by rename: every stage restarts onto it, the poses go on.
     copy_dir(&d.join("db"), &d.join("db.new"));
     std::fs::rename(d.join("db"), d.join("db.old")).expect("mv old");
     std::fs::rename(d.join("db.new"), d.join("db")).expect("mv new");
-    let before = poses(d);
+    let before = poses_so_far(d);
     wait_for(d, before + 4, "pose after the swap");
     // Now alter the installed database in place.
     let p = d.join("db/keypoints.bin");

@@ -253,13 +253,6 @@ fn database() -> &'static PathBuf {
     })
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).expect("mkdir");
-    for e in std::fs::read_dir(from).expect("read db").flatten() {
-        std::fs::copy(e.path(), to.join(e.file_name())).expect("copy");
-    }
-}
-
 #[test]
 fn fuzz_database_reader() {
     let db = database();
@@ -506,6 +499,28 @@ fn pipeline_config_refuses_non_finite_timings() {
     }
 }
 
+/// Found by `fuzz_camera_file` in the long run (4,000 cases): `p2 = -inf` (any non-finite
+/// distortion coefficient) was accepted, so undistortion maps were NaN and every frame was lost
+/// without a word about the calibration.
+#[test]
+fn camera_with_non_finite_distortion_is_refused() {
+    let base = std::fs::read_to_string(repo_root().join("tests/corpus/camera/distorted.toml"))
+        .expect("corpus");
+    let ok: geoloc_core::queryset::CameraFile = toml::from_str(&base).expect("toml");
+    assert!(ok.query_camera().is_ok());
+    for (k, v) in [("k1", "nan"), ("p2", "-inf"), ("k3", "inf")] {
+        let line = base
+            .lines()
+            .find(|l| l.starts_with(&format!("{k} =")))
+            .expect("key")
+            .to_string();
+        let bad = base.replace(&line, &format!("{k} = {v}"));
+        let cf: geoloc_core::queryset::CameraFile = toml::from_str(&bad).expect("toml");
+        let e = cf.query_camera().expect_err(k);
+        assert!(e.to_string().contains("distortion"), "{k}: {e}");
+    }
+}
+
 /// Found by `fuzz_stage_messages`: a features header's payload length overflowed for huge counts
 /// (a panic in debug builds, a wrapped length that could pass the check in release builds).
 #[test]
@@ -549,51 +564,27 @@ fn a_cut_jpeg_is_refused() {
 }
 
 /// A buggy or hostile publisher of the same user and build on the pipeline's own services (features,
-/// candidates, matches): seeded garbage headers and payloads between the real frames. No stage dies
-/// or restarts, every real frame still gets its pose, and no garbage message becomes an accepted fix.
+/// candidates, matches): seeded garbage headers and payloads between the real frames for 4 s. No
+/// stage dies or restarts, no garbage message becomes an accepted fix, every real pose belongs to its
+/// frame, and every frame captured after the garbage stops gets its pose. (While it lasts, realtime
+/// mode's latest-wins rule may drop real frames: garbage is newer.)
 #[test]
 fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
     use geoloc_ipc_types::{ServiceNames, MAX_KEYPOINTS};
     use geoloc_services::ipc::{Attrs, Out};
-    use std::process::{Command, Stdio};
-    use std::time::{Duration, Instant};
+    use std::time::Duration;
     let tmp = tempfile::tempdir().expect("tmp");
     let d = tmp.path();
     small_db_and_flight(
         d,
         geoloc_db_builder::simulate::FlightOptions {
-            frames: 10,
+            frames: 20,
             ..Default::default()
         },
     );
     let inst = format!("t{}_garbage", std::process::id());
-    let mut cfg = format!("[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{inst}\"\nmode = \"realtime\"\nrate_hz = 2.0\n");
-    for st in [
-        "capture",
-        "global-encode",
-        "retrieve",
-        "local-match",
-        "pnp",
-        "sink",
-    ] {
-        cfg.push_str(&format!("[stages.{st}]\n"));
-    }
-    std::fs::write(d.join("pipeline.toml"), cfg).expect("cfg");
-    let mut child = Command::new(geoloc_bin())
-        .args(["launch", "--config"])
-        .arg(d.join("pipeline.toml"))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("launch");
-    let t = Instant::now();
-    while std::fs::read_to_string(d.join("out/timings.csv"))
-        .map(|s| s.lines().count() < 2)
-        .unwrap_or(true)
-    {
-        assert!(t.elapsed() < Duration::from_secs(90), "no first pose");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let cfg = pipeline_config(d, &inst, "mode = \"realtime\"\nrate_hz = 2.0", "");
+    let mut child = launch_until_poses(&cfg, d, 1);
     let db = Database::open(&d.join("db")).expect("db");
     let attrs = Attrs::of_database(&db);
     let node = geoloc_services::ipc::node(&inst, "garbage").expect("node");
@@ -605,7 +596,11 @@ fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
     let mut rng = fastrand::Rng::with_seed(21);
     let f = &db.manifest.features;
     let mut sent = 0;
-    while child.try_wait().expect("wait").is_none() && sent < 600 {
+    let start = std::time::Instant::now();
+    while child.try_wait().expect("wait").is_none()
+        && sent < 400
+        && start.elapsed() < Duration::from_secs(4)
+    {
         // Near-valid features: the database's layout, a payload that may or may not fit.
         let n = rng.u32(0..64);
         let mut fm = FeaturesMeta {
@@ -675,9 +670,10 @@ fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
     );
     assert!(o.status.success(), "{log}");
     assert!(!log.contains("died"), "a stage died: {log}");
-    assert!(sent > 50, "only {sent} garbage messages were sent");
+    assert!(sent > 20, "only {sent} garbage messages were sent");
     let timings = std::fs::read_to_string(d.join("out/timings.csv")).expect("timings");
     let (mut real, mut garbage) = (0, 0);
+    let mut late: Vec<u64> = Vec::new();
     for l in timings.lines().skip(1) {
         let v: Vec<&str> = l.split(',').collect();
         let seq: u64 = v[0].parse().expect("seq");
@@ -688,12 +684,18 @@ fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
         } else {
             real += 1;
             assert_eq!(v[1].parse::<u64>().expect("index"), seq - 1, "{l}");
+            if seq >= 17 {
+                late.push(seq);
+            }
         }
     }
-    assert!(real >= 8, "real frames with a pose: {real}\n{timings}");
+    eprintln!("{real} real frames and {garbage} garbage messages reached the sink");
+    // Frames 17-20 are captured 8-10 s after the first pose, well after the garbage stopped.
+    late.sort_unstable();
+    assert_eq!(late, vec![17, 18, 19, 20], "late real frames\n{timings}");
     // The garbage went through the stages (as error frames) rather than being lost on the way.
     assert!(
-        garbage > 50,
+        garbage > 20,
         "only {garbage} garbage messages reached the sink"
     );
 }

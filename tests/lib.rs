@@ -114,3 +114,76 @@ pub fn small_db_and_flight(dir: &Path, flight: geoloc_db_builder::simulate::Flig
     geoloc_db_builder::simulate::simulate_flight(&cfg, &dir.join("flight"), &flight)
         .expect("flight");
 }
+
+/// Writes `pipeline.toml` in `dir` for the database `dir/db` and the query set `dir/flight`, output
+/// `dir/out`, with `extra_pipeline` lines in `[pipeline]` and, in every stage, a 100 ms restart delay
+/// and the `stage_extra` lines.
+pub fn pipeline_config(
+    dir: &Path,
+    instance: &str,
+    extra_pipeline: &str,
+    stage_extra: &str,
+) -> PathBuf {
+    let mut s = format!("[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{instance}\"\n{extra_pipeline}\n");
+    for st in [
+        "capture",
+        "global-encode",
+        "retrieve",
+        "local-match",
+        "pnp",
+        "sink",
+    ] {
+        s.push_str(&format!("[stages.{st}]\nbackoff_ms = 100\n{stage_extra}\n"));
+    }
+    let p = dir.join("pipeline.toml");
+    std::fs::write(&p, s).unwrap_or_else(|e| panic!("writing {}: {e}", p.display()));
+    p
+}
+
+/// Poses the sink has recorded so far in `dir/out`.
+pub fn poses_so_far(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("out/timings.csv"))
+        .map(|t| t.lines().count().saturating_sub(1))
+        .unwrap_or(0)
+}
+
+/// Starts `geoloc launch` on `cfg` (stdout and stderr piped) and waits until the sink in `dir/out`
+/// has `poses` poses (at most 90 s; panics if the launch ends before).
+pub fn launch_until_poses(cfg: &Path, dir: &Path, poses: usize) -> std::process::Child {
+    let mut child = Command::new(geoloc_bin())
+        .arg("launch")
+        .arg("--config")
+        .arg(cfg)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn geoloc launch");
+    let t = std::time::Instant::now();
+    while poses_so_far(dir) < poses {
+        assert!(
+            t.elapsed() < std::time::Duration::from_secs(90),
+            "the pipeline produced no {poses} poses in 90 s"
+        );
+        if let Ok(Some(st)) = child.try_wait() {
+            panic!("the launch ended ({st}) before {poses} poses");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    child
+}
+
+/// Copies a folder tree.
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap_or_else(|e| panic!("{}: {e}", to.display()));
+    for e in std::fs::read_dir(from)
+        .unwrap_or_else(|e| panic!("{}: {e}", from.display()))
+        .flatten()
+    {
+        if e.path().is_dir() {
+            copy_dir(&e.path(), &to.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), to.join(e.file_name()))
+                .unwrap_or_else(|err| panic!("{}: {err}", e.path().display()));
+        }
+    }
+}

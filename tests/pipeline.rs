@@ -28,23 +28,6 @@ fn setup(frames: usize) -> Setup {
     Setup { _tmp: tmp, dir }
 }
 
-fn pipeline_config(dir: &Path, instance: &str, extra_pipeline: &str, stage_extra: &str) -> PathBuf {
-    let mut s = format!("[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{instance}\"\n{extra_pipeline}\n");
-    for st in [
-        "capture",
-        "global-encode",
-        "retrieve",
-        "local-match",
-        "pnp",
-        "sink",
-    ] {
-        s.push_str(&format!("[stages.{st}]\nbackoff_ms = 100\n{stage_extra}\n"));
-    }
-    let p = dir.join("pipeline.toml");
-    std::fs::write(&p, s).expect("write");
-    p
-}
-
 fn instance(tag: &str) -> String {
     format!("t{}_{tag}", std::process::id())
 }
@@ -63,20 +46,7 @@ fn poses(path: &Path) -> Vec<(String, String, f64, f64, f64)> {
 }
 
 fn shm_leftovers(instance: &str) -> Vec<String> {
-    let mut left = Vec::new();
-    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
-        if let Ok(rd) = std::fs::read_dir(dir) {
-            for e in rd.flatten() {
-                let n = e.file_name().to_string_lossy().to_string();
-                // The prefix's 16-byte global management segment is iceoryx2's own, shared by all
-                // nodes of the prefix by design; everything else must be gone.
-                if n.contains(&format!("geoloc_{instance}_")) && !n.ends_with("global_mgmt") {
-                    left.push(format!("{dir}/{n}"));
-                }
-            }
-        }
-    }
-    left
+    geoloc_services::ipc::leftover_files(instance)
 }
 
 #[test]
@@ -143,12 +113,6 @@ fn pid_of(binary: &str, cfg: &Path) -> Option<i32> {
         }
     }
     None
-}
-
-fn poses_so_far(dir: &Path) -> usize {
-    std::fs::read_to_string(dir.join("out/timings.csv"))
-        .map(|t| t.lines().count().saturating_sub(1))
-        .unwrap_or(0)
 }
 
 fn start_launch(cfg: &Path) -> Child {

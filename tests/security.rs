@@ -8,7 +8,6 @@ use std::os::unix::fs::PermissionsExt;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
 
 use geoloc_db_builder::simulate::FlightOptions;
 use geoloc_tests::*;
@@ -75,37 +74,8 @@ fn another_user_can_neither_read_frames_nor_publish_poses() {
         },
     );
     let inst = format!("t{}_sec", std::process::id());
-    let mut cfg = format!("[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{inst}\"\nmode = \"realtime\"\nrate_hz = 2.0\n");
-    for st in [
-        "capture",
-        "global-encode",
-        "retrieve",
-        "local-match",
-        "pnp",
-        "sink",
-    ] {
-        cfg.push_str(&format!("[stages.{st}]\n"));
-    }
-    let cfg_path = dir.join("pipeline.toml");
-    std::fs::write(&cfg_path, cfg).expect("config");
-    let mut launch = Command::new(geoloc_bin())
-        .args(["launch", "--config", cfg_path.to_str().expect("utf8")])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("launch");
-    let t = Instant::now();
-    while std::fs::read_to_string(dir.join("out/timings.csv"))
-        .map(|s| s.lines().count() < 2)
-        .unwrap_or(true)
-    {
-        assert!(
-            t.elapsed() < Duration::from_secs(90),
-            "the pipeline produced no pose"
-        );
-        assert!(launch.try_wait().expect("wait").is_none(), "launch ended");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let cfg_path = pipeline_config(dir, &inst, "mode = \"realtime\"\nrate_hz = 2.0", "");
+    let launch = launch_until_poses(&cfg_path, dir, 1);
     // Everything iceoryx2 created for this pipeline, and its modes.
     let mut files = Vec::new();
     let needle = format!("geoloc_{inst}_");

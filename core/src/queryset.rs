@@ -36,6 +36,13 @@ pub struct CameraFile {
 impl CameraFile {
     /// The query camera it describes.
     pub fn query_camera(&self) -> Result<QueryCamera, Error> {
+        let dist = [self.k1, self.k2, self.p1, self.p2, self.k3];
+        if dist.iter().any(|d| !d.is_finite()) {
+            return Err(Error::Config(format!(
+                "distortion coefficients must be finite numbers, got k1={} k2={} p1={} p2={} k3={}",
+                self.k1, self.k2, self.p1, self.p2, self.k3
+            )));
+        }
         Ok(QueryCamera {
             camera: Camera::new(self.width, self.height, self.fx, self.fy, self.cx, self.cy)?,
             dist: [self.k1, self.k2, self.p1, self.p2, self.k3],

@@ -64,6 +64,9 @@ const KINDS: &[(&str, u32)] = &[
     ("stop-launcher", 7),
 ];
 
+/// The soak's restart delay (`backoff_ms` of every stage).
+const BACKOFF_MS: f64 = 100.0;
+
 const STAGES: &[&str] = &[
     "geoloc-capture",
     "geoloc-encode",
@@ -278,7 +281,7 @@ fn write_config(work: &Path, instance: &str, rate: f64) -> Result<PathBuf> {
         // Hung after 3 s of silence; the capture after 8 s, so a 5 s camera stall is not a hang.
         let hang = if st == "capture" { 8.0 } else { 3.0 };
         s.push_str(&format!(
-            "[stages.{st}]\nbackoff_ms = 100\nmax_restarts = 20\nrestart_window_s = 60\nhang_timeout_s = {hang}\n"
+            "[stages.{st}]\nbackoff_ms = {BACKOFF_MS}\nmax_restarts = 20\nrestart_window_s = 60\nhang_timeout_s = {hang}\n"
         ));
     }
     let p = work.join("soak-pipeline.toml");
@@ -344,21 +347,6 @@ fn processes_of(cfg: &Path) -> Vec<(i32, String)> {
         }
     }
     v
-}
-
-fn shm_leftovers(instance: &str) -> Vec<String> {
-    let mut left = Vec::new();
-    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
-        if let Ok(rd) = std::fs::read_dir(dir) {
-            for e in rd.flatten() {
-                let n = e.file_name().to_string_lossy().to_string();
-                if n.contains(&format!("geoloc_{instance}_")) && !n.ends_with("global_mgmt") {
-                    left.push(format!("{dir}/{n}"));
-                }
-            }
-        }
-    }
-    left
 }
 
 fn percentile(v: &[f64], p: f64) -> Option<f64> {
@@ -596,7 +584,7 @@ impl Soak {
         let _ = sampler.join();
         std::thread::sleep(Duration::from_millis(500));
         let left_processes = processes_of(&self.cfg);
-        let leftovers = shm_leftovers(&self.instance);
+        let leftovers = geoloc_services::ipc::leftover_files(&self.instance);
         self.report(
             work,
             &faults,
@@ -902,10 +890,25 @@ impl Soak {
         let log = self.log.lock().map(|l| l.clone()).unwrap_or_default();
         let mut restarts: BTreeMap<String, Vec<f64>> = BTreeMap::new();
         let mut all_restarts = Vec::new();
+        // Restarts after the first delay only: the stage had run for 10 s or more before it died
+        // (a stage dying again sooner waits the crash-loop back-off, which grows).
+        let mut first_delay_restarts = Vec::new();
+        let mut last_delay: HashMap<String, f64> = HashMap::new();
         for l in &log {
+            if let (Some(d), Some(r)) = (l.text.find(" died ("), l.text.find("restarting in ")) {
+                let stage = l.text["launch: ".len().min(d)..d].to_string();
+                let ms: f64 = l.text[r + 14..]
+                    .split_whitespace()
+                    .next()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(f64::NAN);
+                last_delay.insert(stage, ms);
+                continue;
+            }
             let Some(i) = l.text.find(" ready again ") else {
                 continue;
             };
+            let stage = l.text["launch: ".len().min(i)..i].to_string();
             let ms: f64 = l.text[i + 13..]
                 .split_whitespace()
                 .next()
@@ -920,6 +923,9 @@ impl Soak {
             restarts.entry(kind.clone()).or_default().push(ms);
             if kind == "kill-stage" || kind == "hang-stage" {
                 all_restarts.push(ms);
+                if last_delay.get(&stage).copied() == Some(BACKOFF_MS) {
+                    first_delay_restarts.push(ms);
+                }
             }
         }
         let hangs_detected = log
@@ -1007,6 +1013,9 @@ impl Soak {
             "restart_ms_p99": percentile(&all_restarts, 99.0),
             "restart_ms_max": percentile(&all_restarts, 100.0),
             "restarts": all_restarts.len(),
+            "restarts_after_first_delay": first_delay_restarts.len(),
+            "restart_ms_after_first_delay_p50": percentile(&first_delay_restarts, 50.0),
+            "restart_ms_after_first_delay_p99": percentile(&first_delay_restarts, 99.0),
             "restart_ms_by_fault": restarts.iter().map(|(k, v)| (k.clone(), serde_json::json!({"n": v.len(), "p50": percentile(v, 50.0), "p99": percentile(v, 99.0), "max": percentile(v, 100.0)}))).collect::<serde_json::Map<_, _>>(),
             "hangs_detected": hangs_detected,
             "restarts_after_short_pauses": paused_restarts,

@@ -349,6 +349,30 @@ pub fn alive_node_names(instance: &str) -> Result<Vec<String>, IpcError> {
     Ok(v)
 }
 
+/// Files that iceoryx2 resources of an instance left in `/dev/shm` and `/tmp/iceoryx2` (none once
+/// every node has shut down or was cleaned up), except the prefix's 16-byte global management
+/// segment, which is iceoryx2's own and shared by all nodes of the prefix by design.
+pub fn leftover_files(instance: &str) -> Vec<String> {
+    let needle = format!("geoloc_{instance}_");
+    let mut left = Vec::new();
+    for dir in [
+        "/dev/shm",
+        "/tmp/iceoryx2",
+        "/tmp/iceoryx2/services",
+        "/tmp/iceoryx2/nodes",
+    ] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            for e in rd.flatten() {
+                let n = e.file_name().to_string_lossy().to_string();
+                if n.contains(&needle) && !n.ends_with("global_mgmt") {
+                    left.push(format!("{dir}/{n}"));
+                }
+            }
+        }
+    }
+    left
+}
+
 /// Marks every open descriptor of this process above stderr close-on-exec. iceoryx2 opens its
 /// node, lock and shared-memory files without `O_CLOEXEC`, so without this a child process
 /// inherits them (and with them the parent node's liveness lock and shared memory). Call before
