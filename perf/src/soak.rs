@@ -949,7 +949,7 @@ impl Soak {
                 .map(|(pid, pr)| (*pid, pr.name.clone(), pr.samples.clone()))
                 .collect::<Vec<_>>()
         });
-        let mut growth: BTreeMap<String, (i64, i64, f64)> = BTreeMap::new();
+        let mut growth: BTreeMap<String, (i64, i64, f64, i64)> = BTreeMap::new();
         for (_, name, s) in procs.unwrap_or_default() {
             let (Some(first), Some(last)) = (s.first(), s.last()) else {
                 continue;
@@ -963,9 +963,16 @@ impl Soak {
             let d_rss = last.rss_kb as i64 - base.rss_kb as i64;
             let d_fd = last.fds as i64 - base.fds as i64;
             let life = secs(last.t_ns, first.t_ns);
-            let e = growth.entry(name).or_insert((i64::MIN, i64::MIN, 0.0));
+            // Growth in the second half alone: warm-up levels off, a leak does not.
+            let half = base.t_ns + (last.t_ns - base.t_ns) / 2;
+            let mid = s.iter().find(|x| x.t_ns >= half).unwrap_or(base);
+            let d_late = last.rss_kb as i64 - mid.rss_kb as i64;
+            let e = growth
+                .entry(name)
+                .or_insert((i64::MIN, i64::MIN, 0.0, i64::MIN));
             if d_rss > e.0 {
                 e.0 = d_rss;
+                e.3 = d_late;
             }
             if d_fd > e.1 {
                 e.1 = d_fd;
@@ -1019,7 +1026,7 @@ impl Soak {
             "restart_ms_by_fault": restarts.iter().map(|(k, v)| (k.clone(), serde_json::json!({"n": v.len(), "p50": percentile(v, 50.0), "p99": percentile(v, 99.0), "max": percentile(v, 100.0)}))).collect::<serde_json::Map<_, _>>(),
             "hangs_detected": hangs_detected,
             "restarts_after_short_pauses": paused_restarts,
-            "growth_per_process": growth.iter().map(|(k, (r, f, life))| (k.clone(), serde_json::json!({"rss_kb": r, "fds": f, "lived_s": life}))).collect::<serde_json::Map<_, _>>(),
+            "growth_per_process": growth.iter().map(|(k, (r, f, life, late))| (k.clone(), serde_json::json!({"rss_kb": r, "rss_kb_second_half": late, "fds": f, "lived_s": life}))).collect::<serde_json::Map<_, _>>(),
             "orphans": self.orphans,
             "processes_left": left_processes.iter().map(|(p, n)| format!("{n} ({p})")).collect::<Vec<_>>(),
             "shm_left": leftovers,
