@@ -119,6 +119,23 @@ struct Launch {
     sub: Option<std::thread::JoinHandle<()>>,
 }
 
+impl Drop for Launch {
+    /// A soak that ends early (an error) stops the pipeline it started instead of leaving it running.
+    fn drop(&mut self) {
+        self.sub_stop.store(true, Ordering::Relaxed);
+        if let Ok(None) = self.child.try_wait() {
+            let _ = kill(Pid::from_raw(self.child.id() as i32), Signal::SIGTERM);
+            let t = Instant::now();
+            while matches!(self.child.try_wait(), Ok(None)) && t.elapsed() < Duration::from_secs(20)
+            {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 struct Soak {
     args: Args,
     bin: PathBuf,
