@@ -140,12 +140,7 @@ const CASES: &[Case] = &[
         prepare: |d| {
             db_copy(d);
             let p = d.join("bad-db/keypoints.bin");
-            let len = std::fs::metadata(&p).expect("meta").len();
-            std::fs::OpenOptions::new()
-                .write(true)
-                .open(&p)
-                .and_then(|f| f.set_len(len / 2))
-                .expect("truncate");
+            truncate_to_half(&p);
         },
         args: &["db-info", "DIR/bad-db"],
         exit: 2,

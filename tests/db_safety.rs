@@ -39,12 +39,7 @@ fn check_files_tells_replaced_moved_and_modified_apart() {
     // The mapped file itself modified in place: an error, before anything reads it.
     let mapped = Database::open(&db_dir).expect("open new");
     let p = db_dir.join("global.bin");
-    let len = std::fs::metadata(&p).expect("meta").len();
-    std::fs::OpenOptions::new()
-        .write(true)
-        .open(&p)
-        .and_then(|f| f.set_len(len / 2))
-        .expect("truncate");
+    truncate_to_half(&p);
     let e = mapped.check_files().expect_err("modified in place");
     assert!(e.to_string().contains("modified in place"), "{e}");
 }
@@ -83,12 +78,7 @@ fn a_running_pipeline_restarts_onto_a_replaced_database_and_never_reads_an_alter
     wait_for(d, before + 4, "pose after the swap");
     // Now alter the installed database in place.
     let p = d.join("db/keypoints.bin");
-    let len = std::fs::metadata(&p).expect("meta").len();
-    std::fs::OpenOptions::new()
-        .write(true)
-        .open(&p)
-        .and_then(|f| f.set_len(len / 2))
-        .expect("truncate");
+    truncate_to_half(&p);
     let t = Instant::now();
     while child.try_wait().expect("wait").is_none() {
         assert!(

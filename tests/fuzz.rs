@@ -238,17 +238,7 @@ fn database() -> &'static PathBuf {
     DB.get_or_init(|| {
         let tmp = Box::leak(Box::new(tempfile::tempdir().expect("tmp")));
         let dir = tmp.path().to_path_buf();
-        let cfg =
-            geoloc_db_builder::AreaConfig::from_str(&small_synthetic_config("sift", ""), &dir)
-                .expect("config");
-        geoloc_db_builder::build(
-            &cfg,
-            &geoloc_db_builder::BuildOptions {
-                out: dir.join("db"),
-                ..Default::default()
-            },
-        )
-        .expect("build");
+        small_db(&dir);
         dir.join("db")
     })
 }

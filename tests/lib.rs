@@ -99,8 +99,8 @@ pub fn write_config(dir: &Path, text: &str) -> PathBuf {
     p
 }
 
-/// Builds the small synthetic SIFT database (`dir/db`) and a simulated flight over it (`dir/flight`).
-pub fn small_db_and_flight(dir: &Path, flight: geoloc_db_builder::simulate::FlightOptions) {
+/// Builds the small synthetic SIFT database (`dir/db`) and returns its area config.
+pub fn small_db(dir: &Path) -> geoloc_db_builder::AreaConfig {
     let cfg = geoloc_db_builder::AreaConfig::from_str(&small_synthetic_config("sift", ""), dir)
         .expect("config");
     geoloc_db_builder::build(
@@ -111,8 +111,26 @@ pub fn small_db_and_flight(dir: &Path, flight: geoloc_db_builder::simulate::Flig
         },
     )
     .expect("build");
+    cfg
+}
+
+/// Builds the small synthetic SIFT database (`dir/db`) and a simulated flight over it (`dir/flight`).
+pub fn small_db_and_flight(dir: &Path, flight: geoloc_db_builder::simulate::FlightOptions) {
+    let cfg = small_db(dir);
     geoloc_db_builder::simulate::simulate_flight(&cfg, &dir.join("flight"), &flight)
         .expect("flight");
+}
+
+/// Cuts a file to half its length in place (a database file altered underneath its readers).
+pub fn truncate_to_half(path: &Path) {
+    let len = std::fs::metadata(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .len();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .and_then(|f| f.set_len(len / 2))
+        .unwrap_or_else(|e| panic!("truncating {}: {e}", path.display()));
 }
 
 /// Writes `pipeline.toml` in `dir` for the database `dir/db` and the query set `dir/flight`, output
