@@ -1,0 +1,492 @@
+//! Stage "pnp": pose of each candidate (RANSAC PnP, refinement, covariance), the acceptance
+//! evidence, and the choice of one fix per frame.
+
+use std::time::Instant;
+
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use opencv::core::{Mat, Point2f, Point3f, TermCriteria, Vector, CV_64F};
+use opencv::prelude::*;
+use opencv::{calib3d, imgproc};
+
+use crate::camera::{Camera, Pose};
+use crate::db::Database;
+use crate::geodesy::EnuFrame;
+use crate::Error;
+
+use super::{
+    k_mat, Acceptance, CandidateResult, Correspondences, Fix, LocalizerConfig, StageTimes,
+};
+
+/// Stage "pnp": pose from one candidate's correspondences and its acceptance.
+pub fn solve_candidate(
+    db: &Database,
+    cfg: &LocalizerConfig,
+    c: &Correspondences,
+) -> Result<CandidateResult, Error> {
+    let cam = db.manifest.camera;
+    let s = Instant::now();
+    let cand = db.pose(c.view);
+    let origin = Vector3::from(cand.position);
+    let pts3: Vec<Vector3<f64>> = c
+        .pts3
+        .iter()
+        .map(|p| Vector3::new(p[0], p[1], p[2]) - origin)
+        .collect();
+    let mut res = CandidateResult {
+        view: c.view,
+        matches: c.pts2.len(),
+        inliers: 0,
+        pose: None,
+        correction_m: f64::NAN,
+        inlier_ratio: f64::NAN,
+        spread: f64::NAN,
+        overlap: f64::NAN,
+        height_above_ground_m: f64::NAN,
+        position_cov: None,
+        match_ms: c.match_ms,
+        pnp_ms: 0.0,
+        reject: None,
+    };
+    if c.pts2.len() < cfg.min_inliers.max(6) {
+        res.reject = Some("too_few_matches");
+        res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
+        return Ok(res);
+    }
+    let method = match cfg.pnp_method.as_str() {
+        "ap3p" => calib3d::SOLVEPNP_AP3P,
+        "sqpnp" => calib3d::SOLVEPNP_SQPNP,
+        _ => calib3d::SOLVEPNP_EPNP,
+    };
+    let published = cfg.acceptance == "published";
+    let max_correction = if published {
+        Some(
+            cfg.max_correction_m
+                .unwrap_or(2.0 * db.manifest.grid.spacing_m),
+        )
+    } else {
+        cfg.max_correction_m
+    };
+    match solve_pnp(
+        &cam,
+        &pts3,
+        &c.pts2,
+        cfg.ransac_reproj_px,
+        cfg.ransac_iterations,
+        method,
+    )? {
+        None => res.reject = Some("pnp_failed"),
+        Some(p) => {
+            res.inliers = p.inliers;
+            let centre = p.centre + origin;
+            let pose = Pose::from_rotation([centre.x, centre.y, centre.z], &p.r_world_from_cam);
+            res.pose = Some(pose);
+            res.correction_m = (centre - origin).norm();
+            res.position_cov = p.cov;
+            evidence(db, &cam, c, &p, &pose, &mut res)?;
+            res.reject = if p.inliers < cfg.min_inliers {
+                Some("too_few_inliers")
+            } else if max_correction.is_some_and(|m| res.correction_m > m) {
+                Some("correction_too_large")
+            } else if published {
+                None
+            } else {
+                geometric_reject(db, &cfg.accept, &pose, &res)
+            };
+        }
+    }
+    res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
+    Ok(res)
+}
+
+/// Fills the evidence fields of a candidate with a PnP solution.
+fn evidence(
+    db: &Database,
+    cam: &Camera,
+    c: &Correspondences,
+    p: &PnpSolution,
+    pose: &Pose,
+    res: &mut CandidateResult,
+) -> Result<(), Error> {
+    res.inlier_ratio = p.inliers as f64 / c.pts2.len().max(1) as f64;
+    // Convex hull of the inlier pixels.
+    let hull_in: Vector<Point2f> = p
+        .inlier_idx
+        .iter()
+        .map(|&i| Point2f::new(c.pts2[i][0] as f32, c.pts2[i][1] as f32))
+        .collect();
+    res.spread = if hull_in.len() >= 3 {
+        let mut hull = Vector::<Point2f>::new();
+        imgproc::convex_hull(&hull_in, &mut hull, false, true)?;
+        imgproc::contour_area(&hull, false)? / (cam.width as f64 * cam.height as f64)
+    } else {
+        0.0
+    };
+    res.overlap = footprint_overlap(db, c.view, pose);
+    let mut zs: Vec<f64> = p.inlier_idx.iter().map(|&i| c.pts3[i][2]).collect();
+    zs.sort_by(f64::total_cmp);
+    if let Some(&zm) = zs.get(zs.len() / 2) {
+        res.height_above_ground_m = pose.position[2] - zm;
+    }
+    Ok(())
+}
+
+/// Share of view `view`'s stored 3D points that a database-camera at `pose` sees inside its image:
+/// how much of the view's ground footprint the pose's own footprint covers (used by the acceptance
+/// rule for a solved pose, and by the evaluation for the truth pose).
+pub fn footprint_overlap(db: &Database, view: usize, pose: &Pose) -> f64 {
+    let cam = db.manifest.camera;
+    let r_cw = pose.r_world_from_cam().transpose();
+    let c = Vector3::from(pose.position);
+    let kps = db.keypoints(view);
+    let (w, h) = (cam.width as f64 - 0.5, cam.height as f64 - 0.5);
+    let seen = kps
+        .iter()
+        .filter(|k| {
+            let q = r_cw * (Vector3::new(k.x as f64, k.y as f64, k.z as f64) - c);
+            cam.project(&q)
+                .is_some_and(|(u, v)| u >= -0.5 && v >= -0.5 && u <= w && v <= h)
+        })
+        .count();
+    seen as f64 / kps.len().max(1) as f64
+}
+
+/// `x >= min`, false for NaN (evidence that could not be measured never passes).
+fn at_least(x: f64, min: f64) -> bool {
+    x >= min
+}
+
+/// The geometric acceptance rule's verdict on a candidate with a pose (`None` = accepted).
+fn geometric_reject(
+    db: &Database,
+    a: &Acceptance,
+    pose: &Pose,
+    r: &CandidateResult,
+) -> Option<&'static str> {
+    let g = &db.manifest.grid;
+    let lo_alt = g
+        .altitudes_agl_m
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min);
+    let hi_alt = g.altitudes_agl_m.iter().copied().fold(0.0, f64::max);
+    let lo_tilt = g.tilts_deg.iter().copied().fold(90.0, f64::min);
+    let sigma_h = r
+        .position_cov
+        .map(|c| (c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt());
+    let agl = r.height_above_ground_m;
+    if !at_least(r.inlier_ratio, a.min_inlier_ratio) {
+        Some("low_inlier_ratio")
+    } else if !at_least(r.spread, a.min_inlier_spread) {
+        Some("inliers_clustered")
+    } else if !at_least(r.overlap, a.min_footprint_overlap) {
+        Some("footprint_mismatch")
+    } else if !at_least(agl, f64::MIN_POSITIVE)
+        || (lo_alt.is_finite() && agl < a.height_factor[0] * lo_alt)
+        || (hi_alt > 0.0 && agl > a.height_factor[1] * hi_alt)
+    {
+        Some("height_outside_envelope")
+    } else if pose.tilt_deg < lo_tilt - a.max_tilt_below_db_deg {
+        Some("tilt_outside_envelope")
+    } else if sigma_h.is_none_or(|s| !at_least(a.max_sigma_h_m, s)) {
+        Some("uncertain")
+    } else {
+        None
+    }
+}
+
+/// Picks the accepted candidate with the most inliers and converts it to WGS84. Under the
+/// geometric rule, a second accepted candidate with nearly as many inliers somewhere else makes
+/// the frame ambiguous (no fix): two places explain the image about equally well.
+pub fn choose(
+    db: &Database,
+    cfg: &LocalizerConfig,
+    frame: &EnuFrame,
+    results: Vec<CandidateResult>,
+    times: StageTimes,
+) -> Fix {
+    let best = results
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.reject.is_none())
+        .max_by_key(|(_, r)| r.inliers)
+        .map(|(i, _)| i);
+    let ambiguous = best.is_some_and(|b| {
+        cfg.acceptance != "published"
+            && results.iter().enumerate().any(|(j, r)| {
+                let (Some(p), Some(q)) = (r.pose, results[b].pose) else {
+                    return false;
+                };
+                j != b
+                    && r.reject.is_none()
+                    && r.inliers as f64 >= cfg.accept.ambiguity_ratio * results[b].inliers as f64
+                    && dist3(p.position, q.position) > cfg.accept.ambiguity_m
+            })
+    });
+    let best = if ambiguous { None } else { best };
+    let mut fix = Fix {
+        status: String::new(),
+        pose: None,
+        geodetic: None,
+        inliers: 0,
+        candidate: None,
+        candidate_pose: None,
+        sigma_h_m: None,
+        sigma_v_m: None,
+        times,
+        candidates: Vec::new(),
+    };
+    match best {
+        Some(i) => {
+            let r = &results[i];
+            fix.status = "ok".into();
+            fix.pose = r.pose;
+            fix.geodetic = r.pose.map(|p| frame.to_geodetic(p.position));
+            fix.inliers = r.inliers;
+            fix.candidate = Some(r.view);
+            fix.candidate_pose = Some(db.pose(r.view));
+            if let Some(c) = r.position_cov {
+                fix.sigma_h_m = Some((c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt());
+                fix.sigma_v_m = Some(c[(2, 2)].max(0.0).sqrt());
+            }
+        }
+        None => {
+            fix.status = if results.is_empty() {
+                "no_candidates".into()
+            } else if ambiguous {
+                "ambiguous".into()
+            } else {
+                // The reason of the candidate that came closest.
+                results
+                    .iter()
+                    .max_by_key(|r| (r.inliers, r.matches))
+                    .and_then(|r| r.reject)
+                    .unwrap_or("rejected")
+                    .into()
+            };
+            fix.inliers = results.iter().map(|r| r.inliers).max().unwrap_or(0);
+        }
+    }
+    fix.candidates = results;
+    fix
+}
+
+fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// A PnP solution (world frame shifted by the caller's origin).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PnpSolution {
+    pub centre: Vector3<f64>,
+    pub r_world_from_cam: Matrix3<f64>,
+    pub inliers: usize,
+    /// Indices (into the input points) of the inliers after refinement.
+    pub inlier_idx: Vec<usize>,
+    pub cov: Option<Matrix3<f64>>,
+}
+
+fn rot_from_rvec(r: &Vector3<f64>) -> Matrix3<f64> {
+    *nalgebra::Rotation3::from_scaled_axis(*r).matrix()
+}
+
+fn residuals(
+    cam: &Camera,
+    p: &Vector6<f64>,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    idx: &[usize],
+) -> Vec<f64> {
+    let r = rot_from_rvec(&Vector3::new(p[0], p[1], p[2]));
+    let t = Vector3::new(p[3], p[4], p[5]);
+    let mut out = Vec::with_capacity(idx.len() * 2);
+    for &i in idx {
+        let q = r * pts3[i] + t;
+        let (u, v) = cam.project(&q).unwrap_or((f64::NAN, f64::NAN));
+        out.push(u - pts2[i][0]);
+        out.push(v - pts2[i][1]);
+    }
+    out
+}
+
+/// OpenCV RANSAC PnP (EPnP hypotheses), Levenberg-Marquardt refinement on the inliers, and the
+/// position covariance from the reprojection Jacobian (residual variance x (J^T J)^-1).
+pub fn solve_pnp(
+    cam: &Camera,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    reproj_px: f64,
+    iterations: i32,
+    method: i32,
+) -> Result<Option<PnpSolution>, Error> {
+    if pts3.len() < 6 || pts3.len() != pts2.len() {
+        return Ok(None);
+    }
+    let obj: Vector<Point3f> = pts3
+        .iter()
+        .map(|p| Point3f::new(p.x as f32, p.y as f32, p.z as f32))
+        .collect();
+    let img: Vector<Point2f> = pts2
+        .iter()
+        .map(|p| Point2f::new(p[0] as f32, p[1] as f32))
+        .collect();
+    let k = k_mat(cam)?;
+    let dist = Mat::default();
+    let (mut rvec, mut tvec, mut inl) = (Mat::default(), Mat::default(), Mat::default());
+    let ok = calib3d::solve_pnp_ransac(
+        &obj,
+        &img,
+        &k,
+        &dist,
+        &mut rvec,
+        &mut tvec,
+        false,
+        iterations,
+        reproj_px as f32,
+        0.999,
+        &mut inl,
+        method,
+    )?;
+    if !ok || inl.empty() {
+        return Ok(None);
+    }
+    let idx: Vec<usize> = inl
+        .data_typed::<i32>()?
+        .iter()
+        .map(|&i| i as usize)
+        .collect();
+    if idx.len() < 6 {
+        return Ok(None);
+    }
+    let o_in: Vector<Point3f> = idx.iter().map(|&i| obj.get(i)).collect::<Result<_, _>>()?;
+    let i_in: Vector<Point2f> = idx.iter().map(|&i| img.get(i)).collect::<Result<_, _>>()?;
+    let crit = TermCriteria::new(
+        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+        30,
+        1e-10,
+    )?;
+    let mut rv = Mat::default();
+    let mut tv = Mat::default();
+    rvec.convert_to(&mut rv, CV_64F, 1.0, 0.0)?;
+    tvec.convert_to(&mut tv, CV_64F, 1.0, 0.0)?;
+    calib3d::solve_pnp_refine_lm(&o_in, &i_in, &k, &dist, &mut rv, &mut tv, crit)?;
+    let r = rv.data_typed::<f64>()?;
+    let t = tv.data_typed::<f64>()?;
+    if r.len() != 3 || t.len() != 3 || r.iter().chain(t).any(|v| !v.is_finite()) {
+        return Ok(None);
+    }
+    let p = Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2]);
+    // Inliers after refinement, at the RANSAC threshold.
+    let all: Vec<usize> = (0..pts3.len()).collect();
+    let res_all = residuals(cam, &p, pts3, pts2, &all);
+    let inliers: Vec<usize> = all
+        .iter()
+        .copied()
+        .filter(|&i| {
+            (res_all[2 * i].powi(2) + res_all[2 * i + 1].powi(2)).sqrt()
+                <= reproj_px.max(1e-6) * 1.5
+        })
+        .collect();
+    let rcw = rot_from_rvec(&Vector3::new(p[0], p[1], p[2]));
+    let tt = Vector3::new(p[3], p[4], p[5]);
+    let centre = -(rcw.transpose() * tt);
+    // Covariance of the camera centre by numeric Jacobians.
+    let cov = (inliers.len() > 6).then(|| {
+        let base = residuals(cam, &p, pts3, pts2, &inliers);
+        let n = base.len();
+        let mut jt = nalgebra::DMatrix::<f64>::zeros(6, n);
+        for k in 0..6 {
+            let mut q = p;
+            let h = if k < 3 { 1e-6 } else { 1e-4 };
+            q[k] += h;
+            let r1 = residuals(cam, &q, pts3, pts2, &inliers);
+            for (j, (a, b)) in r1.iter().zip(&base).enumerate() {
+                jt[(k, j)] = (a - b) / h;
+            }
+        }
+        let jtj: Matrix6<f64> = Matrix6::from_iterator((&jt * jt.transpose()).iter().copied());
+        let sigma2 = base.iter().map(|r| r * r).sum::<f64>() / (n as f64 - 6.0).max(1.0);
+        let cp = jtj.try_inverse()? * sigma2;
+        let mut jc = nalgebra::Matrix3x6::<f64>::zeros();
+        let c0 = centre;
+        for k in 0..6 {
+            let mut q = p;
+            let h = if k < 3 { 1e-6 } else { 1e-4 };
+            q[k] += h;
+            let rk = rot_from_rvec(&Vector3::new(q[0], q[1], q[2]));
+            let ck = -(rk.transpose() * Vector3::new(q[3], q[4], q[5]));
+            for a in 0..3 {
+                jc[(a, k)] = (ck[a] - c0[a]) / h;
+            }
+        }
+        Some(jc * cp * jc.transpose())
+    });
+    Ok(Some(PnpSolution {
+        centre,
+        r_world_from_cam: rcw.transpose(),
+        inliers: inliers.len(),
+        cov: cov.flatten(),
+        inlier_idx: inliers,
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pnp_recovers_a_known_pose_with_outliers() {
+        let cam = Camera::from_hfov(640, 480, 80.0).expect("camera");
+        let pose = Pose {
+            position: [3.0, -4.0, 70.0],
+            heading_deg: 40.0,
+            tilt_deg: 50.0,
+            roll_deg: 2.0,
+        };
+        let (mut p3, mut p2) = (Vec::new(), Vec::new());
+        let mut s = 12345u64;
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 10_000) as f64 / 10_000.0
+        };
+        while p3.len() < 200 {
+            let (u, v) = (rnd() * 639.0, rnd() * 479.0);
+            let ray = pose.r_world_from_cam() * cam.ray(u, v);
+            if ray.z >= -1e-3 {
+                continue;
+            }
+            let ground = 5.0 * rnd();
+            let t = (ground - 70.0) / ray.z;
+            let w = Vector3::from(pose.position) + ray * t;
+            p3.push(w);
+            let outlier = p3.len() % 4 == 0;
+            p2.push(if outlier {
+                [rnd() * 639.0, rnd() * 479.0]
+            } else {
+                [u, v]
+            });
+        }
+        let sol = solve_pnp(&cam, &p3, &p2, 1.0, 1000, calib3d::SOLVEPNP_EPNP)
+            .expect("pnp")
+            .expect("solution");
+        let c = sol.centre;
+        assert!((c - Vector3::from(pose.position)).norm() < 1e-3, "{c:?}");
+        assert!(
+            sol.inliers >= 150 && sol.inliers <= 151,
+            "inliers {}",
+            sol.inliers
+        );
+        let est = Pose::from_rotation([c.x, c.y, c.z], &sol.r_world_from_cam);
+        assert!(
+            (est.heading_deg - 40.0).abs() < 1e-3
+                && (est.tilt_deg - 50.0).abs() < 1e-3
+                && (est.roll_deg - 2.0).abs() < 1e-3
+        );
+        let cov = sol.cov.expect("cov");
+        assert!(
+            cov[(0, 0)] >= 0.0 && cov[(0, 0)].sqrt() < 0.01,
+            "exact data give a tiny covariance: {cov}"
+        );
+    }
+}

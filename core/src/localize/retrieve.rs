@@ -1,0 +1,305 @@
+//! Stage "retrieve": global retrieval over the database (exact scan or the compact index), the
+//! geometric re-ranking of its list, and the views near a prior fix.
+
+use opencv::calib3d;
+use opencv::core::{Mat, Point2f, Point3f, Vector};
+use opencv::prelude::*;
+use rayon::prelude::*;
+
+use crate::camera::Camera;
+use crate::db::Database;
+use crate::features::{self};
+use crate::Error;
+
+use super::{k_mat, LocalizerConfig};
+
+/// Top-`n` views by inner product of the (L2-normalised) global descriptors, most similar first,
+/// as `(view, similarity)`. Only the database's retrievable views take part (see
+/// [`crate::db::RetrievalRule`]): a view that sees no map has a degenerate vector whose L2 distance
+/// to any query (1.0) would beat every real view less than 0.5 similar, the normal case for a real
+/// photo against a render; by inner product such a vector scores 0 and is left out anyway.
+/// `subset` restricts the search to some views. A partial selection, not a full sort.
+pub fn retrieve(
+    db: &Database,
+    query: &[f32],
+    n: usize,
+    subset: Option<&[usize]>,
+) -> Vec<(usize, f32)> {
+    let g = db.manifest.features.global_dim;
+    if query.len() != g || n == 0 {
+        return Vec::new();
+    }
+    let m = db.global_matrix();
+    let sim = |i: usize| {
+        let row = &m[i * g..(i + 1) * g];
+        let s = row.iter().zip(query).map(|(a, b)| a * b).sum::<f32>();
+        if s.is_nan() {
+            f32::NEG_INFINITY
+        } else {
+            s
+        }
+    };
+    let mut d: Vec<(usize, f32)> = match subset {
+        Some(s) => s
+            .par_iter()
+            .filter(|&&i| db.is_retrievable(i))
+            .map(|&i| (i, sim(i)))
+            .collect(),
+        None => db
+            .retrievable()
+            .par_iter()
+            .with_min_len(256)
+            .map(|&i| (i, sim(i)))
+            .collect(),
+    };
+    // Most similar first (NaN was mapped to -inf, so this is a total order).
+    let order = |a: &(usize, f32), b: &(usize, f32)| b.1.total_cmp(&a.1);
+    let k = n.min(d.len());
+    if k == 0 {
+        return Vec::new();
+    }
+    if k < d.len() {
+        d.select_nth_unstable_by(k - 1, order);
+        d.truncate(k);
+    }
+    d.sort_by(order);
+    d
+}
+
+/// Cheap re-ranking of a long retrieval list: for each view, mutual nearest neighbours (ratio 0.9)
+/// between an even subsample of the query's keypoints and the view's strongest stored keypoints,
+/// then a RANSAC PnP on their stored 3D points; views are ordered by that inlier count (ties by
+/// retrieval similarity) and the first `keep` returned. Global descriptors of a real photo and a
+/// render are only loosely similar, so the right view is often in the top 30-50 but not the top 3;
+/// geometry sorts it to the front at a fraction of the learned matcher's cost.
+pub fn rerank(
+    db: &Database,
+    cfg: &LocalizerConfig,
+    keypoints: &[[f32; 2]],
+    descriptors: &features::Descriptors,
+    cands: &[(usize, f32)],
+    keep: usize,
+) -> Result<Vec<(usize, f32)>, Error> {
+    let nq = keypoints.len();
+    let k = cfg.rerank_keypoints.max(16);
+    let qi: Vec<usize> = if nq <= k {
+        (0..nq).collect()
+    } else {
+        (0..k).map(|i| i * nq / k).collect()
+    };
+    let qd = descriptors.select(&qi);
+    let cam = db.manifest.camera;
+    // Tier 1 (every view): mutual nearest neighbours.
+    let mut tier1: Vec<Tier1> = cands
+        .par_iter()
+        .map(|&(view, sim)| -> Result<_, Error> {
+            let kps = db.keypoints(view);
+            let mut vi: Vec<usize> = (0..kps.len()).collect();
+            vi.sort_by(|&a, &b| kps[b].score.total_cmp(&kps[a].score));
+            vi.truncate(k);
+            let vd = db.descriptors(view).select(&vi);
+            let pairs = mutual_nn(&qd, &vd, 0.9)?;
+            let o = db.pose(view).position;
+            let p3 = pairs
+                .iter()
+                .map(|&(_, j)| {
+                    let r = &kps[vi[j]];
+                    [r.x as f64 - o[0], r.y as f64 - o[1], r.z as f64 - o[2]]
+                })
+                .collect();
+            let p2 = pairs
+                .iter()
+                .map(|&(i, _)| {
+                    let q = keypoints[qi[i]];
+                    [q[0] as f64, q[1] as f64]
+                })
+                .collect();
+            Ok((view, sim, p3, p2))
+        })
+        .collect::<Result<_, _>>()?;
+    tier1.sort_by(|a, b| b.2.len().cmp(&a.2.len()).then(b.1.total_cmp(&a.1)));
+    // Tier 2 (the views with most mutual matches): RANSAC PnP inliers on their 3D points.
+    let verify = (keep + 3).min(tier1.len());
+    let mut scored: Vec<(usize, f32, usize, usize)> = tier1[..verify]
+        .par_iter()
+        .map(|(view, sim, p3, p2)| -> Result<_, Error> {
+            let inl = ransac_inliers(&cam, p3, p2, cfg.ransac_reproj_px, 100)?;
+            Ok((*view, *sim, inl, p3.len()))
+        })
+        .collect::<Result<_, _>>()?;
+    scored.sort_by(|a, b| b.2.cmp(&a.2).then(b.3.cmp(&a.3)).then(b.1.total_cmp(&a.1)));
+    Ok(scored
+        .into_iter()
+        .map(|(v, s, _, _)| (v, s))
+        .chain(tier1[verify..].iter().map(|t| (t.0, t.1)))
+        .take(keep)
+        .collect())
+}
+
+/// A view's mutual matches in re-ranking: view, similarity, 3D points (relative to the view's
+/// camera), query pixels.
+type Tier1 = (usize, f32, Vec<[f64; 3]>, Vec<[f64; 2]>);
+
+/// Inliers of a plain RANSAC PnP (EPnP, no refinement): the cheap geometric score of re-ranking.
+fn ransac_inliers(
+    cam: &Camera,
+    p3: &[[f64; 3]],
+    p2: &[[f64; 2]],
+    px: f64,
+    iterations: i32,
+) -> Result<usize, Error> {
+    if p3.len() < 6 || p3.len() != p2.len() {
+        return Ok(0);
+    }
+    let obj: Vector<Point3f> = p3
+        .iter()
+        .map(|p| Point3f::new(p[0] as f32, p[1] as f32, p[2] as f32))
+        .collect();
+    let img: Vector<Point2f> = p2
+        .iter()
+        .map(|p| Point2f::new(p[0] as f32, p[1] as f32))
+        .collect();
+    let (mut rvec, mut tvec, mut inl) = (Mat::default(), Mat::default(), Mat::default());
+    let ok = calib3d::solve_pnp_ransac(
+        &obj,
+        &img,
+        &k_mat(cam)?,
+        &Mat::default(),
+        &mut rvec,
+        &mut tvec,
+        false,
+        iterations,
+        px as f32,
+        0.99,
+        &mut inl,
+        calib3d::SOLVEPNP_AP3P,
+    )?;
+    Ok(if ok { inl.rows().max(0) as usize } else { 0 })
+}
+
+/// Mutual nearest neighbours with a ratio test. Float descriptors go through one matrix product
+/// (squared L2 = |a|^2 + |b|^2 - 2 a.b), binary ones through the Hamming matcher.
+fn mutual_nn(
+    a: &features::Descriptors,
+    b: &features::Descriptors,
+    ratio: f32,
+) -> Result<Vec<(usize, usize)>, Error> {
+    use features::Descriptors::Float;
+    let (
+        Float { dim, data: da },
+        Float {
+            dim: db_,
+            data: dbb,
+        },
+    ) = (a, b)
+    else {
+        return crate::matcher::NearestNeighbourMatcher { ratio }.match_descriptors(a, b);
+    };
+    let (m, n) = (a.len(), b.len());
+    if *dim != *db_ || m == 0 || n == 0 {
+        return Ok(Vec::new());
+    }
+    // ndarray's dot is matrixmultiply's blocked SGEMM (nalgebra's dynamic product is not blocked).
+    let (Ok(ma), Ok(mb)) = (
+        ndarray::ArrayView2::from_shape((m, *dim), da),
+        ndarray::ArrayView2::from_shape((n, *dim), dbb),
+    ) else {
+        return Ok(Vec::new());
+    };
+    // n x m, row j = view descriptor j against every query row (contiguous).
+    let dots = mb.dot(&ma.t());
+    let na: Vec<f32> = ma.rows().into_iter().map(|r| r.dot(&r)).collect();
+    let nb: Vec<f32> = mb.rows().into_iter().map(|r| r.dot(&r)).collect();
+    let r2 = ratio * ratio;
+    // Walk `dots` row by row (view descriptor j), keeping each query row's best two and each view
+    // descriptor's best query row.
+    let (mut b1, mut b2, mut bj) = (vec![f32::MAX; m], vec![f32::MAX; m], vec![0usize; m]);
+    let mut best_b = vec![(f32::MAX, 0usize); n];
+    for (j, col) in dots.rows().into_iter().enumerate() {
+        for (i, &dot) in col.iter().enumerate() {
+            let x = na[i] + nb[j] - 2.0 * dot;
+            if x < b1[i] {
+                b2[i] = b1[i];
+                b1[i] = x;
+                bj[i] = j;
+            } else if x < b2[i] {
+                b2[i] = x;
+            }
+            if x < best_b[j].0 {
+                best_b[j] = (x, i);
+            }
+        }
+    }
+    let fwd: Vec<(usize, f32, f32)> = (0..m).map(|i| (bj[i], b1[i], b2[i])).collect();
+    Ok(fwd
+        .iter()
+        .enumerate()
+        .filter(|(i, (j, b1, b2))| best_b[*j].1 == *i && *b1 < r2 * *b2)
+        .map(|(i, (j, _, _))| (i, *j))
+        .collect())
+}
+
+/// Retrieval as the localizer runs it: the top `n` by global similarity, or with re-ranking
+/// (`cfg.rerank_pool > n`) the best `n` of the top `rerank_pool` after [`rerank`].
+pub fn retrieve_candidates(
+    db: &Database,
+    cfg: &LocalizerConfig,
+    keypoints: &[[f32; 2]],
+    descriptors: &features::Descriptors,
+    global: &[f32],
+    n: usize,
+    subset: Option<&[usize]>,
+) -> Result<Vec<(usize, f32)>, Error> {
+    if cfg.rerank_pool > n {
+        let pool = retrieve(db, global, cfg.rerank_pool, subset);
+        rerank(db, cfg, keypoints, descriptors, &pool, n)
+    } else {
+        Ok(retrieve(db, global, n, subset))
+    }
+}
+
+/// Views within `radius` (horizontal m) of `p`.
+pub fn views_near(db: &Database, p: [f64; 3], radius: f64) -> Vec<usize> {
+    let r2 = radius * radius;
+    (0..db.len())
+        .filter(|&i| {
+            let q = db.pose(i).position;
+            (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) <= r2
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_mutual_nn_equals_the_reference_matcher() {
+        let mut s = 99u64;
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 10_000) as f32 / 10_000.0 - 0.5
+        };
+        let dim = 16;
+        let a: Vec<f32> = (0..120 * dim).map(|_| rnd()).collect();
+        // b holds noisy copies of the first 60 rows of a, then unrelated rows.
+        let mut b: Vec<f32> = a[..60 * dim].iter().map(|x| x + 0.05 * rnd()).collect();
+        b.extend((0..40 * dim).map(|_| rnd()));
+        let (da, db) = (
+            features::Descriptors::Float { dim, data: a },
+            features::Descriptors::Float { dim, data: b },
+        );
+        let fast = mutual_nn(&da, &db, 0.9).expect("fast");
+        let reference = crate::matcher::NearestNeighbourMatcher { ratio: 0.9 }
+            .match_descriptors(&da, &db)
+            .expect("reference");
+        assert_eq!(fast, reference);
+        assert!(
+            fast.len() >= 50 && fast.iter().filter(|(i, j)| i == j).count() >= 50,
+            "the noisy copies match back: {} pairs",
+            fast.len()
+        );
+    }
+}
