@@ -205,3 +205,19 @@ pub fn copy_dir(from: &Path, to: &Path) {
         }
     }
 }
+
+/// Runs `geoloc` and returns its stdout; panics with its stderr when it fails.
+pub fn run_ok(args: &[&str]) -> String {
+    let o = geoloc(args);
+    assert!(
+        o.status.success(),
+        "geoloc {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).to_string()
+}
+
+/// A path as `&str` for command lines.
+pub fn s(p: &Path) -> &str {
+    p.to_str().expect("utf8 path")
+}

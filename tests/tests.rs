@@ -11,6 +11,7 @@ mod maps;
 mod mavlink;
 mod models;
 mod pipeline;
+mod retrieval;
 mod security;
 mod slurm;
 mod soak;

@@ -32,20 +32,6 @@ fn simulate(cfg: &Path, out: &Path, frames: usize, extra: &[&str]) {
     run_ok(&args);
 }
 
-fn run_ok(args: &[&str]) -> String {
-    let o = geoloc(args);
-    assert!(
-        o.status.success(),
-        "geoloc {args:?} failed: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).to_string()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8 path")
-}
-
 #[test]
 fn views_that_see_no_map_are_left_out_of_retrieval() {
     let tmp = tempfile::tempdir().expect("tmp");

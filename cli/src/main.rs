@@ -100,6 +100,24 @@ enum Cmd {
         #[arg(required = true)]
         shards: Vec<PathBuf>,
     },
+    /// Copy a database with a compact retrieval index added: global descriptors PCA-whitened to
+    /// `--dims`, int8 codes, an inverted file of `--nlist` lists. For databases built without one
+    /// (build-db adds it by itself from `[index] min_views` retrievable views, 10,000 by default).
+    #[command(allow_negative_numbers = true)]
+    IndexDb {
+        /// The database to index (left as it is).
+        #[arg(long)]
+        db: PathBuf,
+        /// Where the indexed copy goes (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// Dimensions after PCA-whitening.
+        #[arg(long, default_value_t = 256)]
+        dims: usize,
+        /// Inverted lists (0 = about the square root of the retrievable views).
+        #[arg(long, default_value_t = 0)]
+        nlist: usize,
+    },
     /// Show what a database holds (counts, size, bytes per view, backend, area) and verify its checksums.
     #[command(allow_negative_numbers = true)]
     DbInfo {
@@ -202,6 +220,13 @@ enum Cmd {
         /// from an ortho of `map_resolution_m`, usually coarser than a drone photo).
         #[arg(long)]
         no_resolution_match: bool,
+        /// Global retrieval: `auto` (the database's compact index when it has one, else the exact
+        /// scan), `exact` (every f32 descriptor, the reference) or `index` (refused without one).
+        #[arg(long, default_value = "auto", value_parser = ["auto", "exact", "index"])]
+        retrieval: String,
+        /// Inverted lists searched per query with the compact index (0 = the index's default).
+        #[arg(long, default_value_t = 0)]
+        nprobe: usize,
         /// Threads for ONNX Runtime (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
@@ -442,6 +467,40 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
+        Cmd::IndexDb {
+            db,
+            out,
+            dims,
+            nlist,
+        } => {
+            let d = geoloc_core::db::Database::open(&db)?;
+            let t = std::time::Instant::now();
+            eprintln!(
+                "indexing {} retrievable views of {} ...",
+                d.retrievable().len(),
+                db.display()
+            );
+            let settings = geoloc_core::index::IndexSettings {
+                build: "always".into(),
+                dims,
+                nlist,
+                ..Default::default()
+            };
+            let m = d.write_with_index(&out, &settings)?;
+            let l = m.index.context("index missing after writing")?;
+            let bytes = m.files.get("index.bin").map_or(0, |e| e.bytes);
+            println!(
+                "{}: {} views indexed, {} dims, {} lists, {} probed by default, {:.0} B per view, {:.1} s",
+                out.display(),
+                l.entries,
+                l.dims,
+                l.nlist,
+                l.nprobe,
+                bytes as f64 / l.entries.max(1) as f64,
+                t.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
         Cmd::DbInfo {
             dir,
             json,
@@ -500,9 +559,13 @@ fn run(cli: Cli) -> Result<()> {
             max_correction_m,
             query_keypoints,
             no_resolution_match,
+            retrieval,
+            nprobe,
             threads,
         } => {
             let cfg = LocalizerConfig {
+                retrieval,
+                nprobe,
                 top_n: top_n.first().copied().unwrap_or(3),
                 rerank_pool: rerank,
                 rerank_keypoints,
@@ -693,6 +756,17 @@ fn db_info(dir: &Path, json: bool, verify: bool) -> Result<()> {
         rule.min_valid_fraction * 100.0,
         rule.min_keypoints
     );
+    match (m.index, m.files.get("index.bin")) {
+        (Some(l), Some(e)) => println!(
+            "index      {} views, PCA-whitened to {} dims, int8, {} lists ({} probed), {:.0} B per view",
+            l.entries,
+            l.dims,
+            l.nlist,
+            l.nprobe,
+            e.bytes as f64 / l.entries.max(1) as f64
+        ),
+        _ => println!("index      none (exact scan; `geoloc index-db` adds one)"),
+    }
     println!(
         "size       {:.2} MB, {:.1} KB per view",
         bytes as f64 / 1e6,

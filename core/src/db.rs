@@ -26,6 +26,7 @@ use sha2::{Digest, Sha256};
 use crate::camera::{Camera, Pose};
 use crate::features::{DescEncoding, Descriptors, FeatureConfig};
 use crate::geodesy::Geodetic;
+use crate::index::{CompactIndex, IndexLayout, IndexSettings};
 use crate::onnx::hex;
 use crate::vlad::Codebook;
 use crate::Error;
@@ -132,6 +133,13 @@ pub struct Manifest {
     /// existed, which are then filtered with [`RetrievalRule::default`] and full coverage.
     #[serde(default)]
     pub retrieval: Option<RetrievalRule>,
+    /// When the database gets a compact retrieval index (`index.bin`, [`crate::index`]); `None` in
+    /// databases built before it existed (no index).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub index_settings: Option<IndexSettings>,
+    /// The compact index this database has, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub index: Option<IndexLayout>,
     /// SHA-256 of the manifest serialised without this field.
     #[serde(default)]
     pub checksum: String,
@@ -410,7 +418,7 @@ impl DbWriter {
             .iter()
             .filter(|&&(c, k, usable)| !rule.admits_usable(c, k, usable))
             .count();
-        manifest.retrieval = Some(rule);
+        manifest.retrieval = Some(rule.clone());
         let coverage: Vec<f32> = self.hygiene.iter().map(|h| h.0).collect();
         let mut f = HashedFile::create(&t, "coverage.bin")?;
         f.write(&t, bytemuck::cast_slice(&coverage))?;
@@ -421,7 +429,36 @@ impl DbWriter {
             let (n, e) = f.finish(&t)?;
             files.insert(n.to_string(), e);
         }
-        for (name, bytes) in &self.extra {
+        let mut extra = self.extra;
+        let settings = manifest.index_settings.clone().unwrap_or_default();
+        let retrievable: Vec<usize> = (0..self.hygiene.len())
+            .filter(|&i| {
+                let (c, k, usable) = self.hygiene[i];
+                rule.admits_usable(c, k, usable)
+            })
+            .collect();
+        manifest.index = None;
+        // Shards get no index: it is learned over the whole database when they are merged.
+        if manifest.shard.count <= 1 && settings.wanted(retrievable.len()) {
+            let gp = t.join("global.bin");
+            let gf = File::open(&gp).map_err(|e| Error::io(&gp, e))?;
+            // SAFETY: our own temporary file, finished and synced above, not modified while mapped.
+            let gm = unsafe { Mmap::map(&gf) }.map_err(|e| Error::io(&gp, e))?;
+            let g: &[f32] = bytemuck::try_cast_slice(&gm[..])
+                .map_err(|e| db_err(&gp, format!("global.bin: {e}")))?;
+            let d = self.global_dim;
+            let (bytes, layout) = crate::index::build(
+                |v| &g[v * d..(v + 1) * d],
+                d,
+                self.views,
+                &retrievable,
+                &settings,
+                None,
+            )?;
+            extra.push(("index.bin", bytes));
+            manifest.index = Some(layout);
+        }
+        for (name, bytes) in &extra {
             let mut f = HashedFile::create(&t, name)?;
             f.write(&t, bytes)?;
             let (n, e) = f.finish(&t)?;
@@ -433,30 +470,40 @@ impl DbWriter {
             let (n, e) = f.finish(&t)?;
             files.insert(n.to_string(), e);
         }
-        manifest.format = FORMAT.into();
-        manifest.version = VERSION;
         manifest.views = self.views;
         manifest.keypoints = self.keypoints as usize;
-        let mut h = Sha256::new();
-        h.update(manifest.grid.build_hash.as_bytes());
-        for (n, e) in &files {
-            h.update(n.as_bytes());
-            h.update(e.sha256.as_bytes());
-        }
-        manifest.db_id = hex(&h.finalize())[..16].to_string();
-        manifest.files = files;
-        manifest.checksum = String::new();
-        manifest.checksum = manifest_checksum(&manifest)?;
-        let mp = t.join("manifest.json");
-        let text =
-            serde_json::to_string_pretty(&manifest).map_err(|e| Error::Config(e.to_string()))?;
-        let mut f = File::create(&mp).map_err(|e| Error::io(&mp, e))?;
-        f.write_all(text.as_bytes())
-            .map_err(|e| Error::io(&mp, e))?;
-        f.sync_all().map_err(|e| Error::io(&mp, e))?;
-        std::fs::rename(&t, &self.out).map_err(|e| Error::io(&self.out, e))?;
-        Ok(manifest)
+        publish(manifest, files, &t, &self.out)
     }
+}
+
+/// Fills in format, `db_id`, files and checksum, writes the manifest last (synced) and renames the
+/// temporary directory `tmp` to `out`.
+fn publish(
+    mut manifest: Manifest,
+    files: std::collections::BTreeMap<String, FileEntry>,
+    t: &Path,
+    out: &Path,
+) -> Result<Manifest, Error> {
+    manifest.format = FORMAT.into();
+    manifest.version = VERSION;
+    let mut h = Sha256::new();
+    h.update(manifest.grid.build_hash.as_bytes());
+    for (n, e) in &files {
+        h.update(n.as_bytes());
+        h.update(e.sha256.as_bytes());
+    }
+    manifest.db_id = hex(&h.finalize())[..16].to_string();
+    manifest.files = files;
+    manifest.checksum = String::new();
+    manifest.checksum = manifest_checksum(&manifest)?;
+    let mp = t.join("manifest.json");
+    let text = serde_json::to_string_pretty(&manifest).map_err(|e| Error::Config(e.to_string()))?;
+    let mut f = File::create(&mp).map_err(|e| Error::io(&mp, e))?;
+    f.write_all(text.as_bytes())
+        .map_err(|e| Error::io(&mp, e))?;
+    f.sync_all().map_err(|e| Error::io(&mp, e))?;
+    std::fs::rename(t, out).map_err(|e| Error::io(out, e))?;
+    Ok(manifest)
 }
 
 /// An open, memory-mapped database.
@@ -469,6 +516,7 @@ pub struct Database {
     kps: Mmap,
     desc: Mmap,
     codebook: Option<Codebook>,
+    index: Option<CompactIndex<Mmap>>,
     /// Per view: fraction of pixels that see the map (1.0 where the database does not record it).
     coverage: Vec<f32>,
     /// Views that retrieval may return ([`RetrievalRule`]), ascending.
@@ -686,6 +734,17 @@ impl Database {
             }
             None => None,
         };
+        let index = match manifest.index {
+            Some(layout) => {
+                let m = map_file(dir, "index.bin", f.get("index.bin"), &mut watched)?;
+                let ix = CompactIndex::open(m, n).map_err(|e| db_err(dir, e))?;
+                if ix.layout() != layout {
+                    return Err(db_err(dir, "index.bin does not match the manifest's index"));
+                }
+                Some(ix)
+            }
+            None => None,
+        };
         let coverage: Vec<f32> = match f.get("coverage.bin") {
             Some(e) => {
                 let m = map_file(dir, "coverage.bin", Some(e), &mut watched)?;
@@ -710,6 +769,7 @@ impl Database {
             kps,
             desc,
             codebook,
+            index,
             coverage,
             retrievable: Vec::new(),
             watched,
@@ -819,6 +879,64 @@ impl Database {
     pub fn descriptors(&self, i: usize) -> Descriptors {
         let fi = &self.manifest.features;
         decode_descriptors(self.descriptor_bytes(i), fi.desc_encoding, fi.desc_dim)
+    }
+
+    /// The compact retrieval index, if the database has one ([`crate::index`]).
+    pub fn index(&self) -> Option<&CompactIndex<Mmap>> {
+        self.index.as_ref()
+    }
+
+    /// A copy of this database at `out` with a compact retrieval index learned from its global
+    /// descriptors (replacing any it had): the files are copied, `index.bin` is added, and the new
+    /// database is published atomically like a build. For databases built without one.
+    pub fn write_with_index(
+        &self,
+        out: &Path,
+        settings: &IndexSettings,
+    ) -> Result<Manifest, Error> {
+        settings.validate()?;
+        if out.exists() {
+            return Err(db_err(
+                out,
+                "already exists; choose another --out or remove it",
+            ));
+        }
+        let name = out
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_else(|| "db".into());
+        let t = out.with_file_name(format!(".{name}.writing"));
+        if t.exists() {
+            std::fs::remove_dir_all(&t).map_err(|e| Error::io(&t, e))?;
+        }
+        std::fs::create_dir_all(&t).map_err(|e| Error::io(&t, e))?;
+        let mut files = self.manifest.files.clone();
+        files.remove("index.bin");
+        for n in files.keys() {
+            std::fs::copy(self.dir.join(n), t.join(n))
+                .map_err(|e| Error::io(self.dir.join(n), e))?;
+        }
+        let d = self.manifest.features.global_dim;
+        let g = self.global_matrix();
+        let (bytes, layout) = crate::index::build(
+            |v| &g[v * d..(v + 1) * d],
+            d,
+            self.len(),
+            self.retrievable(),
+            &IndexSettings {
+                build: "always".into(),
+                ..settings.clone()
+            },
+            None,
+        )?;
+        let mut f = HashedFile::create(&t, "index.bin")?;
+        f.write(&t, &bytes)?;
+        let (n, e) = f.finish(&t)?;
+        files.insert(n.to_string(), e);
+        let mut manifest = self.manifest.clone();
+        manifest.index_settings = Some(settings.clone());
+        manifest.index = Some(layout);
+        publish(manifest, files, &t, out)
     }
 
     /// The VLAD codebook, for VLAD databases.

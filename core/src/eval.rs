@@ -276,7 +276,8 @@ pub fn run_query_set(
             })
         });
         let truth_rank = truth_pose.map(|tp| {
-            crate::localize::retrieve(&loc.db, &g, DIAG_RANKS, None)
+            crate::localize::retrieve_global(&loc.db, &loc.cfg, &g, DIAG_RANKS, None)
+                .unwrap_or_default()
                 .iter()
                 .position(|&(v, _)| {
                     crate::localize::footprint_overlap(&loc.db, v, &tp) >= DIAG_OVERLAP

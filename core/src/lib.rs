@@ -15,6 +15,7 @@ pub mod eval;
 pub mod features;
 pub mod filter;
 pub mod image;
+pub mod index;
 pub mod localize;
 pub mod matcher;
 pub mod onnx;

@@ -789,6 +789,8 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
         }),
         files: Default::default(),
         retrieval: Some(cfg.retrieval.clone()),
+        index_settings: Some(cfg.index.clone()),
+        index: None,
         checksum: String::new(),
     };
     let manifest = w.finish(manifest, codebook.as_ref())?;

@@ -24,6 +24,10 @@ pub struct AreaConfig {
     /// `[retrieval]`: which views may be retrieval candidates (`min_valid_fraction`, `min_keypoints`).
     #[serde(default)]
     pub retrieval: geoloc_core::db::RetrievalRule,
+    /// `[index]`: the compact retrieval index (`build` = "auto" from `min_views` retrievable views,
+    /// "always", "never"; `dims` after PCA-whitening; `nlist` lists, 0 = about sqrt(views)).
+    #[serde(default)]
+    pub index: geoloc_core::index::IndexSettings,
     /// Directory of the config file (paths are resolved against it); not read from the file.
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -225,6 +229,9 @@ impl AreaConfig {
                 )));
             }
         }
+        self.index
+            .validate()
+            .map_err(|e| BuildError::Config(e.to_string()))?;
         let r = &self.retrieval;
         if !(0.0..=1.0).contains(&r.min_valid_fraction) {
             return Err(BuildError::Config(format!(
@@ -429,6 +436,7 @@ pub fn demo_config(local: LocalKind) -> AreaConfig {
         },
         render: RenderSection { max_range_m: 600.0 },
         retrieval: Default::default(),
+        index: Default::default(),
         base_dir: PathBuf::from("."),
     }
 }

@@ -66,6 +66,13 @@ pub struct PipelineSection {
     /// Retrieved views re-ranked by the cheap geometric check before matching (0 = off).
     #[serde(default = "default_rerank")]
     pub rerank: usize,
+    /// Retrieval: `auto` (the database's compact index when it has one, else the exact scan),
+    /// `exact` (scan every f32 descriptor) or `index` (the compact index; refused without one).
+    #[serde(default = "default_retrieval")]
+    pub retrieval: String,
+    /// Inverted lists searched per query with the compact index (0 = the index's default).
+    #[serde(default)]
+    pub nprobe: usize,
     /// Wake-ups: `event` (block on iceoryx2 events) or `poll` (busy polling, lowest latency).
     #[serde(default = "default_wakeup")]
     pub wakeup: String,
@@ -73,6 +80,10 @@ pub struct PipelineSection {
 
 fn default_acceptance() -> String {
     "geometric".into()
+}
+
+fn default_retrieval() -> String {
+    "auto".into()
 }
 
 fn default_rerank() -> usize {
@@ -433,6 +444,12 @@ impl PipelineConfig {
             return Err(format!(
                 "[pipeline] acceptance must be geometric or published, not '{}'",
                 p.acceptance
+            ));
+        }
+        if !matches!(p.retrieval.as_str(), "auto" | "exact" | "index") {
+            return Err(format!(
+                "[pipeline] retrieval must be auto, exact or index, not '{}'",
+                p.retrieval
             ));
         }
         if p.wakeup != "event" && p.wakeup != "poll" {

@@ -133,6 +133,8 @@ impl Ctx {
             top_n: self.cfg.pipeline.top_n,
             acceptance: self.cfg.pipeline.acceptance.clone(),
             rerank_pool: self.cfg.pipeline.rerank,
+            retrieval: self.cfg.pipeline.retrieval.clone(),
+            nprobe: self.cfg.pipeline.nprobe,
             models_dir: self
                 .cfg
                 .pipeline

@@ -55,6 +55,11 @@ pub struct LocalizerConfig {
     pub rerank_pool: usize,
     /// Keypoints per side in the re-ranking check.
     pub rerank_keypoints: usize,
+    /// Global retrieval: "auto" (the database's compact index when it has one, else the exact
+    /// scan), "exact" (inner product with every f32 descriptor, the reference) or "index".
+    pub retrieval: String,
+    /// Inverted lists searched per query with the compact index (0 = the index's default).
+    pub nprobe: usize,
     /// RANSAC reprojection threshold in pixels (published: 1.0; 3.0 measured faster and more accurate
     /// with XFeat on the Autzen flight, see perf/results).
     pub ransac_reproj_px: f64,
@@ -94,6 +99,8 @@ impl Default for LocalizerConfig {
             top_n: 3,
             rerank_pool: 40,
             rerank_keypoints: 256,
+            retrieval: "auto".into(),
+            nprobe: 0,
             ransac_reproj_px: 3.0,
             ransac_iterations: 1000,
             min_inliers: 15,

@@ -239,6 +239,39 @@ fn mutual_nn(
         .collect())
 }
 
+/// Top-`n` views by the configured retrieval (`cfg.retrieval`): the exact scan ([`retrieve`]) or
+/// the database's compact index ([`crate::index`]: PCA-whitened int8 codes; an IVF search over the
+/// whole database, the exact scan of the codes inside a `subset`). Similarities of the index are
+/// in the whitened space, comparable only with each other.
+pub fn retrieve_global(
+    db: &Database,
+    cfg: &LocalizerConfig,
+    query: &[f32],
+    n: usize,
+    subset: Option<&[usize]>,
+) -> Result<Vec<(usize, f32)>, Error> {
+    match (cfg.retrieval.as_str(), db.index()) {
+        ("exact", _) | ("auto", None) => Ok(retrieve(db, query, n, subset)),
+        ("index" | "auto", Some(ix)) => {
+            let Some(q) = ix.project(query) else {
+                return Ok(Vec::new());
+            };
+            Ok(match subset {
+                Some(s) => ix.search_exact(&q, n, Some(s)),
+                None => ix.search(&q, n, cfg.nprobe),
+            })
+        }
+        ("index", None) => Err(Error::Config(format!(
+            "retrieval 'index': {} has no compact index (build it with [index] build = \"always\" \
+             in the area config, or `geoloc index-db`)",
+            db.dir.display()
+        ))),
+        (other, _) => Err(Error::Config(format!(
+            "retrieval '{other}': use auto, exact or index"
+        ))),
+    }
+}
+
 /// Retrieval as the localizer runs it: the top `n` by global similarity, or with re-ranking
 /// (`cfg.rerank_pool > n`) the best `n` of the top `rerank_pool` after [`rerank`].
 pub fn retrieve_candidates(
@@ -251,10 +284,10 @@ pub fn retrieve_candidates(
     subset: Option<&[usize]>,
 ) -> Result<Vec<(usize, f32)>, Error> {
     if cfg.rerank_pool > n {
-        let pool = retrieve(db, global, cfg.rerank_pool, subset);
+        let pool = retrieve_global(db, cfg, global, cfg.rerank_pool, subset)?;
         rerank(db, cfg, keypoints, descriptors, &pool, n)
     } else {
-        Ok(retrieve(db, global, n, subset))
+        retrieve_global(db, cfg, global, n, subset)
     }
 }
 
