@@ -1,15 +1,21 @@
 #!/usr/bin/env bash
 #! Pipeline throughput against the single-process loop on the same frames, in one run:
 #! bench_pipeline.sh DB QUERYSET [MODELS_DIR] [THREADS]
-#! Prints frames/s of both, and how close the pipeline comes to its slowest stage's own rate.
+#! Environment: EP=cpu|cuda|tensorrt (execution provider of the network stages and of the single
+#! process), REPLICAS=N (processes of local-match; the one knob integrators turn first),
+#! ENCODE_REPLICAS=N, MODE=fast|realtime (realtime: capture at RATE_HZ, default 2), GEOLOC=path.
+#! Prints frames/s of both, how close the pipeline comes to its slowest stage's own rate, and the
+#! capture-to-pose latency against the single process's per-frame latency.
 set -euo pipefail
 db=$(realpath "$1"); qs=$(realpath "$2"); models=${3:-}; threads=${4:-1}
-bin=$(dirname "$(realpath "$0")")/../target/release/geoloc
+ep=${EP:-cpu}; replicas=${REPLICAS:-1}; encode_replicas=${ENCODE_REPLICAS:-1}; mode=${MODE:-fast}
+bin=${GEOLOC:-$(dirname "$(realpath "$0")")/../target/release/geoloc}
 work=$(mktemp -d)
 n=$(ls "$qs/images" | wc -l)
 margs=(); [ -n "$models" ] && margs=(--models-dir "$(realpath "$models")")
 t0=$(date +%s.%N)
-"$bin" localize --db "$db" --queries "$qs" --out "$work/single" --no-tracking --threads "$threads" "${margs[@]}" > "$work/single.log"
+"$bin" localize --db "$db" --queries "$qs" --out "$work/single" --no-tracking --threads "$threads" \
+  --execution-provider "$ep" "${margs[@]}" > "$work/single.log"
 t1=$(date +%s.%N)
 cat > "$work/pipeline.toml" <<TOML
 [pipeline]
@@ -17,29 +23,39 @@ db = "$db"
 source = "$qs"
 out = "$work/pipe"
 instance = "bench$$"
-max_in_flight = 4
+mode = "$mode"
+$( [ "$mode" = realtime ] && echo "rate_hz = ${RATE_HZ:-2}" )
+max_in_flight = $((4 * replicas))
 $( [ -n "$models" ] && echo "models_dir = \"$(realpath "$models")\"" )
 [stages.capture]
 [stages.global-encode]
 threads = $threads
+replicas = $encode_replicas
+execution_provider = "$ep"
 [stages.retrieve]
 [stages.local-match]
 threads = $threads
+replicas = $replicas
+execution_provider = "$ep"
 [stages.pnp]
 [stages.sink]
 TOML
 "$bin" launch --config "$work/pipeline.toml" > "$work/pipe.log" 2>&1
 single=$(python3 -c "import json;d=json.load(open('$work/single/summary.json'));print(f\"{1000/d['mean_latency_ms']:.2f} frames/s (mean {d['mean_latency_ms']:.1f} ms per frame; wall incl. start-up {$n/($t1-$t0):.2f} frames/s)\")")
-echo "frames: $n, ONNX/compute threads per stage: $threads, machine: $(nproc) cores"
+echo "frames: $n, ONNX/compute threads per stage: $threads, local-match replicas: $replicas, global-encode replicas: $encode_replicas, provider: $ep, mode: $mode, machine: $(nproc) cores"
 echo "single process (geoloc localize --no-tracking): $single"
-grep -E "throughput|^  (capture|global-encode|retrieve|local-match|pnp) |end to end|accepted" "$work/pipe.log"
-python3 - "$work/pipe.log" <<'PY'
-import re, sys
+grep -E "throughput|^  (capture|global-encode|retrieve|local-match|pnp|  local-match#[0-9]|  global-encode#[0-9]) |end to end|accepted" "$work/pipe.log" || true
+python3 - "$work/pipe.log" "$work/single/summary.json" <<'PY'
+import json, re, sys
 t = open(sys.argv[1]).read()
+single = json.load(open(sys.argv[2]))["mean_latency_ms"]
 thr = float(re.search(r"throughput ([0-9.]+) Hz", t).group(1))
 p50 = {m.group(1): float(m.group(2)) for m in re.finditer(r"^  (global-encode|retrieve|local-match|pnp|capture)\s+([0-9.]+)", t, re.M)}
 slow = max(p50, key=p50.get)
 rate = 1000.0 / p50[slow]
-print(f"pipeline throughput {thr:.2f} frames/s; slowest stage {slow} p50 {p50[slow]:.1f} ms = {rate:.2f} frames/s on its own; pipeline reaches {100*thr/rate:.0f} % of it")
+e2e = re.search(r"end to end \(capture->pnp\)\s+([0-9.]+)", t)
+print(f"pipeline throughput {thr:.2f} frames/s = {thr * single / 1000:.2f}x the single process; slowest stage {slow} p50 {p50[slow]:.1f} ms = {rate:.2f} frames/s on its own; pipeline reaches {100*thr/rate:.0f} % of it")
+if e2e:
+    print(f"capture-to-pose p50 {float(e2e.group(1)):.0f} ms = {float(e2e.group(1)) / single:.2f}x the single process's {single:.0f} ms per frame")
 PY
 rm -rf "$work"

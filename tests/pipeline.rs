@@ -142,6 +142,132 @@ fn truth(dir: &Path) -> std::collections::HashMap<String, (f64, f64)> {
     t.into_iter().map(|(k, v)| (k, (v.lat, v.lon))).collect()
 }
 
+/// Counts the fixes, checking that each lies at its own frame's truth (consecutive frames are
+/// about 20 m apart: a pose of another frame would be far off) and that other rows are dropped or
+/// rejected frames.
+fn fixes_of_their_own_frame(
+    what: &str,
+    rows: &[(String, String, f64, f64, f64)],
+    tr: &std::collections::HashMap<String, (f64, f64)>,
+) -> usize {
+    let mut fixes = 0;
+    for r in rows {
+        if r.1 == "ok" {
+            fixes += 1;
+            let (la, lo) = tr[&r.0];
+            let dn = (r.2 - la) * 111_195.0;
+            let de = (r.3 - lo) * 111_195.0 * la.to_radians().cos();
+            assert!(
+                (dn * dn + de * de).sqrt() < 5.0,
+                "{what}: {} got a pose {:.1} m from its truth",
+                r.0,
+                (dn * dn + de * de).sqrt()
+            );
+        } else {
+            assert!(
+                r.1 == "dropped" || r.1.starts_with("too_few") || r.1 == "correction_too_large",
+                "{what}: status {}",
+                r.1
+            );
+        }
+    }
+    fixes
+}
+
+/// The pid of replica `replica` of a stage binary running for `cfg` (from its environment).
+fn pid_of_replica(binary: &str, cfg: &Path, replica: usize) -> Option<i32> {
+    let want = format!("{}={replica}", geoloc_ipc_types::REPLICA_ENV);
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid = e.file_name().to_string_lossy().parse::<i32>().ok()?;
+        let cmd = String::from_utf8_lossy(&std::fs::read(e.path().join("cmdline")).ok()?)
+            .replace('\0', " ");
+        let env = std::fs::read(e.path().join("environ")).ok()?;
+        let mine = cmd.contains(binary) && cmd.contains(cfg.to_string_lossy().as_ref());
+        (mine && env.split(|&b| b == 0).any(|v| v == want.as_bytes())).then_some(pid)
+    })
+}
+
+#[test]
+fn replicas_share_the_frames_and_one_restarts_alone() {
+    let s = setup(12);
+    let tr = truth(&s.dir);
+    let inst = instance("replicas");
+    let cfg = pipeline_config(
+        &s.dir,
+        &inst,
+        "frame_timeout_s = 4.0\nmax_in_flight = 4",
+        "",
+    );
+    let text = std::fs::read_to_string(&cfg).expect("config");
+    let text = ["global-encode", "local-match"].iter().fold(text, |t, st| {
+        t.replace(
+            &format!("[stages.{st}]\nbackoff_ms = 100\n"),
+            &format!("[stages.{st}]\nbackoff_ms = 100\nreplicas = 2\n"),
+        )
+    });
+    std::fs::write(&cfg, text).expect("write config");
+    let child = start_launch(&cfg);
+    let t0 = Instant::now();
+    while (poses_so_far(&s.dir) < 3 || pid_of_replica("geoloc-match", &cfg, 1).is_none())
+        && t0.elapsed() < Duration::from_secs(60)
+    {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let pid = pid_of_replica("geoloc-match", &cfg, 1).expect("local-match#1 is running");
+    assert!(pid_of_replica("geoloc-match", &cfg, 0).is_some_and(|p| p != pid));
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(pid),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .expect("kill");
+    let (ok, log) = finish(child);
+    assert!(ok, "launch failed:\n{log}");
+    assert!(log.contains("restarted local-match#1"), "{log}");
+    assert!(
+        !log.contains("restarted local-match#0"),
+        "the other replica was left alone: {log}"
+    );
+    let rows = poses(&s.dir.join("out/poses.csv"));
+    assert_eq!(rows.len(), 12, "every frame has a row");
+    let fixes = fixes_of_their_own_frame("replicas", &rows, &tr);
+    assert!(fixes >= 8, "only {fixes} fixes:\n{log}");
+    // Both replicas of both stages did work, and the profile shows each.
+    let timings = std::fs::read_to_string(s.dir.join("out/timings.csv")).expect("timings");
+    let used = |st: geoloc_ipc_types::Stage| -> std::collections::BTreeSet<usize> {
+        timings
+            .lines()
+            .skip(1)
+            .filter_map(|l| l.rsplit(',').next()?.parse::<u32>().ok())
+            .map(|r| {
+                geoloc_ipc_types::FrameHeader {
+                    replicas: r,
+                    ..Default::default()
+                }
+                .replica(st)
+            })
+            .collect()
+    };
+    for st in [
+        geoloc_ipc_types::Stage::GlobalEncode,
+        geoloc_ipc_types::Stage::LocalMatch,
+    ] {
+        assert_eq!(used(st).len(), 2, "{st:?} frames went to both replicas");
+    }
+    let o = geoloc(&["profile", s.dir.join("out").to_str().expect("utf8")]);
+    let prof = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        prof.contains("local-match#0") && prof.contains("local-match#1"),
+        "profile: {prof}"
+    );
+    let report = std::fs::read_to_string(s.dir.join("out/launch.json")).expect("launch.json");
+    assert!(report.contains("\"local-match#1\""), "{report}");
+    assert!(
+        shm_leftovers(&inst).is_empty(),
+        "left behind {:?}",
+        shm_leftovers(&inst)
+    );
+}
+
 #[test]
 fn killing_each_stage_mid_flight_recovers_without_mixing_frames() {
     let s = setup(12);
@@ -187,28 +313,7 @@ fn killing_each_stage_mid_flight_recovers_without_mixing_frames() {
         );
         let rows = poses(&s.dir.join("out/poses.csv"));
         assert_eq!(rows.len(), 12, "{stage}: every frame has a row");
-        let mut fixes = 0;
-        for r in &rows {
-            if r.1 == "ok" {
-                fixes += 1;
-                let (la, lo) = tr[&r.0];
-                let dn = (r.2 - la) * 111_195.0;
-                let de = (r.3 - lo) * 111_195.0 * la.to_radians().cos();
-                // Consecutive frames are about 20 m apart: a pose of another frame would be far off.
-                assert!(
-                    (dn * dn + de * de).sqrt() < 5.0,
-                    "{stage}: {} got a pose {:.1} m from its truth",
-                    r.0,
-                    (dn * dn + de * de).sqrt()
-                );
-            } else {
-                assert!(
-                    r.1 == "dropped" || r.1.starts_with("too_few") || r.1 == "correction_too_large",
-                    "{stage}: status {}",
-                    r.1
-                );
-            }
-        }
+        let fixes = fixes_of_their_own_frame(stage, &rows, &tr);
         assert!(
             fixes >= 8,
             "{stage}: only {fixes} fixes after the restart:\n{log}"
@@ -328,6 +433,25 @@ fn bad_pipeline_configs_fail_before_anything_starts() {
             "execution_provider must be",
         ),
         (good.replace("db = \"db\"", "db = \"nowhere\""), "nowhere"),
+        (
+            good.replace("[stages.retrieve]\n", "[stages.retrieve]\nreplicas = 2\n"),
+            "only global-encode, local-match and pnp may have replicas",
+        ),
+        (
+            good.replace("[stages.pnp]\n", "[stages.pnp]\nreplicas = 9\n"),
+            "replicas must be 1 to 4",
+        ),
+        (
+            good.replace(
+                "[stages.local-match]\n",
+                "[stages.local-match]\nreplicas = 2\ncores = [0, 1, 1]\n",
+            ),
+            "cannot be split evenly",
+        ),
+        (
+            good.replace("[pipeline]\n", "[pipeline]\nretrieval = \"fast\"\n"),
+            "retrieval must be auto, exact or index",
+        ),
     ];
     for (i, (text, want)) in cases.iter().enumerate() {
         let p = s.dir.join(format!("bad{i}.toml"));

@@ -227,6 +227,13 @@ enum Cmd {
         /// Inverted lists searched per query with the compact index (0 = the index's default).
         #[arg(long, default_value_t = 0)]
         nprobe: usize,
+        /// ONNX Runtime execution provider of the feature and matcher models: cpu, cuda or
+        /// tensorrt. A provider that does not load is an error, never a silent CPU fallback.
+        #[arg(long, env = "GEOLOC_EXECUTION_PROVIDER", default_value = "cpu", value_parser = ["cpu", "cuda", "tensorrt"])]
+        execution_provider: String,
+        /// TensorRT engine cache folder (with --execution-provider tensorrt).
+        #[arg(long, env = "GEOLOC_TRT_CACHE")]
+        trt_cache: Option<PathBuf>,
         /// Threads for ONNX Runtime (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
@@ -561,8 +568,11 @@ fn run(cli: Cli) -> Result<()> {
             no_resolution_match,
             retrieval,
             nprobe,
+            execution_provider,
+            trt_cache,
             threads,
         } => {
+            geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache)?;
             let cfg = LocalizerConfig {
                 retrieval,
                 nprobe,

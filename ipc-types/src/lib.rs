@@ -51,6 +51,12 @@ impl Stage {
         }
     }
 
+    /// Whether the stage may run as several processes (`[stages.X] replicas`): the per-frame
+    /// compute stages; capture, retrieve (tracking state) and sink (one output) may not.
+    pub fn can_replicate(self) -> bool {
+        matches!(self, Stage::GlobalEncode | Stage::LocalMatch | Stage::Pnp)
+    }
+
     /// From a name (frame stages and the bridge).
     pub fn from_name(s: &str) -> Option<Stage> {
         Stage::ALL
@@ -66,10 +72,23 @@ pub const STAGES: usize = 6;
 pub const MAX_CANDIDATES: usize = 64;
 /// Most query keypoints.
 pub const MAX_KEYPOINTS: usize = 4096;
-/// Publishers per service (a restarted stage may briefly coexist with its dead predecessor).
-pub const MAX_PUBLISHERS: usize = 2;
-/// Subscribers per service (the next stage, its restarted twin, one observer).
-pub const MAX_SUBSCRIBERS: usize = 3;
+/// Most processes of one stage (`[stages.X] replicas`, for global-encode, local-match and pnp).
+pub const MAX_REPLICAS: usize = 4;
+/// Publishers per service (every replica of a stage; a restarted one may briefly coexist with its
+/// dead predecessor).
+pub const MAX_PUBLISHERS: usize = MAX_REPLICAS + 1;
+/// Subscribers per service (every replica of the next stage, a restarted twin, one observer).
+pub const MAX_SUBSCRIBERS: usize = MAX_REPLICAS + 2;
+/// Most iceoryx2 nodes of a pipeline instance (stages with their replicas, restarted twins, the
+/// launcher, the bridge, observers).
+pub const MAX_NODES: usize = 40;
+/// The environment variable that tells a stage process which replica of its stage it is.
+pub const REPLICA_ENV: &str = "GEOLOC_REPLICA";
+
+/// The heartbeat event id of replica `replica` of `stage` (unique per process role).
+pub fn heartbeat_id(stage: Stage, replica: usize) -> usize {
+    stage as usize * MAX_REPLICAS + replica
+}
 /// Samples a subscriber buffers; when full the oldest is overwritten (latest wins).
 pub const BUFFER: usize = 4;
 /// Samples a publisher may hold loaned at once.
@@ -81,7 +100,7 @@ pub const MAX_LOANS: usize = 2;
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
 )]
-#[type_name("geoloc.FrameHeader.v1")]
+#[type_name("geoloc.FrameHeader.v2")]
 pub struct FrameHeader {
     pub sequence: u64,
     pub capture_ns: u64,
@@ -93,10 +112,22 @@ pub struct FrameHeader {
     pub total_frames: u32,
     /// 0 = fine; otherwise an [`ErrorCode`] set by the stage that failed the frame.
     pub error: u32,
-    pub _pad: u32,
+    /// Which replica of each stage handled the frame: 4 bits per stage ([`FrameHeader::replica`]).
+    pub replicas: u32,
 }
 
 impl FrameHeader {
+    /// The replica of stage `s` that handled this frame (0 when the stage has one process).
+    pub fn replica(&self, s: Stage) -> usize {
+        ((self.replicas >> (4 * (s as u32 % 8))) & 0xf) as usize
+    }
+
+    /// Records that replica `k` of stage `s` handled this frame.
+    pub fn set_replica(&mut self, s: Stage, k: usize) {
+        let shift = 4 * (s as u32 % 8);
+        self.replicas = (self.replicas & !(0xf << shift)) | (((k as u32) & 0xf) << shift);
+    }
+
     /// Time a stage took, if it ran (always `None` for the bridge, which stamps no frame).
     pub fn stage_ns(&self, s: Stage) -> Option<u64> {
         let a = *self.stage_start_ns.get(s as usize)?;
@@ -384,6 +415,31 @@ mod tests {
         h.stage_start_ns[Stage::Retrieve as usize] = 100;
         h.stage_end_ns[Stage::Retrieve as usize] = 350;
         assert_eq!(h.stage_ns(Stage::Retrieve), Some(250));
+        h.set_replica(Stage::LocalMatch, 3);
+        h.set_replica(Stage::Pnp, 1);
+        h.set_replica(Stage::LocalMatch, 2);
+        assert_eq!(
+            (
+                h.replica(Stage::GlobalEncode),
+                h.replica(Stage::LocalMatch),
+                h.replica(Stage::Pnp)
+            ),
+            (0, 2, 1)
+        );
+        let ids: std::collections::BTreeSet<usize> = Stage::ALL
+            .into_iter()
+            .chain([Stage::Mavlink])
+            .flat_map(|s| (0..MAX_REPLICAS).map(move |k| heartbeat_id(s, k)))
+            .collect();
+        assert_eq!(
+            ids.len(),
+            (STAGES + 1) * MAX_REPLICAS,
+            "heartbeat ids are unique"
+        );
+        assert!(
+            ids.iter().all(|&i| i <= 64),
+            "within the event service's id range"
+        );
         let m = FeaturesMeta {
             n: 10,
             dim: 64,

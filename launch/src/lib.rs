@@ -65,6 +65,10 @@ pub struct LaunchReport {
 
 struct Running {
     stage: Stage,
+    /// Which replica of its stage this process is (0 when the stage has one).
+    replica: usize,
+    /// The stage's name, with `#replica` when it has several.
+    label: String,
     child: Option<Child>,
     /// Start of the current process, for hang detection (moved on when the launcher itself
     /// was not scheduled).
@@ -83,10 +87,17 @@ struct Running {
     report: StageReport,
 }
 
+impl Running {
+    /// This process's heartbeat event id.
+    fn hb(&self) -> usize {
+        geoloc_ipc_types::heartbeat_id(self.stage, self.replica)
+    }
+}
+
 /// A stage that dies within this time of its start is in a crash loop (its back-off grows).
 const QUICK_DEATH: Duration = Duration::from_secs(10);
 
-fn spawn(bin_dir: &Path, cfg_path: &Path, s: Stage) -> Result<Child, LaunchError> {
+fn spawn(bin_dir: &Path, cfg_path: &Path, s: Stage, replica: usize) -> Result<Child, LaunchError> {
     let bin = bin_dir.join(stage_binary(s));
     // The launcher's own iceoryx2 files (its node's liveness lock among them) must not live on in
     // the stages.
@@ -95,6 +106,7 @@ fn spawn(bin_dir: &Path, cfg_path: &Path, s: Stage) -> Result<Child, LaunchError
         .arg("--config")
         .arg(cfg_path)
         .env(LAUNCHER_PID_ENV, std::process::id().to_string())
+        .env(geoloc_ipc_types::REPLICA_ENV, replica.to_string())
         .stdin(Stdio::null())
         .spawn()
         .map_err(|e| LaunchError::Runtime(format!("starting {}: {e}", bin.display())))
@@ -114,11 +126,16 @@ pub fn launch(
     let cfg = PipelineConfig::from_file(cfg_path).map_err(LaunchError::Config)?;
     let cfg_path = std::path::absolute(cfg_path).unwrap_or_else(|_| cfg_path.to_path_buf());
     // The frame stages, then the flight-controller bridge when the config has one.
-    let processes: Vec<Stage> = Stage::ALL
+    let stages: Vec<Stage> = Stage::ALL
         .into_iter()
         .chain(cfg.mavlink.as_ref().map(|_| Stage::Mavlink))
         .collect();
-    for &s in &processes {
+    // Every process: a stage with replicas is several.
+    let processes: Vec<(Stage, usize)> = stages
+        .iter()
+        .flat_map(|&s| (0..cfg.stages.get(s).replicas.max(1)).map(move |k| (s, k)))
+        .collect();
+    for &s in &stages {
         let b = bin_dir.join(stage_binary(s));
         if !b.is_file() {
             return Err(LaunchError::Config(format!(
@@ -173,8 +190,13 @@ pub fn launch(
     let mut beats: HashMap<usize, Instant> = HashMap::new();
     let mut run: Vec<Running> = processes
         .iter()
-        .map(|&s| Running {
+        .map(|&(s, k)| Running {
             stage: s,
+            replica: k,
+            label: match cfg.stages.get(s).replicas {
+                0 | 1 => s.name().to_string(),
+                _ => format!("{}#{k}", s.name()),
+            },
             child: None,
             started: Instant::now(),
             spawned: Instant::now(),
@@ -184,20 +206,23 @@ pub fn launch(
             recent: Vec::new(),
             was_ready: false,
             report: StageReport {
-                name: s.name().into(),
+                name: match cfg.stages.get(s).replicas {
+                    0 | 1 => s.name().to_string(),
+                    _ => format!("{}#{k}", s.name()),
+                },
                 ..Default::default()
             },
         })
         .collect();
     // Downstream first; the capture once everything else reported ready.
     for r in run.iter_mut().rev().filter(|r| r.stage != Stage::Capture) {
-        r.child = Some(spawn(bin_dir, &cfg_path, r.stage)?);
+        r.child = Some(spawn(bin_dir, &cfg_path, r.stage, r.replica)?);
         r.started = Instant::now();
         r.spawned = r.started;
         r.report.starts += 1;
         log(&format!(
             "started {} (pid {})",
-            r.stage.name(),
+            r.label,
             r.child.as_ref().map(|c| c.id()).unwrap_or(0)
         ));
     }
@@ -236,7 +261,7 @@ pub fn launch(
         }
         for r in run.iter_mut() {
             // Ready: a heartbeat that came after this process was spawned.
-            let beat = beats.get(&(r.stage as usize)).copied();
+            let beat = beats.get(&r.hb()).copied();
             if r.child.is_some() && beat.is_some_and(|b| b >= r.spawned) {
                 r.was_ready = true;
                 if let Some(t) = r.down_since.take() {
@@ -244,19 +269,19 @@ pub fn launch(
                     r.report.restart_ms.push(ms);
                     log(&format!(
                         "{} ready again {ms:.0} ms after it stopped",
-                        r.stage.name()
+                        r.label
                     ));
                 }
             }
         }
         if !capture_started {
-            let ready = processes
+            let ready = run
                 .iter()
-                .filter(|&&s| s != Stage::Capture)
-                .all(|&s| beats.contains_key(&(s as usize)));
+                .filter(|r| r.stage != Stage::Capture)
+                .all(|r| beats.contains_key(&r.hb()));
             if ready {
                 let r = &mut run[0];
-                r.child = Some(spawn(bin_dir, &cfg_path, Stage::Capture)?);
+                r.child = Some(spawn(bin_dir, &cfg_path, Stage::Capture, 0)?);
                 r.started = Instant::now();
                 r.spawned = r.started;
                 r.report.starts += 1;
@@ -278,42 +303,42 @@ pub fn launch(
                     match cleanup_dead_nodes(&instance) {
                         Ok(n) if n > 0 => log(&format!(
                             "cleaned {n} dead iceoryx2 nodes before restarting {}",
-                            r.stage.name()
+                            r.label
                         )),
                         Ok(_) => {}
                         Err(e) => log(&format!("dead-node cleanup failed: {e}")),
                     }
-                    r.child = Some(spawn(bin_dir, &cfg_path, r.stage)?);
+                    r.child = Some(spawn(bin_dir, &cfg_path, r.stage, r.replica)?);
                     r.started = Instant::now();
                     r.spawned = r.started;
                     r.restart_at = None;
                     r.report.starts += 1;
                     r.report.restarts += 1;
-                    beats.remove(&(r.stage as usize));
+                    beats.remove(&r.hb());
                     log(&format!(
                         "restarted {} (pid {}, restart {})",
-                        r.stage.name(),
+                        r.label,
                         r.child.as_ref().map(|c| c.id()).unwrap_or(0),
                         r.report.restarts
                     ));
                 }
                 continue;
             }
+            let hb = r.hb();
             let Some(child) = r.child.as_mut() else {
                 continue;
             };
             // Hang detection: no heartbeat for hang_timeout_s.
-            let last = beats.get(&(r.stage as usize)).copied().unwrap_or(r.started);
+            let last = beats.get(&hb).copied().unwrap_or(r.started);
             if last.max(r.started).elapsed().as_secs_f64() > st.hang_timeout_s {
                 log(&format!(
                     "{} hung (no heartbeat for {:.0} s): killing it",
-                    r.stage.name(),
-                    st.hang_timeout_s
+                    r.label, st.hang_timeout_s
                 ));
                 signal(child, Signal::SIGKILL);
                 r.report.hangs += 1;
                 r.down_since = Some(Instant::now());
-                beats.remove(&(r.stage as usize));
+                beats.remove(&hb);
                 r.started = Instant::now();
             }
             let Ok(Some(status)) = child.try_wait() else {
@@ -321,7 +346,7 @@ pub fn launch(
             };
             r.child = None;
             r.down_since.get_or_insert_with(Instant::now);
-            beats.remove(&(r.stage as usize));
+            beats.remove(&r.hb());
             let desc = match (
                 status.code(),
                 std::os::unix::process::ExitStatusExt::signal(&status),
@@ -349,7 +374,7 @@ pub fn launch(
                 // because its database is being replaced, is restarted like any other failure.)
                 failure = Some(format!(
                     "{} refused to run (bad config, database, model or execution provider): see its error above",
-                    r.stage.name()
+                    r.label
                 ));
                 refused = true;
             } else if restart && (r.recent.len() as u32) < st.max_restarts {
@@ -367,7 +392,7 @@ pub fn launch(
                 .min(Duration::from_secs(5));
                 log(&format!(
                     "{} died ({desc}); restarting in {} ms",
-                    r.stage.name(),
+                    r.label,
                     backoff.as_millis()
                 ));
                 r.recent.push(Instant::now());
@@ -375,7 +400,7 @@ pub fn launch(
             } else {
                 failure = Some(format!(
                     "{} stopped ({desc}) and is not restarted (policy {:?}, {} restarts within {:.0} s)",
-                    r.stage.name(),
+                    r.label,
                     st.restart,
                     r.recent.len(),
                     st.restart_window_s
@@ -397,7 +422,7 @@ pub fn launch(
                 .child
                 .as_mut()
                 .is_some_and(|c| matches!(c.try_wait(), Ok(None)));
-            alive && !beats.contains_key(&(r.stage as usize))
+            alive && !beats.contains_key(&r.hb())
         });
         if !starting {
             break;

@@ -73,6 +73,10 @@ pub struct PipelineSection {
     /// Inverted lists searched per query with the compact index (0 = the index's default).
     #[serde(default)]
     pub nprobe: usize,
+    /// With replicas: longest a fix waits for an older frame still in another replica before it
+    /// is published anyway (ms; 0 = publish in arrival order).
+    #[serde(default = "default_reorder_ms")]
+    pub reorder_ms: u64,
     /// Wake-ups: `event` (block on iceoryx2 events) or `poll` (busy polling, lowest latency).
     #[serde(default = "default_wakeup")]
     pub wakeup: String,
@@ -80,6 +84,10 @@ pub struct PipelineSection {
 
 fn default_acceptance() -> String {
     "geometric".into()
+}
+
+fn default_reorder_ms() -> u64 {
+    1000
 }
 
 fn default_retrieval() -> String {
@@ -128,9 +136,16 @@ pub enum RestartPolicy {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StageSection {
-    /// CPU cores to pin the process to (empty: no pinning).
+    /// CPU cores to pin the process to (empty: no pinning). With replicas, the list is split into
+    /// equal consecutive groups, one per replica (`replicas = 2`, `cores = [2, 3, 4, 5]`: replica 0
+    /// on 2-3, replica 1 on 4-5).
     #[serde(default)]
     pub cores: Vec<usize>,
+    /// Processes of this stage (global-encode, local-match and pnp; 1 to 4). Frames are spread over
+    /// them by sequence number (replica k takes the frames with sequence % replicas == k), each
+    /// restarts on its own, and the sink publishes the results in sequence order.
+    #[serde(default = "default_replicas")]
+    pub replicas: usize,
     #[serde(default = "default_restart")]
     pub restart: RestartPolicy,
     /// At most this many restarts within `restart_window_s`; one more failure stops the pipeline.
@@ -161,6 +176,10 @@ pub struct StageSection {
     pub threads: Option<usize>,
 }
 
+fn default_replicas() -> usize {
+    1
+}
+
 fn default_restart() -> RestartPolicy {
     RestartPolicy::OnFailure
 }
@@ -184,6 +203,7 @@ impl Default for StageSection {
     fn default() -> Self {
         Self {
             cores: Vec::new(),
+            replicas: default_replicas(),
             restart: default_restart(),
             max_restarts: default_max_restarts(),
             restart_window_s: default_restart_window(),
@@ -528,6 +548,31 @@ impl PipelineConfig {
                     ncpu - 1
                 ));
             }
+            if st.replicas != 1 && !s.can_replicate() {
+                return Err(format!(
+                    "[stages.{}] replicas: only global-encode, local-match and pnp may have replicas",
+                    s.name()
+                ));
+            }
+            if !(1..=geoloc_ipc_types::MAX_REPLICAS).contains(&st.replicas) {
+                return Err(format!(
+                    "[stages.{}] replicas must be 1 to {}, not {}",
+                    s.name(),
+                    geoloc_ipc_types::MAX_REPLICAS,
+                    st.replicas
+                ));
+            }
+            if st.replicas > 1
+                && !st.cores.is_empty()
+                && !st.cores.len().is_multiple_of(st.replicas)
+            {
+                return Err(format!(
+                    "[stages.{}] {} cores cannot be split evenly over {} replicas (give a multiple, or none)",
+                    s.name(),
+                    st.cores.len(),
+                    st.replicas
+                ));
+            }
             if st.realtime_priority.is_some_and(|p| !(1..=99).contains(&p)) {
                 return Err(format!(
                     "[stages.{}] realtime_priority must be in 1..=99",
@@ -542,6 +587,17 @@ impl PipelineConfig {
             }
         }
         Ok(c)
+    }
+
+    /// The cores replica `k` of a stage is pinned to (its share of `cores`; empty: no pinning).
+    pub fn replica_cores(&self, s: Stage, k: usize) -> Vec<usize> {
+        let st = self.stages.get(s);
+        let n = st.replicas.max(1);
+        let per = st.cores.len() / n;
+        if per == 0 {
+            return st.cores.clone();
+        }
+        st.cores.iter().skip(k * per).take(per).copied().collect()
     }
 
     /// A config path resolved against the config's folder.

@@ -3,7 +3,9 @@
 
 use std::time::Duration;
 
-use geoloc_ipc_types::{attr, ServiceNames, BUFFER, MAX_LOANS, MAX_PUBLISHERS, MAX_SUBSCRIBERS};
+use geoloc_ipc_types::{
+    attr, ServiceNames, BUFFER, MAX_LOANS, MAX_NODES, MAX_PUBLISHERS, MAX_SUBSCRIBERS,
+};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -106,9 +108,9 @@ pub fn event_service(
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, IpcError> {
     node.service_builder(&service_name(name)?)
         .event()
-        .max_notifiers(MAX_PUBLISHERS + 8)
+        .max_notifiers(MAX_NODES)
         .max_listeners(MAX_SUBSCRIBERS + 1)
-        .max_nodes(16)
+        .max_nodes(MAX_NODES)
         .event_id_max_value(64)
         .open_or_create()
         .map_err(|e| err(format!("event service {name}"), e))
@@ -142,7 +144,7 @@ fn slice_service<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static>(
         .subscriber_max_borrowed_samples(2)
         .max_subscribers(MAX_SUBSCRIBERS)
         .max_publishers(MAX_PUBLISHERS)
-        .max_nodes(16)
+        .max_nodes(MAX_NODES)
         .open_or_create_with_attributes(&attrs.verifier()?)
         .map_err(|e| {
             err(
@@ -250,7 +252,7 @@ pub fn fixed_service<T: std::fmt::Debug + ZeroCopySend + 'static>(
         .subscriber_max_borrowed_samples(2)
         .max_subscribers(MAX_SUBSCRIBERS + 2)
         .max_publishers(MAX_PUBLISHERS)
-        .max_nodes(16)
+        .max_nodes(MAX_NODES)
         .open_or_create_with_attributes(&attrs.verifier()?)
         .map_err(|e| err(format!("service {name}"), e))
 }

@@ -67,6 +67,22 @@ pub fn set_realtime_priority(priority: i32) -> Result<(), String> {
     }
 }
 
+/// Which replica this process is (`GEOLOC_REPLICA`, set by the launcher; 0 when unset).
+fn replica_of_this_process(stage: Stage, replicas: usize) -> Result<usize, String> {
+    match std::env::var(geoloc_ipc_types::REPLICA_ENV) {
+        Err(_) => Ok(0),
+        Ok(v) => match v.parse::<usize>() {
+            Ok(k) if k < replicas => Ok(k),
+            _ => Err(format!(
+                "{}={v}: not a replica of {} ({} configured)",
+                geoloc_ipc_types::REPLICA_ENV,
+                stage.name(),
+                replicas
+            )),
+        },
+    }
+}
+
 /// The `main` of a stage binary: `geoloc-<stage> --config PIPELINE.toml`.
 /// Exit codes: 0 after a termination request, 2 bad config or database, 1 runtime failure.
 pub fn stage_main(stage: Stage) -> ExitCode {
@@ -100,7 +116,14 @@ pub fn stage_main(stage: Stage) -> ExitCode {
         }
     };
     let st = cfg.stages.get(stage);
-    if let Err(e) = pin_to_cores(&st.cores) {
+    let replica = match replica_of_this_process(stage, st.replicas) {
+        Ok(k) => k,
+        Err(e) => {
+            eprintln!("{}: error: {e}", stage.name());
+            return ExitCode::from(2);
+        }
+    };
+    if let Err(e) = pin_to_cores(&cfg.replica_cores(stage, replica)) {
         eprintln!("{}: error: {e}", stage.name());
         return ExitCode::from(2);
     }
@@ -114,7 +137,7 @@ pub fn stage_main(stage: Stage) -> ExitCode {
         eprintln!("{}: error: {e}", stage.name());
         return ExitCode::from(2);
     }
-    let ctx = match stages::Ctx::open(cfg, stage) {
+    let ctx = match stages::Ctx::open(cfg, stage, replica) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("{}: error: {e}", stage.name());

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use geoloc_ipc_types::{PoseMsg, Stage, STAGES};
+use geoloc_ipc_types::{FrameHeader, PoseMsg, Stage, STAGES};
 use serde::Serialize;
 
 use crate::stages::StageError;
@@ -29,7 +29,7 @@ pub fn timings_header() -> String {
     for st in Stage::ALL {
         s.push_str(&format!(",{0}_start_ns,{0}_end_ns", st.name()));
     }
-    s.push('\n');
+    s.push_str(",replicas\n");
     s
 }
 
@@ -43,7 +43,7 @@ pub fn timings_row(m: &PoseMsg) -> String {
     for k in 0..STAGES {
         s.push_str(&format!(",{},{}", h.stage_start_ns[k], h.stage_end_ns[k]));
     }
-    s.push('\n');
+    s.push_str(&format!(",{}\n", h.replicas));
     s
 }
 
@@ -53,6 +53,8 @@ struct Frame {
     capture: u64,
     start: [u64; STAGES],
     end: [u64; STAGES],
+    /// Which replica of each stage handled the frame ([`FrameHeader::replica`]).
+    replicas: FrameHeader,
 }
 
 fn read(path: &Path) -> Result<Vec<Frame>, StageError> {
@@ -73,6 +75,10 @@ fn read(path: &Path) -> Result<Vec<Frame>, StageError> {
             capture: v[3],
             start: [0; STAGES],
             end: [0; STAGES],
+            replicas: FrameHeader {
+                replicas: v.get(6 + 2 * STAGES).copied().unwrap_or(0) as u32,
+                ..Default::default()
+            },
         };
         for k in 0..STAGES {
             f.start[k] = v[6 + 2 * k];
@@ -184,18 +190,32 @@ pub fn profile(timings: &Path) -> Result<Profile, StageError> {
     let f = read(timings)?;
     let expected = f.iter().map(|x| x.total).max().unwrap_or(0);
     let d = |a: u64, b: u64| (a != 0 && b >= a).then(|| (b - a) as f64 / 1e6);
-    let stage_ms = Stage::ALL
-        .iter()
-        .map(|s| {
-            (
-                s.name().to_string(),
-                pct(f
-                    .iter()
-                    .filter_map(|x| d(x.start[*s as usize], x.end[*s as usize]))
-                    .collect()),
-            )
-        })
-        .collect();
+    let mut stage_ms = Vec::new();
+    for s in Stage::ALL {
+        let k = s as usize;
+        stage_ms.push((
+            s.name().to_string(),
+            pct(f.iter().filter_map(|x| d(x.start[k], x.end[k])).collect()),
+        ));
+        // A stage that ran as several replicas: each one's own row too.
+        let used: std::collections::BTreeSet<usize> = f
+            .iter()
+            .filter(|x| x.start[k] != 0)
+            .map(|x| x.replicas.replica(s))
+            .collect();
+        if used.len() > 1 {
+            for r in used {
+                stage_ms.push((
+                    format!("  {}#{r}", s.name()),
+                    pct(f
+                        .iter()
+                        .filter(|x| x.replicas.replica(s) == r)
+                        .filter_map(|x| d(x.start[k], x.end[k]))
+                        .collect()),
+                ));
+            }
+        }
+    }
     let queue_ms = Stage::ALL
         .windows(2)
         .map(|w| {
@@ -271,6 +291,15 @@ pub fn format_profile(p: &Profile) -> String {
     s
 }
 
+/// How many replicas of stage `s` handled frames.
+fn tracks_of(f: &[Frame], s: Stage) -> usize {
+    f.iter()
+        .filter(|x| x.start[s as usize] != 0)
+        .map(|x| x.replicas.replica(s))
+        .collect::<std::collections::BTreeSet<_>>()
+        .len()
+}
+
 /// Writes a Chrome/Perfetto trace (`chrome://tracing`, ui.perfetto.dev) with one track per stage.
 pub fn write_trace(timings: &Path, out: &Path) -> Result<(), StageError> {
     let f = read(timings)?;
@@ -281,19 +310,30 @@ pub fn write_trace(timings: &Path, out: &Path) -> Result<(), StageError> {
         .min()
         .unwrap_or(0);
     let mut ev = Vec::new();
-    for s in Stage::ALL {
-        ev.push(serde_json::json!({"name": "thread_name", "ph": "M", "pid": 1, "tid": s as u8, "args": {"name": s.name()}}));
-    }
+    // One track per process: stage x replica.
+    let mut tracks = std::collections::BTreeSet::new();
     for x in &f {
         for s in Stage::ALL {
             let (a, b) = (x.start[s as usize], x.end[s as usize]);
             if a != 0 && b >= a && a >= t0 {
+                let r = x.replicas.replica(s);
+                let tid = geoloc_ipc_types::heartbeat_id(s, r);
+                tracks.insert((tid, s as usize, r));
                 ev.push(serde_json::json!({
-                    "name": format!("frame {}", x.sequence), "ph": "X", "pid": 1, "tid": s as u8,
+                    "name": format!("frame {}", x.sequence), "ph": "X", "pid": 1, "tid": tid,
                     "ts": (a - t0) as f64 / 1e3, "dur": ((b - a) as f64 / 1e3).max(0.001),
                 }));
             }
         }
+    }
+    for (tid, k, r) in tracks {
+        let s = Stage::ALL[k];
+        let name = if tracks_of(&f, s) > 1 {
+            format!("{}#{r}", s.name())
+        } else {
+            s.name().to_string()
+        };
+        ev.push(serde_json::json!({"name": "thread_name", "ph": "M", "pid": 1, "tid": tid, "args": {"name": name}}));
     }
     let text = serde_json::json!({"traceEvents": ev, "displayTimeUnit": "ms"}).to_string();
     std::fs::write(out, text).map_err(|e| StageError::Io(format!("{}: {e}", out.display())))

@@ -218,6 +218,83 @@ impl Records {
     }
 }
 
+/// Fixes in sequence order when frames pass different replicas. Frame `s` takes replica
+/// `s % replicas` of every stage, so frames of one lane (`s % lanes`, `lanes` the least common
+/// multiple of the replica counts) pass the same processes and arrive in order; a missing frame is
+/// given up once its lane has delivered a later one (it was dropped or lost with a replica that
+/// died), or after `window`. A pose waits only for older frames still in flight; at most `cap` wait.
+struct Reorder {
+    lanes: u64,
+    window: std::time::Duration,
+    cap: usize,
+    /// Highest sequence published.
+    published: u64,
+    /// Highest sequence seen per lane.
+    seen: Vec<u64>,
+    held: BTreeMap<u64, (std::time::Instant, PoseMsg)>,
+    /// Poses that came after a later one was already published (published at once).
+    late: u64,
+}
+
+fn gcd(a: u64, b: u64) -> u64 {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+impl Reorder {
+    fn new(cfg: &crate::config::PipelineConfig) -> Self {
+        let lanes = [Stage::GlobalEncode, Stage::LocalMatch, Stage::Pnp]
+            .iter()
+            .map(|&s| cfg.stages.get(s).replicas.max(1) as u64)
+            .fold(1, |a, b| a / gcd(a, b) * b);
+        Self {
+            lanes,
+            window: std::time::Duration::from_millis(cfg.pipeline.reorder_ms),
+            cap: 4 * lanes as usize,
+            published: 0,
+            seen: vec![0; lanes as usize],
+            held: BTreeMap::new(),
+            late: 0,
+        }
+    }
+
+    /// Takes a pose; returns what may be published now, in order.
+    fn push(&mut self, m: PoseMsg, now: std::time::Instant) -> Vec<PoseMsg> {
+        let q = m.header.sequence;
+        let lane = (q % self.lanes) as usize;
+        self.seen[lane] = self.seen[lane].max(q);
+        if self.lanes == 1 || self.window.is_zero() {
+            self.published = self.published.max(q);
+            return vec![m];
+        }
+        if q <= self.published {
+            self.late += 1;
+            return vec![m];
+        }
+        self.held.insert(q, (now, m));
+        self.release(now)
+    }
+
+    /// What may be published now (also called when nothing arrived, for the window).
+    fn release(&mut self, now: std::time::Instant) -> Vec<PoseMsg> {
+        let mut out = Vec::new();
+        while let Some((&q, &(t, m))) = self.held.iter().next() {
+            let settled = (self.published + 1..q).all(|g| self.seen[(g % self.lanes) as usize] > g);
+            if settled || now.duration_since(t) >= self.window || self.held.len() > self.cap {
+                self.held.remove(&q);
+                self.published = q;
+                out.push(m);
+            } else {
+                break;
+            }
+        }
+        out
+    }
+}
+
 /// Runs the sink until shutdown, then writes the final outputs.
 pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
     let qs = crate::source::source_set(&ctx.cfg)?;
@@ -253,6 +330,7 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
     // never stops the fixes (they are republished first), it only costs records, which are
     // counted and reported.
     let mut records = Records::open(&state, &out.join("timings.csv"));
+    let mut order = Reorder::new(&ctx.cfg);
     loop {
         // A wait cut short by a signal (EINTR) is a spurious wake-up; only a termination ends it.
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
@@ -269,10 +347,24 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
             m.header.stage_end_ns[Stage::Sink as usize] = now_ns();
             if let std::collections::btree_map::Entry::Vacant(v) = got.entry(m.header.sequence) {
                 v.insert(m);
-                fixes.send(m)?;
                 records.append(&m);
+                for r in order.push(m, std::time::Instant::now()) {
+                    fixes.send(r)?;
+                }
             }
         }
+        for r in order.release(std::time::Instant::now()) {
+            fixes.send(r)?;
+        }
+    }
+    for (_, (_, m)) in std::mem::take(&mut order.held) {
+        fixes.send(m)?;
+    }
+    if order.late > 0 {
+        eprintln!(
+            "sink: {} fixes arrived after a later one had been published (published late)",
+            order.late
+        );
     }
     if records.lost > 0 {
         eprintln!(
@@ -301,4 +393,63 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
     write_outputs(&ctx.db, &qs, &out, &[ctx.cfg.pipeline.top_n], &[rows])?;
     crate::profile::write_trace(&out.join("timings.csv"), &out.join("trace.json"))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::{Duration, Instant};
+
+    fn pose(seq: u64) -> PoseMsg {
+        let mut m = PoseMsg::default();
+        m.header.sequence = seq;
+        m
+    }
+
+    fn reorder(lanes: u64, window_ms: u64) -> Reorder {
+        Reorder {
+            lanes,
+            window: Duration::from_millis(window_ms),
+            cap: 4 * lanes as usize,
+            published: 0,
+            seen: vec![0; lanes as usize],
+            held: BTreeMap::new(),
+            late: 0,
+        }
+    }
+
+    fn seqs(v: Vec<PoseMsg>) -> Vec<u64> {
+        v.iter().map(|m| m.header.sequence).collect()
+    }
+
+    #[test]
+    fn fixes_of_two_replicas_come_out_in_order() {
+        let t = Instant::now();
+        let mut r = reorder(2, 10_000);
+        assert_eq!(seqs(r.push(pose(2), t)), Vec::<u64>::new(), "waits for 1");
+        assert_eq!(seqs(r.push(pose(1), t)), vec![1, 2]);
+        assert_eq!(seqs(r.push(pose(4), t)), Vec::<u64>::new());
+        // Frame 3 (lane 1) was dropped: lane 1 delivering 5 settles it.
+        assert_eq!(seqs(r.push(pose(5), t)), vec![4, 5]);
+        // A frame lost for good is given up after the window.
+        let mut r = reorder(2, 100);
+        assert_eq!(seqs(r.push(pose(2), t)), Vec::<u64>::new());
+        assert_eq!(
+            seqs(r.release(t + Duration::from_millis(50))),
+            Vec::<u64>::new()
+        );
+        assert_eq!(seqs(r.release(t + Duration::from_millis(150))), vec![2]);
+        // ... and if it turns up later it is published at once, counted as late.
+        assert_eq!(seqs(r.push(pose(1), t)), vec![1]);
+        assert_eq!(r.late, 1);
+        // One process per stage: nothing waits.
+        let mut r = reorder(1, 1000);
+        assert_eq!(seqs(r.push(pose(3), t)), vec![3]);
+        // Bounded: never more than `cap` waiting.
+        let mut r = reorder(2, 10_000);
+        for q in (2..40).step_by(2) {
+            r.push(pose(q), t);
+            assert!(r.held.len() <= r.cap);
+        }
+    }
 }

@@ -50,6 +50,10 @@ pub struct Ctx {
     pub attrs: Attrs,
     pub node: Node<Svc>,
     pub stage: Stage,
+    /// Which of the stage's `replicas` processes this is (frames with sequence % replicas ==
+    /// replica are its own).
+    pub replica: usize,
+    pub replicas: usize,
     heartbeat: Notifier<Svc>,
     last_beat: Instant,
     poll: bool,
@@ -59,14 +63,16 @@ pub struct Ctx {
 
 impl Ctx {
     /// Opens the database and the node of a stage.
-    pub fn open(cfg: PipelineConfig, stage: Stage) -> Result<Self, StageError> {
+    pub fn open(cfg: PipelineConfig, stage: Stage, replica: usize) -> Result<Self, StageError> {
         let db = Database::open(&cfg.resolve(&cfg.pipeline.db))?;
         let attrs = Attrs::of_database(&db);
         let names = ServiceNames::new(&cfg.pipeline.instance);
-        let node = crate::ipc::node(
-            &cfg.pipeline.instance,
-            stage.name().replace('-', "_").as_str(),
-        )?;
+        let replicas = cfg.stages.get(stage).replicas.max(1);
+        let node_name = match replicas {
+            1 => stage.name().replace('-', "_"),
+            _ => format!("{}_{replica}", stage.name().replace('-', "_")),
+        };
+        let node = crate::ipc::node(&cfg.pipeline.instance, &node_name)?;
         let heartbeat = event_service(&node, &names.heartbeat)?
             .notifier_builder()
             .create()
@@ -82,6 +88,8 @@ impl Ctx {
             attrs,
             node,
             stage,
+            replica,
+            replicas,
             heartbeat,
             last_beat: Instant::now() - Duration::from_secs(1),
             poll,
@@ -94,9 +102,9 @@ impl Ctx {
     pub fn beat(&mut self) -> Result<(), StageError> {
         if self.last_beat.elapsed() >= Duration::from_millis(200) {
             self.check_db()?;
-            let _ = self
-                .heartbeat
-                .notify_with_custom_event_id(EventId::new(self.stage as usize));
+            let _ = self.heartbeat.notify_with_custom_event_id(EventId::new(
+                geoloc_ipc_types::heartbeat_id(self.stage, self.replica),
+            ));
             self.last_beat = Instant::now();
         }
         Ok(())
@@ -146,6 +154,19 @@ impl Ctx {
         }
     }
 
+    /// Whether frame `sequence` is this replica's to process.
+    fn mine(&self, sequence: u64) -> bool {
+        sequence % self.replicas as u64 == self.replica as u64
+    }
+
+    /// The name in messages: the stage's, with the replica when there are several.
+    pub fn label(&self) -> String {
+        match self.replicas {
+            1 => self.stage.name().to_string(),
+            _ => format!("{}#{}", self.stage.name(), self.replica),
+        }
+    }
+
     fn realtime(&self) -> bool {
         self.cfg.pipeline.mode == "realtime"
     }
@@ -185,16 +206,21 @@ fn stamp_end(h: &mut geoloc_ipc_types::FrameHeader, s: Stage) {
 
 /// Receives what is waiting: everything in order (fast mode) or only the newest (realtime mode:
 /// older frames are dropped and counted).
+/// Samples of other replicas (`mine` false) are released unread.
 fn take<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static>(
     input: &In<H>,
     latest_only: bool,
     dropped: &mut u64,
+    mine: impl Fn(&H) -> bool,
 ) -> Result<Vec<iceoryx2::sample::Sample<Svc, [u8], H>>, StageError> {
     let mut v = Vec::new();
     while let Some(s) = input.subscriber.receive().map_err(|e| IpcError {
         what: "receive".into(),
         msg: format!("{e:?}"),
     })? {
+        if !mine(s.user_header()) {
+            continue;
+        }
         if latest_only && !v.is_empty() {
             *dropped += v.len() as u64;
             v.clear();
@@ -485,13 +511,16 @@ fn encode(mut ctx: Ctx) -> Result<(), StageError> {
     let mut dropped = 0;
     while input.wait(&ctx.node, WAIT, ctx.poll) {
         ctx.beat()?;
-        for s in take(&input, ctx.realtime(), &mut dropped)? {
+        for s in take(&input, ctx.realtime(), &mut dropped, |h: &FrameMeta| {
+            ctx.mine(h.header.sequence)
+        })? {
             let fm = *s.user_header();
             let mut meta = FeaturesMeta {
                 header: fm.header,
                 ..Default::default()
             };
             stamp_start(&mut meta.header, Stage::GlobalEncode);
+            meta.header.set_replica(Stage::GlobalEncode, ctx.replica);
             if fm.header.error != 0
                 || (fm.width, fm.height) != (cam.width, cam.height)
                 || s.payload().len() != fm.width as usize * fm.height as usize * 3
@@ -516,7 +545,7 @@ fn encode(mut ctx: Ctx) -> Result<(), StageError> {
             out.send(meta, &payload)?;
         }
     }
-    report_drops("global-encode", dropped);
+    report_drops(&ctx.label(), dropped);
     Ok(())
 }
 
@@ -550,7 +579,7 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 prior = (p.ok == 1).then_some((p.header.sequence, p.enu));
             }
         }
-        for s in take(&input, ctx.realtime(), &mut dropped)? {
+        for s in take(&input, ctx.realtime(), &mut dropped, |_| true)? {
             ctx.check_db()?;
             let mut meta = *s.user_header();
             stamp_start(&mut meta.header, Stage::Retrieve);
@@ -603,7 +632,9 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
     let mut dropped = 0;
     while input.wait(&ctx.node, WAIT, ctx.poll) {
         ctx.beat()?;
-        for s in take(&input, ctx.realtime(), &mut dropped)? {
+        for s in take(&input, ctx.realtime(), &mut dropped, |h| {
+            ctx.mine(h.header.sequence)
+        })? {
             ctx.check_db()?;
             let fm = *s.user_header();
             let mut meta = MatchesMeta {
@@ -611,6 +642,7 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
                 ..Default::default()
             };
             stamp_start(&mut meta.header, Stage::LocalMatch);
+            meta.header.set_replica(Stage::LocalMatch, ctx.replica);
             let mut rows: Vec<f64> = Vec::new();
             if fm.header.error == 0 {
                 let parsed = parse_features(&fm, s.payload(), &ctx.db)
@@ -635,7 +667,7 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
             out.send(meta, bytemuck::cast_slice(&rows))?;
         }
     }
-    report_drops("local-match", dropped);
+    report_drops(&ctx.label(), dropped);
     Ok(())
 }
 
@@ -647,7 +679,9 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
     let mut dropped = 0;
     while input.wait(&ctx.node, WAIT, ctx.poll) {
         ctx.beat()?;
-        for s in take(&input, ctx.realtime(), &mut dropped)? {
+        for s in take(&input, ctx.realtime(), &mut dropped, |h| {
+            ctx.mine(h.header.sequence)
+        })? {
             ctx.check_db()?;
             let mm = *s.user_header();
             let mut msg = PoseMsg {
@@ -655,6 +689,7 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
                 ..Default::default()
             };
             stamp_start(&mut msg.header, Stage::Pnp);
+            msg.header.set_replica(Stage::Pnp, ctx.replica);
             if mm.header.error == 0 {
                 let Some(cands) = parse_matches(&mm, s.payload(), ctx.db.len()) else {
                     msg.header.error = ErrorCode::Internal as u32;
@@ -699,6 +734,6 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
             poses.send(msg)?;
         }
     }
-    report_drops("pnp", dropped);
+    report_drops(&ctx.label(), dropped);
     Ok(())
 }
