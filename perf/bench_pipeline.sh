@@ -25,7 +25,7 @@ out = "$work/pipe"
 instance = "bench$$"
 mode = "$mode"
 $( [ "$mode" = realtime ] && echo "rate_hz = ${RATE_HZ:-2}" )
-max_in_flight = $((4 * replicas))
+max_in_flight = 4
 $( [ -n "$models" ] && echo "models_dir = \"$(realpath "$models")\"" )
 [stages.capture]
 [stages.global-encode]
@@ -45,16 +45,20 @@ single=$(python3 -c "import json;d=json.load(open('$work/single/summary.json'));
 echo "frames: $n, ONNX/compute threads per stage: $threads, local-match replicas: $replicas, global-encode replicas: $encode_replicas, provider: $ep, mode: $mode, machine: $(nproc) cores"
 echo "single process (geoloc localize --no-tracking): $single"
 grep -E "throughput|^  (capture|global-encode|retrieve|local-match|pnp|  local-match#[0-9]|  global-encode#[0-9]) |end to end|accepted" "$work/pipe.log" || true
-python3 - "$work/pipe.log" "$work/single/summary.json" <<'PY'
+grep -E "copied .* payload bytes per frame" "$work/pipe.log" || true
+python3 - "$work/pipe.log" "$work/single/summary.json" "$replicas" "$encode_replicas" <<'PY'
 import json, re, sys
 t = open(sys.argv[1]).read()
 single = json.load(open(sys.argv[2]))["mean_latency_ms"]
+reps = {"local-match": int(sys.argv[3]), "global-encode": int(sys.argv[4])}
 thr = float(re.search(r"throughput ([0-9.]+) Hz", t).group(1))
 p50 = {m.group(1): float(m.group(2)) for m in re.finditer(r"^  (global-encode|retrieve|local-match|pnp|capture)\s+([0-9.]+)", t, re.M)}
-slow = max(p50, key=p50.get)
-rate = 1000.0 / p50[slow]
+# A stage's own rate: its replicas over its time per frame.
+own = {k: reps.get(k, 1) * 1000.0 / v for k, v in p50.items() if v > 0}
+slow = min(own, key=own.get)
+rate = own[slow]
 e2e = re.search(r"end to end \(capture->pnp\)\s+([0-9.]+)", t)
-print(f"pipeline throughput {thr:.2f} frames/s = {thr * single / 1000:.2f}x the single process; slowest stage {slow} p50 {p50[slow]:.1f} ms = {rate:.2f} frames/s on its own; pipeline reaches {100*thr/rate:.0f} % of it")
+print(f"pipeline throughput {thr:.2f} frames/s = {thr * single / 1000:.2f}x the single process; slowest stage {slow} p50 {p50[slow]:.1f} ms x {reps.get(slow, 1)} replica(s) = {rate:.2f} frames/s on its own; pipeline reaches {100*thr/rate:.0f} % of it")
 if e2e:
     print(f"capture-to-pose p50 {float(e2e.group(1)):.0f} ms = {float(e2e.group(1)) / single:.2f}x the single process's {single:.0f} ms per frame")
 PY

@@ -19,6 +19,8 @@ const FORMAT_VERSION: u32 = 1;
 const HEADER_BYTES: usize = 32;
 /// Most views used to learn the PCA and the coarse centroids (evenly spaced over the database).
 const LEARN_SAMPLE: usize = 20_000;
+/// Most views the coarse centroids are learned from.
+const IVF_SAMPLE: usize = 100_000;
 /// k-means iterations of the coarse quantiser.
 const KMEANS_ITERATIONS: usize = 10;
 
@@ -211,22 +213,44 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// Inner product of an f32 query with an int8 code (before the code's scale).
-fn dot_i8(q: &[f32], c: &[i8]) -> f32 {
-    let mut acc = [0f32; 16];
-    let (cq, cc) = (q.chunks_exact(16), c.chunks_exact(16));
-    let tail: f32 = cq
-        .remainder()
-        .iter()
-        .zip(cc.remainder())
-        .map(|(x, &y)| x * f32::from(y))
-        .sum();
-    for (x, y) in cq.zip(cc) {
-        for k in 0..16 {
-            acc[k] += x[k] * f32::from(y[k]);
+/// Inner product of two int8 codes (exact, in i32). On x86-64 with AVX2 (checked at run time)
+/// the same loop compiled for AVX2: the baseline SSE2 has no cheap int8 widening, and the scan
+/// of the codes is where retrieval spends its time. Other targets (aarch64: NEON) use the
+/// portable loop.
+fn dot_i8(a: &[i8], b: &[i8]) -> i32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of
+            // `dot_i8_avx2`.
+            return unsafe { dot_i8_avx2(a, b) };
         }
     }
-    acc.iter().sum::<f32>() + tail
+    dot_i8_portable(a, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn dot_i8_avx2(a: &[i8], b: &[i8]) -> i32 {
+    dot_i8_portable(a, b)
+}
+
+#[inline(always)]
+fn dot_i8_portable(a: &[i8], b: &[i8]) -> i32 {
+    let mut acc = [0i32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: i32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(&x, &y)| i32::from(x) * i32::from(y))
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..16 {
+            acc[k] += i32::from(x[k]) * i32::from(y[k]);
+        }
+    }
+    acc.iter().sum::<i32>() + tail
 }
 
 /// int8 code of a unit vector and its scale (`x ~ scale * code`).
@@ -242,20 +266,41 @@ fn quantise(x: &[f32], code: &mut [i8]) -> f32 {
     m / 127.0
 }
 
-/// Index of the largest inner product of `x` with the rows of `cent`.
-fn nearest(cent: &[f32], dims: usize, x: &[f32]) -> usize {
-    let mut best = (f32::NEG_INFINITY, 0usize);
-    for (i, c) in cent.chunks_exact(dims).enumerate() {
-        let s = dot(c, x);
-        if s > best.0 {
-            best = (s, i);
-        }
-    }
-    best.1
+/// Rows per matrix product in the batched steps (fixed, so results do not depend on threads).
+const BATCH: usize = 2048;
+
+/// For every row of `data` (`dims` wide) the row of `cent` with the largest inner product, by
+/// blocked matrix products over fixed batches of rows (in parallel, deterministic).
+fn assign(data: &[f32], cent: &[f32], dims: usize) -> Vec<usize> {
+    let k = cent.len() / dims;
+    let Ok(c) = ndarray::ArrayView2::from_shape((k, dims), cent) else {
+        return vec![0; data.len() / dims];
+    };
+    data.par_chunks(BATCH * dims)
+        .flat_map_iter(|chunk| {
+            let m = chunk.len() / dims;
+            let scores = ndarray::ArrayView2::from_shape((m, dims), chunk)
+                .map(|x| x.dot(&c.t()))
+                .ok();
+            (0..m).map(move |i| match &scores {
+                Some(s) => {
+                    s.row(i)
+                        .iter()
+                        .enumerate()
+                        .fold(
+                            (f32::NEG_INFINITY, 0),
+                            |b, (j, &v)| if v > b.0 { (v, j) } else { b },
+                        )
+                        .1
+                }
+                None => 0,
+            })
+        })
+        .collect()
 }
 
 /// Spherical k-means (inner product, centroids renormalised), seeded with evenly spaced rows;
-/// deterministic for any thread count (per-row work in parallel, sums in row order).
+/// deterministic for any thread count (assignment in fixed batches, sums in row order).
 fn kmeans(data: &[f32], dims: usize, k: usize) -> Vec<f32> {
     let n = data.len() / dims;
     let mut cent: Vec<f32> = (0..k)
@@ -266,10 +311,7 @@ fn kmeans(data: &[f32], dims: usize, k: usize) -> Vec<f32> {
         })
         .collect();
     for _ in 0..KMEANS_ITERATIONS {
-        let assign: Vec<usize> = data
-            .par_chunks_exact(dims)
-            .map(|x| nearest(&cent, dims, x))
-            .collect();
+        let assign = assign(data, &cent, dims);
         let mut sums = vec![0f64; k * dims];
         let mut counts = vec![0usize; k];
         for (x, &a) in data.chunks_exact(dims).zip(&assign) {
@@ -327,31 +369,51 @@ pub fn build<'a>(
         }
     };
     let dims = pca.dims;
-    let project = |v: usize| {
-        let mut y = vec![0f32; dims];
-        if !pca.apply(row(v), &mut y) {
-            y.iter_mut().for_each(|x| *x = 0.0);
-        }
-        y
+    // Projection of a set of views, batched through matrix products: rows of `(x - mean) W^T`,
+    // L2-normalised (a view that projects to nothing gets a zero vector).
+    let project = |vs: &[usize]| -> Vec<f32> {
+        let Ok(w) = ndarray::ArrayView2::from_shape((dims, pca.dim_in), &pca.proj) else {
+            return vec![0.0; vs.len() * dims];
+        };
+        vs.par_chunks(BATCH)
+            .flat_map_iter(|c| {
+                let x: Vec<f32> = c
+                    .iter()
+                    .flat_map(|&v| row(v).iter().zip(&pca.mean).map(|(a, m)| a - m))
+                    .collect();
+                let mut y: Vec<f32> = ndarray::ArrayView2::from_shape((c.len(), pca.dim_in), &x)
+                    .map(|x| x.dot(&w.t()).iter().copied().collect())
+                    .unwrap_or_else(|_| vec![0.0; c.len() * dims]);
+                for r in y.chunks_exact_mut(dims) {
+                    if !normalise(r) {
+                        r.iter_mut().for_each(|v| *v = 0.0);
+                    }
+                }
+                y
+            })
+            .collect()
     };
     let nlist = if settings.nlist > 0 {
         settings.nlist
     } else {
         ((n as f64).sqrt().round() as usize).max(1)
     }
-    .min(sample.len());
-    let learn: Vec<f32> = sample.par_iter().flat_map_iter(|&v| project(v)).collect();
-    let cent = kmeans(&learn, dims, nlist);
-    // Every indexed view: its code, scale and list.
-    let coded: Vec<(usize, f32, Vec<i8>)> = views
-        .par_iter()
-        .map(|&v| {
-            let y = project(v);
+    .min(n);
+    // The coarse centroids learn from about 32 views per list (at most IVF_SAMPLE).
+    let ivf_n = (32 * nlist).clamp(LEARN_SAMPLE, IVF_SAMPLE).min(n);
+    let ivf_sample: Vec<usize> = (0..ivf_n).map(|i| views[i * n / ivf_n]).collect();
+    let cent = kmeans(&project(&ivf_sample), dims, nlist);
+    // Every indexed view: its code, scale and list (in batches, so memory stays bounded).
+    let mut coded: Vec<(usize, f32, Vec<i8>)> = Vec::with_capacity(n);
+    for vs in views.chunks(64 * BATCH) {
+        let y = project(vs);
+        let lists = assign(&y, &cent, dims);
+        coded.extend(y.chunks_exact(dims).zip(lists).map(|(y, l)| {
             let mut code = vec![0i8; dims];
-            let s = quantise(&y, &mut code);
-            (nearest(&cent, dims, &y), s, code)
-        })
-        .collect();
+            let s = quantise(y, &mut code);
+            (l, s, code)
+        }));
+    }
     let mut lists: Vec<Vec<usize>> = vec![Vec::new(); nlist];
     for (e, c) in coded.iter().enumerate() {
         lists[c.0].push(e);
@@ -559,8 +621,9 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
         normalise(&mut y).then_some(y)
     }
 
-    fn score(&self, q: &[f32], e: usize) -> f32 {
-        self.f32s(self.scales, self.entries)[e] * dot_i8(q, self.code(e))
+    /// Approximate inner product of a quantised query (`q` = `scale` x code) with entry `e`.
+    fn score(&self, q: &[i8], scale: f32, e: usize) -> f32 {
+        self.f32s(self.scales, self.entries)[e] * scale * dot_i8(q, self.code(e)) as f32
     }
 
     /// Top `n` views by approximate inner product, probing the `nprobe` nearest lists (0 = the
@@ -577,6 +640,8 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
             .collect();
         let p = if nprobe == 0 { self.nprobe } else { nprobe }.min(self.nlist);
         top(&mut lists, p);
+        let mut qc = vec![0i8; self.dims];
+        let qs = quantise(q, &mut qc);
         let offs = self.u32s(self.offsets, self.nlist + 1);
         let ranges: Vec<std::ops::Range<usize>> = lists
             .iter()
@@ -584,7 +649,7 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
             .collect();
         let mut hits: Vec<(usize, f32)> = ranges
             .par_iter()
-            .flat_map_iter(|r| r.clone().map(|e| (e, self.score(q, e))))
+            .flat_map_iter(|r| r.clone().map(|e| (e, self.score(&qc, qs, e))))
             .collect();
         top(&mut hits, n);
         let ids = self.u32s(self.ids, self.entries);
@@ -600,17 +665,19 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
             return Vec::new();
         }
         let ids = self.u32s(self.ids, self.entries);
+        let mut qc = vec![0i8; self.dims];
+        let qs = quantise(q, &mut qc);
         let mut hits: Vec<(usize, f32)> = match subset {
             None => (0..self.entries)
                 .into_par_iter()
                 .with_min_len(1024)
-                .map(|e| (ids[e] as usize, self.score(q, e)))
+                .map(|e| (ids[e] as usize, self.score(&qc, qs, e)))
                 .collect(),
             Some(s) => {
                 let eov = self.u32s(self.entry_of_view, self.views);
                 s.iter()
                     .filter_map(|&v| eov.get(v).copied().filter(|&e| e != u32::MAX))
-                    .map(|e| (ids[e as usize] as usize, self.score(q, e as usize)))
+                    .map(|e| (ids[e as usize] as usize, self.score(&qc, qs, e as usize)))
                     .collect()
             }
         };
@@ -663,6 +730,21 @@ mod tests {
             out.extend(v);
         }
         out
+    }
+
+    #[test]
+    fn int8_dot_is_exact() {
+        let mut s = 17u64;
+        for len in [0, 5, 16, 33, 256] {
+            let a: Vec<i8> = (0..len).map(|_| (rnd(&mut s) * 127.0) as i8).collect();
+            let b: Vec<i8> = (0..len).map(|_| (rnd(&mut s) * 127.0) as i8).collect();
+            let want: i32 = a
+                .iter()
+                .zip(&b)
+                .map(|(&x, &y)| i32::from(x) * i32::from(y))
+                .sum();
+            assert_eq!(dot_i8(&a, &b), want, "length {len}");
+        }
     }
 
     #[test]

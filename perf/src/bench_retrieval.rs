@@ -262,6 +262,9 @@ fn main() -> Result<()> {
         // Every compact row includes the query's projection: measured per query at 2048-d, else
         // the median measured at the 2048-d size.
         let extra = |i: usize| if full { proj_t[i] } else { projection_ms };
+        for y in cq.iter().take(10) {
+            std::hint::black_box(idx.search_exact(y, 10, None));
+        }
         let mut code_ref = Vec::new();
         let mut ts = Vec::new();
         for y in &cq {
@@ -303,6 +306,11 @@ fn main() -> Result<()> {
         }
         ps.sort();
         for &p in ps.iter().filter(|&&p| p <= layout.nlist) {
+            // Untimed pass first: the memory the lists live in is then warm, as a mapped index is
+            // after the first frames on a vehicle.
+            for y in &cq {
+                std::hint::black_box(idx.search(y, 10, p));
+            }
             let mut ts = Vec::new();
             let mut res = Vec::new();
             for (i, y) in cq.iter().enumerate() {

@@ -180,6 +180,31 @@ impl<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static> Out<H> {
         })
     }
 
+    /// Sends `header` with a payload of `len` bytes that `fill` writes directly into the loaned
+    /// shared-memory sample (no intermediate buffer), and wakes the subscribers.
+    pub fn send_with(
+        &self,
+        header: H,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]),
+    ) -> Result<(), IpcError> {
+        let mut s = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(|e| err("loan", e))?;
+        *s.user_header_mut() = header;
+        // Zeroed first (uninitialised bytes must not be read), then filled in place.
+        for b in s.payload_mut() {
+            b.write(0);
+        }
+        // SAFETY: every byte was initialised just above.
+        let mut s = unsafe { s.assume_init() };
+        fill(s.payload_mut());
+        s.send().map_err(|e| err("send", e))?;
+        self.notifier.notify().map_err(|e| err("notify", e))?;
+        Ok(())
+    }
+
     /// Sends `header` with `payload` (written once into shared memory) and wakes the subscribers.
     pub fn send(&self, header: H, payload: &[u8]) -> Result<(), IpcError> {
         let mut s = self

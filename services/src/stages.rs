@@ -59,6 +59,23 @@ pub struct Ctx {
     poll: bool,
     /// The database's path has been unreadable since this was set (reported once).
     db_detached: bool,
+    /// Payload bytes this process copied between shared memory and its own buffers, and the
+    /// frames it handled (reported when it ends: the zero-copy measurement).
+    copied: u64,
+    frames: u64,
+}
+
+impl Drop for Ctx {
+    fn drop(&mut self) {
+        if self.frames > 0 {
+            eprintln!(
+                "{}: copied {:.0} payload bytes per frame between shared memory and its own buffers ({} frames)",
+                self.label(),
+                self.copied as f64 / self.frames as f64,
+                self.frames
+            );
+        }
+    }
 }
 
 impl Ctx {
@@ -94,6 +111,8 @@ impl Ctx {
             last_beat: Instant::now() - Duration::from_secs(1),
             poll,
             db_detached: false,
+            copied: 0,
+            frames: 0,
         })
     }
 
@@ -152,6 +171,12 @@ impl Ctx {
             threads: self.cfg.stages.get(self.stage).threads,
             ..LocalizerConfig::default()
         }
+    }
+
+    /// Counts a frame handled and the payload bytes copied for it.
+    fn count(&mut self, copied: usize) {
+        self.frames += 1;
+        self.copied += copied as u64;
     }
 
     /// Whether frame `sequence` is this replica's to process.
@@ -341,7 +366,10 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
             .and_then(|img| prep.prepare(&img).map_err(|_| ErrorCode::WrongSize));
         stamp_end(&mut meta.header, Stage::Capture);
         match prepared {
-            Ok(p) => out.send(meta, &p.data)?,
+            Ok(p) => {
+                ctx.count(p.data.len());
+                out.send(meta, &p.data)?
+            }
             Err(code) => {
                 meta.header.error = code as u32;
                 out.send(meta, &[])?
@@ -378,22 +406,34 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
     Ok(())
 }
 
-fn serialize_features(f: &LocalFeatures, g: &[f32]) -> (u32, u32, u32, Vec<u8>) {
+/// Keypoints sent, descriptor width and whether descriptors are bits, as `FeaturesMeta` holds them.
+fn features_layout(f: &LocalFeatures) -> (u32, u32, u32) {
     let n = f.keypoints.len().min(MAX_KEYPOINTS);
-    let mut b = Vec::new();
-    b.extend_from_slice(bytemuck::cast_slice(&f.keypoints[..n]));
-    let (dim, binary) = match &f.descriptors {
-        Descriptors::Float { dim, data } => {
-            b.extend_from_slice(bytemuck::cast_slice(&data[..n * dim]));
-            (*dim as u32, 0)
+    match &f.descriptors {
+        Descriptors::Float { dim, .. } => (n as u32, *dim as u32, 0),
+        Descriptors::Binary { bytes, .. } => (n as u32, *bytes as u32, 1),
+    }
+}
+
+/// Writes a features payload (keypoints, descriptors, global descriptor) into `buf`, which has
+/// the length `FeaturesMeta::payload_len` gives for [`features_layout`].
+fn write_features(buf: &mut [u8], f: &LocalFeatures, g: &[f32]) {
+    let n = f.keypoints.len().min(MAX_KEYPOINTS);
+    let parts: [&[u8]; 3] = [
+        bytemuck::cast_slice(&f.keypoints[..n]),
+        match &f.descriptors {
+            Descriptors::Float { dim, data } => bytemuck::cast_slice(&data[..n * dim]),
+            Descriptors::Binary { bytes, data } => &data[..n * bytes],
+        },
+        bytemuck::cast_slice(g),
+    ];
+    let mut at = 0;
+    for p in parts {
+        if let Some(dst) = buf.get_mut(at..at + p.len()) {
+            dst.copy_from_slice(p);
         }
-        Descriptors::Binary { bytes, data } => {
-            b.extend_from_slice(&data[..n * bytes]);
-            (*bytes as u32, 1)
-        }
-    };
-    b.extend_from_slice(bytemuck::cast_slice(g));
-    (n as u32, dim, binary, b)
+        at += p.len();
+    }
 }
 
 /// Query keypoints, descriptors and global descriptor of a features message.
@@ -533,16 +573,18 @@ fn encode(mut ctx: Ctx) -> Result<(), StageError> {
                 continue;
             }
             let img = RgbImage::new(fm.width as usize, fm.height as usize, s.payload().to_vec())?;
+            ctx.count(img.data.len());
             drop(s);
             let mut t = StageTimes::default();
             let (f, g) = encoder.encode(&img, Some(prep.mask()), &mut t)?;
-            let (n, dim, binary, payload) = serialize_features(&f, &g);
+            let (n, dim, binary) = features_layout(&f);
             meta.n = n;
             meta.dim = dim;
             meta.binary = binary;
             meta.global_dim = g.len() as u32;
             stamp_end(&mut meta.header, Stage::GlobalEncode);
-            out.send(meta, &payload)?;
+            let len = meta.payload_len().unwrap_or(0);
+            out.send_with(meta, len, |buf| write_features(buf, &f, &g))?;
         }
     }
     report_drops(&ctx.label(), dropped);
@@ -590,6 +632,8 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
                     out.send(meta, &[])?;
                     continue;
                 };
+                // Read into its own vectors (re-ranking), and forwarded to the candidates service.
+                ctx.count(2 * s.payload().len());
                 let near = prior
                     .filter(|_| ctx.cfg.pipeline.tracking)
                     .map(|(_, p)| views_near(&ctx.db, p, lcfg.prior_radius_m));
@@ -643,10 +687,11 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
             };
             stamp_start(&mut meta.header, Stage::LocalMatch);
             meta.header.set_replica(Stage::LocalMatch, ctx.replica);
-            let mut rows: Vec<f64> = Vec::new();
+            let mut found: Vec<Correspondences> = Vec::new();
             if fm.header.error == 0 {
                 let parsed = parse_features(&fm, s.payload(), &ctx.db)
                     .zip(parse_candidates(&fm, ctx.db.len()));
+                ctx.count(s.payload().len());
                 if let Some(((kp, desc, _), views)) = parsed {
                     meta.n_candidates = views.len() as u32;
                     for (k, &view) in views.iter().enumerate() {
@@ -654,9 +699,7 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
                         meta.candidates[k] = view as u32;
                         meta.counts[k] = c.pts2.len() as u32;
                         meta.match_ms[k] = c.match_ms as f32;
-                        for (p2, p3) in c.pts2.iter().zip(&c.pts3) {
-                            rows.extend_from_slice(&[p2[0], p2[1], p3[0], p3[1], p3[2]]);
-                        }
+                        found.push(c);
                     }
                 } else {
                     meta.header.error = ErrorCode::Internal as u32;
@@ -664,7 +707,18 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
             }
             drop(s);
             stamp_end(&mut meta.header, Stage::LocalMatch);
-            out.send(meta, bytemuck::cast_slice(&rows))?;
+            // Rows of (u, v, x, y, z), written straight into the loaned sample.
+            let len = found.iter().map(|c| c.pts2.len() * 40).sum();
+            out.send_with(meta, len, |buf| {
+                let mut at = 0;
+                for c in &found {
+                    for (p2, p3) in c.pts2.iter().zip(&c.pts3) {
+                        let row = [p2[0], p2[1], p3[0], p3[1], p3[2]];
+                        buf[at..at + 40].copy_from_slice(bytemuck::cast_slice(&row));
+                        at += 40;
+                    }
+                }
+            })?;
         }
     }
     report_drops(&ctx.label(), dropped);
@@ -691,6 +745,7 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
             stamp_start(&mut msg.header, Stage::Pnp);
             msg.header.set_replica(Stage::Pnp, ctx.replica);
             if mm.header.error == 0 {
+                ctx.count(s.payload().len());
                 let Some(cands) = parse_matches(&mm, s.payload(), ctx.db.len()) else {
                     msg.header.error = ErrorCode::Internal as u32;
                     drop(s);
