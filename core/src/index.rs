@@ -22,7 +22,7 @@ const LEARN_SAMPLE: usize = 20_000;
 /// Most views the coarse centroids are learned from.
 const IVF_SAMPLE: usize = 100_000;
 /// k-means iterations of the coarse quantiser.
-const KMEANS_ITERATIONS: usize = 10;
+const KMEANS_ITERATIONS: usize = 16;
 
 /// When a database gets an index, and its shape (area config `[index]`, recorded in the manifest).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -322,7 +322,7 @@ fn kmeans(data: &[f32], dims: usize, k: usize) -> Vec<f32> {
         }
         for (j, c) in cent.chunks_exact_mut(dims).enumerate() {
             if counts[j] == 0 {
-                continue; // keeps its previous position
+                continue; // keeps its previous position (re-seeded below)
             }
             let s = &sums[j * dims..(j + 1) * dims];
             let mut v: Vec<f32> = s.iter().map(|&x| x as f32).collect();
@@ -330,8 +330,36 @@ fn kmeans(data: &[f32], dims: usize, k: usize) -> Vec<f32> {
                 c.copy_from_slice(&v);
             }
         }
+        rebalance(&mut cent, &counts, dims);
     }
     cent
+}
+
+/// Lists far below the mean size are moved next to the largest lists (as faiss does for empty
+/// ones): the large centroid and the moved one become a slightly perturbed pair, which the next
+/// assignment splits. Unbalanced lists make a query that lands in a large list scan much more
+/// than `nprobe / nlist` of the index (measured: median 202 entries and largest 11,291 at 2 M views
+/// without this).
+fn rebalance(cent: &mut [f32], counts: &[usize], dims: usize) {
+    let k = counts.len();
+    let mean = counts.iter().sum::<usize>() as f64 / k.max(1) as f64;
+    let mut small: Vec<usize> = (0..k)
+        .filter(|&j| (counts[j] as f64) < mean / 8.0)
+        .collect();
+    let mut large: Vec<usize> = (0..k).filter(|&j| counts[j] as f64 > 2.0 * mean).collect();
+    large.sort_by(|&a, &b| counts[b].cmp(&counts[a]).then(a.cmp(&b)));
+    small.truncate(large.len());
+    const EPS: f32 = 1.0 / 256.0;
+    for (&s, &l) in small.iter().zip(&large) {
+        for d in 0..dims {
+            let sign = if d % 2 == 0 { 1.0 } else { -1.0 };
+            let v = cent[l * dims + d];
+            cent[s * dims + d] = v * (1.0 + sign * EPS);
+            cent[l * dims + d] = v * (1.0 - sign * EPS);
+        }
+        normalise(&mut cent[s * dims..(s + 1) * dims]);
+        normalise(&mut cent[l * dims..(l + 1) * dims]);
+    }
 }
 
 /// Builds `index.bin` from the database's global descriptors: `row(view)` gives view `view`'s
@@ -647,10 +675,22 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
             .iter()
             .map(|&(l, _)| offs[l] as usize..offs[l + 1] as usize)
             .collect();
+        // Each list keeps its own best n (no buffer of every scanned entry), then they are merged.
         let mut hits: Vec<(usize, f32)> = ranges
             .par_iter()
-            .flat_map_iter(|r| r.clone().map(|e| (e, self.score(&qc, qs, e))))
-            .collect();
+            .map(|r| {
+                let mut best = Vec::with_capacity(n + 1);
+                for e in r.clone() {
+                    keep_best(&mut best, n, (e, self.score(&qc, qs, e)));
+                }
+                best
+            })
+            .reduce(Vec::new, |mut a, b| {
+                for h in b {
+                    keep_best(&mut a, n, h);
+                }
+                a
+            });
         top(&mut hits, n);
         let ids = self.u32s(self.ids, self.entries);
         hits.into_iter()
@@ -670,9 +710,17 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
         let mut hits: Vec<(usize, f32)> = match subset {
             None => (0..self.entries)
                 .into_par_iter()
-                .with_min_len(1024)
-                .map(|e| (ids[e] as usize, self.score(&qc, qs, e)))
-                .collect(),
+                .with_min_len(4096)
+                .fold(Vec::new, |mut b, e| {
+                    keep_best(&mut b, n, (ids[e] as usize, self.score(&qc, qs, e)));
+                    b
+                })
+                .reduce(Vec::new, |mut a, b| {
+                    for h in b {
+                        keep_best(&mut a, n, h);
+                    }
+                    a
+                }),
             Some(s) => {
                 let eov = self.u32s(self.entry_of_view, self.views);
                 s.iter()
@@ -685,10 +733,45 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
         hits
     }
 
+    /// Entries in each inverted list (balance diagnostics).
+    pub fn list_sizes(&self) -> Vec<usize> {
+        self.u32s(self.offsets, self.nlist + 1)
+            .windows(2)
+            .map(|w| (w[1] - w[0]) as usize)
+            .collect()
+    }
+
+    /// Entries a search with `nprobe` lists scans for the compact query `q`.
+    pub fn scanned(&self, q: &[f32], nprobe: usize) -> usize {
+        let cent = self.f32s(self.cent, self.nlist * self.dims);
+        let mut lists: Vec<(usize, f32)> = cent
+            .chunks_exact(self.dims)
+            .enumerate()
+            .map(|(i, c)| (i, dot(c, q)))
+            .collect();
+        top(&mut lists, if nprobe == 0 { self.nprobe } else { nprobe });
+        let sizes = self.list_sizes();
+        lists.iter().map(|&(l, _)| sizes[l]).sum()
+    }
+
     /// Bytes of the index per indexed view.
     pub fn bytes_per_view(&self) -> f64 {
         self.bytes.as_ref().len() as f64 / self.entries.max(1) as f64
     }
+}
+
+/// Adds `h` to `best` (at most `n`, highest score first, ties by lower entry) if it belongs there.
+fn keep_best(best: &mut Vec<(usize, f32)>, n: usize, h: (usize, f32)) {
+    let before = |a: &(usize, f32), b: &(usize, f32)| a.1 > b.1 || (a.1 == b.1 && a.0 < b.0);
+    if best.len() == n && !best.last().is_some_and(|l| before(&h, l)) {
+        return;
+    }
+    if h.1.is_nan() {
+        return;
+    }
+    let at = best.partition_point(|x| before(x, &h));
+    best.insert(at, h);
+    best.truncate(n);
 }
 
 /// Keeps the `n` highest scores, highest first (NaN last).

@@ -214,6 +214,15 @@ fn main() -> Result<()> {
             .collect();
         let aligned: &[u8] = &bytemuck::cast_slice::<u32, u8>(&words)[..bytes.len()];
         let idx = CompactIndex::open(aligned, n)?;
+        let mut sizes = idx.list_sizes();
+        sizes.sort();
+        eprintln!(
+            "lists: median {} entries, p99 {}, largest {} (mean {:.0})",
+            sizes[sizes.len() / 2],
+            sizes[(sizes.len() - 1) * 99 / 100],
+            sizes[sizes.len() - 1],
+            n as f64 / sizes.len() as f64
+        );
         let mut r = fastrand::Rng::with_seed(99);
         let qs: Vec<(usize, Vec<f32>)> = (0..nq).map(|_| query(&data, dim, &mut r)).collect();
         // Projection of each query (when the index has a PCA) and the exact code scan.
@@ -262,9 +271,9 @@ fn main() -> Result<()> {
         // Every compact row includes the query's projection: measured per query at 2048-d, else
         // the median measured at the 2048-d size.
         let extra = |i: usize| if full { proj_t[i] } else { projection_ms };
-        for y in cq.iter().take(10) {
-            std::hint::black_box(idx.search_exact(y, 10, None));
-        }
+        // One untimed exact pass: every page of the index mapped in (as the first frames on a
+        // vehicle do), but no query's own lists left in the caches by a rehearsal of it.
+        std::hint::black_box(idx.search_exact(&cq[0], 10, None));
         let mut code_ref = Vec::new();
         let mut ts = Vec::new();
         for y in &cq {
@@ -306,11 +315,6 @@ fn main() -> Result<()> {
         }
         ps.sort();
         for &p in ps.iter().filter(|&&p| p <= layout.nlist) {
-            // Untimed pass first: the memory the lists live in is then warm, as a mapped index is
-            // after the first frames on a vehicle.
-            for y in &cq {
-                std::hint::black_box(idx.search(y, 10, p));
-            }
             let mut ts = Vec::new();
             let mut res = Vec::new();
             for (i, y) in cq.iter().enumerate() {
@@ -318,6 +322,11 @@ fn main() -> Result<()> {
                 res.push(idx.search(y, 10, p));
                 ts.push(t.elapsed().as_secs_f64() * 1e3 + extra(i));
             }
+            let scanned = cq.iter().map(|y| idx.scanned(y, p)).sum::<usize>() as f64 / nq as f64;
+            eprintln!(
+                "nprobe {p}: {scanned:.0} entries scanned per query ({:.1} MB)",
+                scanned * (layout.dims + 4) as f64 / 1e6
+            );
             let rc = res
                 .iter()
                 .zip(&code_ref)
