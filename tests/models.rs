@@ -49,7 +49,7 @@ fn onnx_extractors_and_contract() {
             threads: 2,
         };
         let mut e = local_extractor(&fc).expect("load model");
-        let f = e.extract(&img, None).expect("extract");
+        let f = e.extract(img.view(), None).expect("extract");
         assert_eq!(f.keypoints.len(), 300, "{kind:?}");
         assert_eq!(f.descriptors.float_dim(), dim);
         if kind == LocalKind::Xfeat {
@@ -63,12 +63,12 @@ fn onnx_extractors_and_contract() {
         }
         // A 320x240 image is resized to 320x256 for the network; keypoints still land on this image.
         let f2 = e
-            .extract(&img.resized(320, 256).expect("resize"), None)
+            .extract(img.resized(320, 256).expect("resize").view(), None)
             .expect("extract");
         assert_eq!(f2.descriptors.float_dim(), dim);
     }
     let mut g = EffnetDescriptor::new(&models.join("effnet_lite0_gem.onnx"), 2).expect("effnet");
-    let d = g.describe(&img).expect("describe");
+    let d = g.describe(img.view()).expect("describe");
     assert_eq!(d.len(), 1280);
     assert!((d.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4);
     // A model that does not fit the contract is refused with a message naming what is missing.

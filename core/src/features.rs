@@ -13,7 +13,7 @@ use opencv::features2d::{ORB_ScoreType, ORB, SIFT};
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::image::RgbImage;
+use crate::image::RgbView;
 use crate::Error;
 
 /// Local feature family.
@@ -192,7 +192,7 @@ impl LocalFeatures {
 pub trait LocalExtractor: Send {
     /// Extracts at most the configured number of keypoints; `mask` (row-major, true = usable) limits
     /// where keypoints may lie.
-    fn extract(&mut self, img: &RgbImage, mask: Option<&[bool]>) -> Result<LocalFeatures, Error>;
+    fn extract(&mut self, img: RgbView<'_>, mask: Option<&[bool]>) -> Result<LocalFeatures, Error>;
 }
 
 /// Classical OpenCV features.
@@ -231,7 +231,7 @@ fn mask_mat(mask: Option<&[bool]>, w: usize, h: usize) -> Result<Mat, Error> {
 }
 
 impl LocalExtractor for OpenCvExtractor {
-    fn extract(&mut self, img: &RgbImage, mask: Option<&[bool]>) -> Result<LocalFeatures, Error> {
+    fn extract(&mut self, img: RgbView<'_>, mask: Option<&[bool]>) -> Result<LocalFeatures, Error> {
         let gray = img.to_gray()?;
         let m = mask_mat(mask, img.width, img.height)?;
         let mut kps = Vector::<KeyPoint>::new();
@@ -298,7 +298,7 @@ impl LocalExtractor for OpenCvExtractor {
 /// A global descriptor that is computed from the image itself (a network).
 pub trait ImageDescriptor: Send {
     /// An L2-normalised descriptor.
-    fn describe(&mut self, img: &RgbImage) -> Result<Vec<f32>, Error>;
+    fn describe(&mut self, img: RgbView<'_>) -> Result<Vec<f32>, Error>;
 }
 
 /// Builds the local extractor for `cfg`.

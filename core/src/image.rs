@@ -32,19 +32,23 @@ impl RgbImage {
         })
     }
 
+    /// The image borrowed, for code that only reads it.
+    pub fn view(&self) -> RgbView<'_> {
+        RgbView {
+            width: self.width,
+            height: self.height,
+            data: &self.data,
+        }
+    }
+
     /// A continuous 8UC3 matrix in RGB order (copied).
     pub fn to_mat_rgb(&self) -> Result<Mat, Error> {
-        let flat = Mat::from_slice(&self.data)?;
-        let m = flat.reshape(3, self.height as i32)?;
-        Ok(m.try_clone()?)
+        self.view().to_mat_rgb()
     }
 
     /// An 8UC1 grey matrix.
     pub fn to_gray(&self) -> Result<Mat, Error> {
-        let rgb = self.to_mat_rgb()?;
-        let mut g = Mat::default();
-        imgproc::cvt_color(&rgb, &mut g, imgproc::COLOR_RGB2GRAY, 0)?;
-        Ok(g)
+        self.view().to_gray()
     }
 
     /// From an 8UC3 matrix in BGR order (as OpenCV reads files).
@@ -128,7 +132,59 @@ impl RgbImage {
         if width == self.width && height == self.height {
             return Ok(self.clone());
         }
-        let src = self.to_mat_rgb()?;
+        self.view().resized(width, height)
+    }
+}
+
+/// An 8-bit interleaved RGB image borrowed from elsewhere (a frame in shared memory, a render),
+/// read in place: the extractors and global descriptors take this, so a stage never copies its
+/// input frame out first.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RgbView<'a> {
+    pub width: usize,
+    pub height: usize,
+    pub data: &'a [u8],
+}
+
+impl<'a> RgbView<'a> {
+    /// Borrows interleaved RGB bytes; checks the length.
+    pub fn new(width: usize, height: usize, data: &'a [u8]) -> Result<Self, Error> {
+        if data.len() != width * height * 3 {
+            return Err(Error::Image(format!(
+                "{} bytes for a {width}x{height} RGB image",
+                data.len()
+            )));
+        }
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// A continuous 8UC3 matrix in RGB order (copied).
+    pub fn to_mat_rgb(&self) -> Result<Mat, Error> {
+        let flat = Mat::from_slice(self.data)?;
+        Ok(flat.reshape(3, self.height as i32)?.try_clone()?)
+    }
+
+    /// An 8UC1 grey matrix (converted straight from the borrowed bytes).
+    pub fn to_gray(&self) -> Result<Mat, Error> {
+        // A matrix header over the borrowed bytes (no copy), converted from there.
+        let flat = Mat::from_slice(self.data)?;
+        let rgb = flat.reshape(3, self.height as i32)?;
+        let mut g = Mat::default();
+        imgproc::cvt_color(&rgb, &mut g, imgproc::COLOR_RGB2GRAY, 0)?;
+        Ok(g)
+    }
+
+    /// Resized copy (area interpolation when shrinking, linear when enlarging).
+    pub fn resized(&self, width: usize, height: usize) -> Result<RgbImage, Error> {
+        if width == self.width && height == self.height {
+            return RgbImage::new(width, height, self.data.to_vec());
+        }
+        let flat = Mat::from_slice(self.data)?;
+        let src = flat.reshape(3, self.height as i32)?;
         let mut dst = Mat::default();
         let interp = if width < self.width {
             imgproc::INTER_AREA
@@ -143,7 +199,7 @@ impl RgbImage {
             0.0,
             interp,
         )?;
-        Self::new(width, height, dst.data_bytes()?.to_vec())
+        RgbImage::new(width, height, dst.data_bytes()?.to_vec())
     }
 }
 

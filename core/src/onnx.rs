@@ -16,7 +16,7 @@ use ort::value::TensorRef;
 use crate::features::{
     l2_normalize, Descriptors, ImageDescriptor, LocalExtractor, LocalFeatures, LocalKind,
 };
-use crate::image::RgbImage;
+use crate::image::RgbView;
 use crate::Error;
 
 static CONFIGURED: Mutex<Option<PathBuf>> = Mutex::new(None);
@@ -233,7 +233,7 @@ pub(crate) fn open_session(
 }
 
 /// NCHW float tensor data in [0, 1] of an RGB image.
-fn nchw(img: &RgbImage) -> Vec<f32> {
+fn nchw(img: RgbView<'_>) -> Vec<f32> {
     let plane = img.width * img.height;
     let mut out = vec![0f32; plane * 3];
     for (i, px) in img.data.chunks_exact(3).enumerate() {
@@ -279,7 +279,7 @@ impl OnnxExtractor {
 }
 
 impl LocalExtractor for OnnxExtractor {
-    fn extract(&mut self, img: &RgbImage, mask: Option<&[bool]>) -> Result<LocalFeatures, Error> {
+    fn extract(&mut self, img: RgbView<'_>, mask: Option<&[bool]>) -> Result<LocalFeatures, Error> {
         // Both extractors need H and W multiples of 32.
         let w32 = ((img.width as f64 / 32.0).round() as usize).max(1) * 32;
         let h32 = ((img.height as f64 / 32.0).round() as usize).max(1) * 32;
@@ -287,8 +287,15 @@ impl LocalExtractor for OnnxExtractor {
             w32 as f32 / img.width as f32,
             h32 as f32 / img.height as f32,
         );
-        let resized = img.resized(w32, h32)?;
-        let data = nchw(&resized);
+        // Read in place when the size already fits (no copy of the frame).
+        let resized;
+        let src = if (w32, h32) == (img.width, img.height) {
+            img
+        } else {
+            resized = img.resized(w32, h32)?;
+            resized.view()
+        };
+        let data = nchw(src);
         let input = TensorRef::from_array_view(([1usize, 3, h32, w32], data.as_slice()))
             .map_err(|e| model_err(&self.path, e))?;
         let outputs = self
@@ -362,7 +369,7 @@ impl EffnetDescriptor {
 }
 
 impl ImageDescriptor for EffnetDescriptor {
-    fn describe(&mut self, img: &RgbImage) -> Result<Vec<f32>, Error> {
+    fn describe(&mut self, img: RgbView<'_>) -> Result<Vec<f32>, Error> {
         let data = nchw(img);
         let input =
             TensorRef::from_array_view(([1usize, 3, img.height, img.width], data.as_slice()))

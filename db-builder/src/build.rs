@@ -12,7 +12,7 @@ use geoloc_core::db::{
 };
 use geoloc_core::features::{self, FeatureConfig, GlobalKind, LocalExtractor, LocalFeatures};
 use geoloc_core::geodesy::Geodetic;
-use geoloc_core::image::RgbImage;
+use geoloc_core::image::RgbView;
 use geoloc_core::map::MapData;
 use geoloc_core::onnx::{file_sha256, hex, EffnetDescriptor};
 use geoloc_core::render::{back_project, render, RenderOptions, Rendered};
@@ -240,7 +240,9 @@ impl Backends {
         &mut self,
         views: &[(Rendered, Vec<bool>)],
     ) -> Result<Vec<LocalFeatures>, BuildError> {
-        let img = |r: &Rendered| RgbImage::new(r.width, r.height, r.rgb.clone());
+        fn img(r: &Rendered) -> Result<RgbView<'_>, geoloc_core::Error> {
+            RgbView::new(r.width, r.height, &r.rgb)
+        }
         if !self.onnx_local.is_empty() {
             let per = views.len().div_ceil(self.onnx_local.len()).max(1);
             let parts: Vec<Result<Vec<LocalFeatures>, BuildError>> = self
@@ -249,7 +251,7 @@ impl Backends {
                 .zip(views.par_chunks(per))
                 .map(|(e, part)| {
                     part.iter()
-                        .map(|(r, m)| Ok(e.extract(&img(r)?, Some(m))?))
+                        .map(|(r, m)| Ok(e.extract(img(r)?, Some(m))?))
                         .collect()
                 })
                 .collect();
@@ -265,7 +267,7 @@ impl Backends {
             .map_init(
                 || features::local_extractor(&fc),
                 |e, (r, m)| match e {
-                    Ok(e) => Ok(e.extract(&img(r)?, Some(m))?),
+                    Ok(e) => Ok(e.extract(img(r)?, Some(m))?),
                     Err(err) => Err(BuildError::Core(geoloc_core::Error::Backend(
                         err.to_string(),
                     ))),
@@ -414,7 +416,7 @@ impl<'a> ViewMaker<'a> {
         for ((pose, (r, _)), (kps, f)) in poses.iter().zip(&views).zip(lifted) {
             let global = match (codebook, self.backends.effnet.as_mut()) {
                 (Some(cb), _) => cb.aggregate(&f),
-                (None, Some(e)) => e.describe(&RgbImage::new(r.width, r.height, r.rgb.clone())?)?,
+                (None, Some(e)) => e.describe(RgbView::new(r.width, r.height, &r.rgb)?)?,
                 (None, None) => return Err(BuildError::State("no global backend".into())),
             };
             recs.push(ViewRecord {

@@ -104,7 +104,7 @@ fn main() -> Result<()> {
                     |e, v| {
                         e.as_mut()
                             .ok()
-                            .and_then(|e| e.extract(v, None).ok())
+                            .and_then(|e| e.extract(v.view(), None).ok())
                             .map_or(0, |f| f.keypoints.len())
                     },
                 )
@@ -113,7 +113,7 @@ fn main() -> Result<()> {
             let mut e = local_extractor(&fc)?;
             let mut c = 0;
             for v in &views[..n] {
-                c += e.extract(v, None)?.keypoints.len();
+                c += e.extract(v.view(), None)?.keypoints.len();
             }
             c
         };
@@ -129,7 +129,7 @@ fn main() -> Result<()> {
         let mut g = EffnetDescriptor::new(&m.join("effnet_lite0_gem.onnx"), threads)?;
         let t = Instant::now();
         for v in &views {
-            g.describe(v)?;
+            g.describe(v.view())?;
         }
         println!(
             "global Effnet     {:8.1} views/s",

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use geoloc_core::db::Database;
 use geoloc_core::features::{Descriptors, LocalFeatures};
-use geoloc_core::image::RgbImage;
+use geoloc_core::image::RgbView;
 use geoloc_core::localize::{
     choose, retrieve_candidates, solve_candidate, views_near, CandidateMatcher, Correspondences,
     LocalizerConfig, QueryEncoder, QueryPreparer, StageTimes,
@@ -572,11 +572,12 @@ fn encode(mut ctx: Ctx) -> Result<(), StageError> {
                 out.send(meta, &[])?;
                 continue;
             }
-            let img = RgbImage::new(fm.width as usize, fm.height as usize, s.payload().to_vec())?;
-            ctx.count(img.data.len());
-            drop(s);
+            // The frame is read in place in shared memory (the sample is held while it is used).
+            let img = RgbView::new(fm.width as usize, fm.height as usize, s.payload())?;
             let mut t = StageTimes::default();
-            let (f, g) = encoder.encode(&img, Some(prep.mask()), &mut t)?;
+            let (f, g) = encoder.encode(img, Some(prep.mask()), &mut t)?;
+            drop(s);
+            ctx.count(0);
             let (n, dim, binary) = features_layout(&f);
             meta.n = n;
             meta.dim = dim;

@@ -6,7 +6,7 @@ use crate::db::Database;
 use crate::features::{
     self, FeatureConfig, GlobalKind, ImageDescriptor, LocalExtractor, LocalFeatures,
 };
-use crate::image::RgbImage;
+use crate::image::RgbView;
 use crate::onnx::EffnetDescriptor;
 use crate::Error;
 
@@ -60,10 +60,11 @@ impl QueryEncoder {
         })
     }
 
-    /// Local features and global descriptor; fills `local_ms` and `global_ms` of `t`.
+    /// Local features and global descriptor of an image read in place (e.g. a frame in shared
+    /// memory); fills `local_ms` and `global_ms` of `t`.
     pub fn encode(
         &mut self,
-        img: &RgbImage,
+        img: RgbView<'_>,
         mask: Option<&[bool]>,
         t: &mut StageTimes,
     ) -> Result<(LocalFeatures, Vec<f32>), Error> {

@@ -312,7 +312,7 @@ impl Localizer {
         mask: Option<&[bool]>,
         t: &mut StageTimes,
     ) -> Result<(LocalFeatures, Vec<f32>), Error> {
-        self.encoder.encode(img, mask, t)
+        self.encoder.encode(img.view(), mask, t)
     }
 
     /// Localizes a prepared image (database camera, undistorted). `prior` is a recent position (ENU)
