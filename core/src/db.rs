@@ -328,21 +328,7 @@ pub struct DbWriter {
 impl DbWriter {
     /// Starts a database that will appear at `out`; `out` must not exist.
     pub fn create(out: &Path, global_dim: usize, desc_bytes: usize) -> Result<Self, Error> {
-        if out.exists() {
-            return Err(db_err(
-                out,
-                "already exists; choose another --out or remove it",
-            ));
-        }
-        let name = out
-            .file_name()
-            .map(|n| n.to_string_lossy().to_string())
-            .unwrap_or_else(|| "db".into());
-        let tmp = out.with_file_name(format!(".{name}.writing"));
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        }
-        std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let tmp = writing_dir(out)?;
         let mut w = Self {
             out: out.to_path_buf(),
             poses: HashedFile::create(&tmp, "poses.bin")?,
@@ -474,6 +460,27 @@ impl DbWriter {
         manifest.keypoints = self.keypoints as usize;
         publish(manifest, files, &t, &self.out)
     }
+}
+
+/// The empty temporary directory a database that will appear at `out` is written in (`out` must not
+/// exist; a leftover of an interrupted write is removed).
+fn writing_dir(out: &Path) -> Result<PathBuf, Error> {
+    if out.exists() {
+        return Err(db_err(
+            out,
+            "already exists; choose another --out or remove it",
+        ));
+    }
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| "db".into());
+    let tmp = out.with_file_name(format!(".{name}.writing"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    Ok(tmp)
 }
 
 /// Fills in format, `db_id`, files and checksum, writes the manifest last (synced) and renames the
@@ -895,21 +902,7 @@ impl Database {
         settings: &IndexSettings,
     ) -> Result<Manifest, Error> {
         settings.validate()?;
-        if out.exists() {
-            return Err(db_err(
-                out,
-                "already exists; choose another --out or remove it",
-            ));
-        }
-        let name = out
-            .file_name()
-            .map(|n| n.to_string_lossy().to_string())
-            .unwrap_or_else(|| "db".into());
-        let t = out.with_file_name(format!(".{name}.writing"));
-        if t.exists() {
-            std::fs::remove_dir_all(&t).map_err(|e| Error::io(&t, e))?;
-        }
-        std::fs::create_dir_all(&t).map_err(|e| Error::io(&t, e))?;
+        let t = writing_dir(out)?;
         let mut files = self.manifest.files.clone();
         files.remove("index.bin");
         for n in files.keys() {

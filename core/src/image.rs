@@ -8,6 +8,16 @@ use opencv::{imgcodecs, imgproc};
 
 use crate::Error;
 
+/// `len` bytes are a `width` x `height` interleaved RGB image.
+fn check_rgb_len(width: usize, height: usize, len: usize) -> Result<(), Error> {
+    if len != width * height * 3 {
+        return Err(Error::Image(format!(
+            "{len} bytes for a {width}x{height} RGB image"
+        )));
+    }
+    Ok(())
+}
+
 /// An 8-bit interleaved RGB image, row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RgbImage {
@@ -19,12 +29,7 @@ pub struct RgbImage {
 impl RgbImage {
     /// Wraps interleaved RGB bytes; checks the length.
     pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self, Error> {
-        if data.len() != width * height * 3 {
-            return Err(Error::Image(format!(
-                "{} bytes for a {width}x{height} RGB image",
-                data.len()
-            )));
-        }
+        check_rgb_len(width, height, data.len())?;
         Ok(Self {
             width,
             height,
@@ -149,12 +154,7 @@ pub struct RgbView<'a> {
 impl<'a> RgbView<'a> {
     /// Borrows interleaved RGB bytes; checks the length.
     pub fn new(width: usize, height: usize, data: &'a [u8]) -> Result<Self, Error> {
-        if data.len() != width * height * 3 {
-            return Err(Error::Image(format!(
-                "{} bytes for a {width}x{height} RGB image",
-                data.len()
-            )));
-        }
+        check_rgb_len(width, height, data.len())?;
         Ok(Self {
             width,
             height,

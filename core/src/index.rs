@@ -502,6 +502,37 @@ pub fn build<'a>(
     Ok((out, layout))
 }
 
+/// Bytes in 4-byte aligned memory, as a memory map gives them (for an index built in memory:
+/// benchmarks, tests).
+pub struct AlignedBytes {
+    words: Vec<u32>,
+    len: usize,
+}
+
+impl AlignedBytes {
+    /// An aligned copy of `bytes`.
+    pub fn copy_of(bytes: &[u8]) -> Self {
+        let words = bytes
+            .chunks(4)
+            .map(|c| {
+                let mut w = [0u8; 4];
+                w[..c.len()].copy_from_slice(c);
+                u32::from_le_bytes(w)
+            })
+            .collect();
+        Self {
+            words,
+            len: bytes.len(),
+        }
+    }
+}
+
+impl AsRef<[u8]> for AlignedBytes {
+    fn as_ref(&self) -> &[u8] {
+        &bytemuck::cast_slice(&self.words)[..self.len]
+    }
+}
+
 /// An index over the bytes of `index.bin` (a memory map), checked when opened.
 pub struct CompactIndex<B: AsRef<[u8]>> {
     bytes: B,
@@ -654,12 +685,9 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
         self.f32s(self.scales, self.entries)[e] * scale * dot_i8(q, self.code(e)) as f32
     }
 
-    /// Top `n` views by approximate inner product, probing the `nprobe` nearest lists (0 = the
-    /// index's default), most similar first, as `(view, similarity)`.
-    pub fn search(&self, q: &[f32], n: usize, nprobe: usize) -> Vec<(usize, f32)> {
-        if q.len() != self.dims || n == 0 {
-            return Vec::new();
-        }
+    /// The `nprobe` lists (0 = the index's default) whose centroids are nearest to `q`, nearest
+    /// first, as `(list, similarity)`.
+    fn probe(&self, q: &[f32], nprobe: usize) -> Vec<(usize, f32)> {
         let cent = self.f32s(self.cent, self.nlist * self.dims);
         let mut lists: Vec<(usize, f32)> = cent
             .chunks_exact(self.dims)
@@ -668,6 +696,16 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
             .collect();
         let p = if nprobe == 0 { self.nprobe } else { nprobe }.min(self.nlist);
         top(&mut lists, p);
+        lists
+    }
+
+    /// Top `n` views by approximate inner product, probing the `nprobe` nearest lists (0 = the
+    /// index's default), most similar first, as `(view, similarity)`.
+    pub fn search(&self, q: &[f32], n: usize, nprobe: usize) -> Vec<(usize, f32)> {
+        if q.len() != self.dims || n == 0 {
+            return Vec::new();
+        }
+        let lists = self.probe(q, nprobe);
         let mut qc = vec![0i8; self.dims];
         let qs = quantise(q, &mut qc);
         let offs = self.u32s(self.offsets, self.nlist + 1);
@@ -743,13 +781,7 @@ impl<B: AsRef<[u8]> + Sync> CompactIndex<B> {
 
     /// Entries a search with `nprobe` lists scans for the compact query `q`.
     pub fn scanned(&self, q: &[f32], nprobe: usize) -> usize {
-        let cent = self.f32s(self.cent, self.nlist * self.dims);
-        let mut lists: Vec<(usize, f32)> = cent
-            .chunks_exact(self.dims)
-            .enumerate()
-            .map(|(i, c)| (i, dot(c, q)))
-            .collect();
-        top(&mut lists, if nprobe == 0 { self.nprobe } else { nprobe });
+        let lists = self.probe(q, nprobe);
         let sizes = self.list_sizes();
         lists.iter().map(|&(l, _)| sizes[l]).sum()
     }
@@ -887,16 +919,8 @@ mod tests {
             Some(Pca::identity(d)),
         )
         .expect("build");
-        // An aligned copy, as a memory map would be.
-        let words: Vec<u32> = bytes
-            .chunks(4)
-            .map(|c| {
-                let mut w = [0u8; 4];
-                w[..c.len()].copy_from_slice(c);
-                u32::from_le_bytes(w)
-            })
-            .collect();
-        let aligned: &[u8] = &bytemuck::cast_slice(&words)[..bytes.len()];
+        let buf = AlignedBytes::copy_of(&bytes);
+        let aligned: &[u8] = buf.as_ref();
         let idx = CompactIndex::open(aligned, n).expect("open");
         assert_eq!(idx.layout(), layout);
         let mut s = 3u64;

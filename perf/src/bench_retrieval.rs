@@ -203,17 +203,9 @@ fn main() -> Result<()> {
             layout.dims,
             bytes.len() as f64 / n as f64
         );
-        // Aligned like a memory map.
-        let words: Vec<u32> = bytes
-            .chunks(4)
-            .map(|c| {
-                let mut w = [0u8; 4];
-                w[..c.len()].copy_from_slice(c);
-                u32::from_le_bytes(w)
-            })
-            .collect();
-        let aligned: &[u8] = &bytemuck::cast_slice::<u32, u8>(&words)[..bytes.len()];
-        let idx = CompactIndex::open(aligned, n)?;
+        let buf = index::AlignedBytes::copy_of(&bytes);
+        drop(bytes);
+        let idx = CompactIndex::open(buf.as_ref(), n)?;
         let mut sizes = idx.list_sizes();
         sizes.sort();
         eprintln!(
