@@ -132,26 +132,47 @@ impl Pca {
             .collect();
         let x = ndarray::ArrayView2::from_shape((n, dim_in), &centred)
             .map_err(|e| Error::Config(e.to_string()))?;
-        let cov = x.t().dot(&x);
-        let c = nalgebra::DMatrix::<f64>::from_fn(dim_in, dim_in, |i, j| {
-            f64::from(cov[(i, j)]) / (n - 1) as f64
-        });
+        // The eigenvectors of the covariance X^T X / (n-1) (dim_in x dim_in), or, with fewer rows
+        // than dimensions, those of the Gram matrix X X^T / (n-1) (n x n: same non-zero
+        // eigenvalues, u = X^T v / sqrt((n-1) lambda)) - a small database then costs milliseconds
+        // instead of a 2048 x 2048 decomposition.
+        let gram = n < dim_in;
+        let m = if gram { x.dot(&x.t()) } else { x.t().dot(&x) };
+        let k = m.nrows();
+        let c =
+            nalgebra::DMatrix::<f64>::from_fn(k, k, |i, j| f64::from(m[(i, j)]) / (n - 1) as f64);
         let eig = c.symmetric_eigen();
-        let mut order: Vec<usize> = (0..dim_in).collect();
+        let mut order: Vec<usize> = (0..k).collect();
         order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
         let top = eig.eigenvalues[order[0]].max(0.0);
         let mut proj = Vec::with_capacity(dims * dim_in);
-        for &k in &order[..dims] {
+        for &j in order.iter().take(dims) {
+            let lambda = eig.eigenvalues[j].max(0.0);
+            let v = eig.eigenvectors.column(j);
+            let u: Vec<f64> = if gram {
+                // u = X^T v, normalised (its norm is sqrt((n-1) lambda) up to rounding).
+                let mut u = vec![0f64; dim_in];
+                for (r, &vr) in v.iter().enumerate() {
+                    for (ud, &xd) in u.iter_mut().zip(&centred[r * dim_in..(r + 1) * dim_in]) {
+                        *ud += vr * f64::from(xd);
+                    }
+                }
+                let norm = u.iter().map(|a| a * a).sum::<f64>().sqrt().max(1e-30);
+                u.iter().map(|a| a / norm).collect()
+            } else {
+                v.iter().copied().collect()
+            };
             // Whitening; the floor only keeps a zero-variance direction finite.
-            let w = 1.0 / (eig.eigenvalues[k].max(0.0) + 1e-9 * top + 1e-30).sqrt();
-            let v = eig.eigenvectors.column(k);
+            let w = 1.0 / (lambda + 1e-9 * top + 1e-30).sqrt();
             // A deterministic sign: the largest component positive.
-            let big = v
+            let big = u
                 .iter()
                 .fold(0.0f64, |a, &b| if b.abs() > a.abs() { b } else { a });
-            let s = if big < 0.0 { -w } else { w };
-            proj.extend(v.iter().map(|&e| (e * s) as f32));
+            let sgn = if big < 0.0 { -w } else { w };
+            proj.extend(u.iter().map(|&e| (e * sgn) as f32));
         }
+        // Fewer components than asked (rank-limited Gram path): pad with zero rows.
+        proj.resize(dims * dim_in, 0.0);
         Ok(Self {
             dim_in,
             dims,
@@ -845,6 +866,39 @@ mod tests {
             out.extend(v);
         }
         out
+    }
+
+    #[test]
+    fn fewer_rows_than_dimensions_whiten_the_same_way() {
+        // 40 rows in 64 dimensions (the Gram path) against the same rows padded to fewer
+        // dimensions than rows (the covariance path): the same projections up to sign.
+        let (n, d, k) = (40, 64, 8);
+        let mut s = 9u64;
+        let basis: Vec<f32> = (0..k * d).map(|_| rnd(&mut s)).collect();
+        let rows: Vec<Vec<f32>> = (0..n)
+            .map(|_| {
+                let z: Vec<f32> = (0..k).map(|i| rnd(&mut s) * (k - i) as f32).collect();
+                (0..d)
+                    .map(|j| {
+                        (0..k).map(|i| z[i] * basis[i * d + j]).sum::<f32>() + 0.01 * rnd(&mut s)
+                    })
+                    .collect()
+            })
+            .collect();
+        let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
+        let gram = Pca::learn(&refs, d, 4).expect("gram path");
+        // The covariance path on the same data: more rows than dimensions by repeating them.
+        let twice: Vec<&[f32]> = refs.iter().chain(refs.iter()).copied().collect();
+        let twice: Vec<&[f32]> = twice.iter().chain(twice.iter()).copied().collect();
+        assert!(twice.len() > d);
+        let cov = Pca::learn(&twice, d, 4).expect("covariance path");
+        let (mut a, mut b) = (vec![0f32; 4], vec![0f32; 4]);
+        for r in &rows {
+            assert!(gram.apply(r, &mut a) && cov.apply(r, &mut b));
+            for i in 0..4 {
+                assert!((a[i].abs() - b[i].abs()).abs() < 2e-2, "{a:?} vs {b:?}");
+            }
+        }
     }
 
     #[test]
