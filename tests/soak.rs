@@ -27,7 +27,40 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
     let text = std::fs::read_to_string(tmp.path().join("soak.json"))
         .unwrap_or_else(|e| panic!("no soak.json ({e}):\n{log}"));
     let r: serde_json::Value = serde_json::from_str(&text).expect("json");
-    let show = || format!("{text}\n{log}");
+    // The verdict fields first and last: a long report is cut in the middle where CI shows it.
+    let summary = [
+        "wrong_image_index",
+        "pose_of_another_frame",
+        "false_accepts",
+        "orphans",
+        "processes_left",
+        "shm_left",
+        "restarts_after_short_pauses",
+        "restarts",
+        "poses_after_last_fault",
+        "clean_exit",
+        "failure",
+    ]
+    .iter()
+    .map(|k| format!("{k}: {}", r[*k]))
+    .collect::<Vec<_>>()
+    .join("\n");
+    let launcher_notes: String = std::fs::read_dir(tmp.path())
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with("launch-"))
+        .filter_map(|e| std::fs::read_to_string(e.path()).ok())
+        .flat_map(|t| {
+            t.lines()
+                .filter(|l| l.contains("left after the stop"))
+                .map(str::to_string)
+                .collect::<Vec<_>>()
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let show =
+        || format!("{summary}\n{launcher_notes}\n{text}\n{log}\n{summary}\n{launcher_notes}");
     assert_eq!(r["faults"], 20, "{}", show());
     assert_eq!(r["wrong_image_index"], 0, "{}", show());
     assert_eq!(r["pose_of_another_frame"], 0, "{}", show());

@@ -467,15 +467,33 @@ pub fn launch(
     }
     drop(listener);
     drop(node);
-    // Dead nodes can take a moment to be recognised as dead: clean until none is left.
+    // Dead nodes can take a moment to be recognised as dead (and a cleanup can be interrupted by a
+    // signal): clean until no node and no file of the instance is left, for up to 3 s.
     let mut cleaned_end = 0;
-    for _ in 0..20 {
+    for _ in 0..60 {
         let n = cleanup_dead_nodes(&instance).unwrap_or(0);
         cleaned_end += n;
-        if n == 0 && geoloc_services::ipc::alive_nodes(&instance).unwrap_or(0) == 0 {
+        if n == 0
+            && geoloc_services::ipc::alive_nodes(&instance).unwrap_or(0) == 0
+            && geoloc_services::ipc::leftover_files(&instance).is_empty()
+        {
             break;
         }
         std::thread::sleep(Duration::from_millis(50));
+    }
+    let shm_left = geoloc_services::ipc::leftover_files(&instance);
+    let services_left = geoloc_services::ipc::leftover_services(&instance);
+    if !shm_left.is_empty() {
+        log(&format!(
+            "iceoryx2 resources of instance '{instance}' left after the stop: {} files ({}); services: {}",
+            shm_left.len(),
+            shm_left.join(", "),
+            if services_left.is_empty() {
+                "none listed".to_string()
+            } else {
+                services_left.join("; ")
+            }
+        ));
     }
     let report = LaunchReport {
         stages: run.into_iter().map(|r| r.report).collect(),
@@ -485,6 +503,8 @@ pub fn launch(
     let json = serde_json::json!({
         "stages": report.stages,
         "dead_nodes_cleaned": report.dead_nodes_cleaned,
+        "shm_left": shm_left,
+        "services_left": services_left,
         "failure": failure.clone(),
     });
     let path = report.out.join("launch.json");

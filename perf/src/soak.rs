@@ -601,7 +601,19 @@ impl Soak {
         let _ = sampler.join();
         std::thread::sleep(Duration::from_millis(500));
         let left_processes = processes_of(&self.cfg);
-        let leftovers = geoloc_services::ipc::leftover_files(&self.instance);
+        // The launcher cleans up after its stages before it exits; give a slow machine a moment.
+        let mut leftovers = geoloc_services::ipc::leftover_files(&self.instance);
+        let t = Instant::now();
+        while !leftovers.is_empty() && t.elapsed() < Duration::from_secs(5) {
+            std::thread::sleep(Duration::from_millis(100));
+            leftovers = geoloc_services::ipc::leftover_files(&self.instance);
+        }
+        if !leftovers.is_empty() {
+            // What they belong to, for the report (a file name alone does not say).
+            for s in geoloc_services::ipc::leftover_services(&self.instance) {
+                leftovers.push(format!("service {s}"));
+            }
+        }
         self.report(
             work,
             &faults,

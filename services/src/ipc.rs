@@ -34,10 +34,19 @@ fn err(what: impl Into<String>, e: impl std::fmt::Debug) -> IpcError {
 
 /// The iceoryx2 config of a pipeline instance: its own file prefix, so pipelines (and tests) on
 /// one machine never see each other.
+///
+/// Only the launcher removes the resources of dead nodes ([`cleanup_dead_nodes`], before each
+/// restart, at start and at the end), never a stage: iceoryx2 would otherwise have every node
+/// clean up dead ones when it is created, opens a service or ends, and a stage killed while it
+/// cleans (a hang, a fault, the watchdog) leaves that dead node marked "being cleaned up" for
+/// good, its shared memory with it (seen once in the CI soak: 5 files left after a clean stop).
 pub fn iox_config(instance: &str) -> Result<Config, IpcError> {
     let mut c = Config::default();
     c.global.prefix = FileName::new(format!("geoloc_{instance}_").as_bytes())
         .map_err(|e| err("iceoryx2 prefix", e))?;
+    c.global.node.cleanup_dead_nodes_on_creation = false;
+    c.global.node.cleanup_dead_nodes_on_destruction = false;
+    c.global.service.cleanup_dead_nodes_on_open = false;
     Ok(c)
 }
 
@@ -376,6 +385,39 @@ pub fn alive_node_names(instance: &str) -> Result<Vec<String>, IpcError> {
     Ok(v)
 }
 
+/// The iceoryx2 services of an instance that still exist, as "name (pattern): N nodes alive,
+/// M dead": what to look at when [`leftover_files`] is not empty after every process ended (a
+/// service no node is registered at any more cannot be cleaned through a dead node).
+pub fn leftover_services(instance: &str) -> Vec<String> {
+    let Ok(cfg) = iox_config(instance) else {
+        return Vec::new();
+    };
+    let mut v = Vec::new();
+    let _ = <Svc as iceoryx2::service::Service>::list(&cfg, |s| {
+        let (mut alive, mut dead) = (0, 0);
+        if let Some(d) = &s.dynamic_details {
+            for n in &d.nodes {
+                match n {
+                    NodeState::Alive(_) => alive += 1,
+                    _ => dead += 1,
+                }
+            }
+        }
+        v.push(format!(
+            "{} ({:?}): {alive} nodes alive, {dead} not{}",
+            s.static_details.name(),
+            s.static_details.messaging_pattern(),
+            if s.dynamic_details.is_none() {
+                " (no dynamic config)"
+            } else {
+                ""
+            }
+        ));
+        CallbackProgression::Continue
+    });
+    v
+}
+
 /// Files that iceoryx2 resources of an instance left in `/dev/shm` and `/tmp/iceoryx2` (none once
 /// every node has shut down or was cleaned up), except the prefix's 16-byte global management
 /// segment, which is iceoryx2's own and shared by all nodes of the prefix by design.
@@ -426,4 +468,45 @@ pub fn now_ns() -> u64 {
     nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC)
         .map(|t| t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64)
         .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn leftovers_name_the_files_and_services_of_an_instance_until_its_nodes_end() {
+        let instance = format!("leftover_test_{}", std::process::id());
+        assert!(leftover_files(&instance).is_empty());
+        {
+            let node = node(&instance, "probe").expect("node");
+            let attrs = Attrs {
+                db_id: "db".into(),
+                image: "1x1".into(),
+                descriptors: "none".into(),
+                build: "test".into(),
+            };
+            let _out = PoseOut::open(&node, "fixes", &attrs).expect("publisher");
+            assert!(!leftover_files(&instance).is_empty());
+            let services = leftover_services(&instance);
+            assert_eq!(services.len(), 2, "{services:?}");
+            assert!(
+                services
+                    .iter()
+                    .all(|s| s.contains(": 1 nodes alive, 0 not")),
+                "{services:?}"
+            );
+            assert!(
+                services.iter().any(|s| s.contains("PublishSubscribe")),
+                "{services:?}"
+            );
+            assert!(services.iter().any(|s| s.contains("Event")), "{services:?}");
+        }
+        assert!(
+            leftover_files(&instance).is_empty(),
+            "{:?}",
+            leftover_files(&instance)
+        );
+        assert!(leftover_services(&instance).is_empty());
+    }
 }
