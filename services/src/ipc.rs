@@ -197,21 +197,38 @@ impl<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static> Out<H> {
         len: usize,
         fill: impl FnOnce(&mut [u8]),
     ) -> Result<(), IpcError> {
+        self.try_send_with(len, |b| {
+            fill(b);
+            Ok::<H, std::convert::Infallible>(header)
+        })
+        .map(|_| ())
+    }
+
+    /// As [`Self::send_with`] with a `fill` that can fail and that returns the header (so that it
+    /// can record the time the payload took): on its error nothing is sent (the loan goes back)
+    /// and the error is returned inside `Ok`.
+    pub fn try_send_with<E>(
+        &self,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]) -> Result<H, E>,
+    ) -> Result<Result<(), E>, IpcError> {
         let mut s = self
             .publisher
             .loan_slice_uninit(len)
             .map_err(|e| err("loan", e))?;
-        *s.user_header_mut() = header;
         // Zeroed first (uninitialised bytes must not be read), then filled in place.
         for b in s.payload_mut() {
             b.write(0);
         }
         // SAFETY: every byte was initialised just above.
         let mut s = unsafe { s.assume_init() };
-        fill(s.payload_mut());
+        match fill(s.payload_mut()) {
+            Ok(h) => *s.user_header_mut() = h,
+            Err(e) => return Ok(Err(e)),
+        }
         s.send().map_err(|e| err("send", e))?;
         self.notifier.notify().map_err(|e| err("notify", e))?;
-        Ok(())
+        Ok(Ok(()))
     }
 
     /// Sends `header` with `payload` (written once into shared memory) and wakes the subscribers.

@@ -361,19 +361,23 @@ fn capture(mut ctx: Ctx) -> Result<(), StageError> {
         hd.total_frames = images.unwrap_or(0) as u32;
         stamp_start(hd, Stage::Capture);
         let Some(frame) = src.read(index) else { break };
-        let prepared = frame
-            .map_err(|_| ErrorCode::Unreadable)
-            .and_then(|img| prep.prepare(&img).map_err(|_| ErrorCode::WrongSize));
-        stamp_end(&mut meta.header, Stage::Capture);
-        match prepared {
-            Ok(p) => {
-                ctx.count(p.data.len());
-                out.send(meta, &p.data)?
-            }
-            Err(code) => {
-                meta.header.error = code as u32;
-                out.send(meta, &[])?
-            }
+        // The prepared frame is written once, straight into the loaned sample (no copy after
+        // the decode).
+        let sent = match frame {
+            Ok(img) => out.try_send_with(prep.prepared_len(), |buf| {
+                prep.prepare_into(&img, buf)
+                    .map_err(|_| ErrorCode::WrongSize)?;
+                let mut m = meta;
+                stamp_end(&mut m.header, Stage::Capture);
+                Ok(m)
+            })?,
+            Err(_) => Err(ErrorCode::Unreadable),
+        };
+        ctx.count(0);
+        if let Err(code) = sent {
+            stamp_end(&mut meta.header, Stage::Capture);
+            meta.header.error = code as u32;
+            out.send(meta, &[])?
         }
         in_flight.insert(i as u64 + 1, Instant::now());
         // The progress file lets a restarted capture resume; a full or failing disk must not stop

@@ -152,6 +152,38 @@ impl QueryPreparer {
 
     /// Undistorts and resamples one query image.
     pub fn prepare(&self, img: &RgbImage) -> Result<RgbImage, Error> {
+        let (w, h) = (self.target.width as usize, self.target.height as usize);
+        let mut data = vec![0u8; w * h * 3];
+        self.prepare_into(img, &mut data)?;
+        RgbImage::new(w, h, data)
+    }
+
+    fn remap(
+        &self,
+        src: &impl opencv::core::ToInputArray,
+        dst: &mut impl opencv::core::ToOutputArray,
+    ) -> Result<(), Error> {
+        imgproc::remap(
+            src,
+            dst,
+            &self.map1,
+            &self.map2,
+            imgproc::INTER_LINEAR,
+            opencv::core::BORDER_CONSTANT,
+            Scalar::all(0.0),
+        )?;
+        Ok(())
+    }
+
+    /// Bytes of a prepared image (the database camera's size, RGB).
+    pub fn prepared_len(&self) -> usize {
+        self.target.width as usize * self.target.height as usize * 3
+    }
+
+    /// Undistorts and resamples one query image straight into `out` ([`Self::prepared_len`]
+    /// bytes, RGB rows of the database camera): in the pipeline, the frame's loaned shared-memory
+    /// sample, so the prepared frame is written once and never copied.
+    pub fn prepare_into(&self, img: &RgbImage, out: &mut [u8]) -> Result<(), Error> {
         let c = &self.query.camera;
         if img.width != c.width as usize || img.height != c.height as usize {
             return Err(Error::Image(format!(
@@ -159,31 +191,96 @@ impl QueryPreparer {
                 img.width, img.height, c.width, c.height
             )));
         }
-        let mut src = img.to_mat_rgb()?;
+        if out.len() != self.prepared_len() {
+            return Err(Error::Image(format!(
+                "the prepared frame needs {} bytes, the buffer has {}",
+                self.prepared_len(),
+                out.len()
+            )));
+        }
+        // A matrix header over the decoded bytes (no copy).
+        let flat = Mat::from_slice(&img.data)?;
+        let src = flat.reshape(3, img.height as i32)?;
+        let mut blurred = Mat::default();
         if self.pre_sigma > 0.0 {
+            imgproc::gaussian_blur_def(&src, &mut blurred, Size::new(0, 0), self.pre_sigma)?;
+        }
+        let (rows, cols) = (self.target.height as i32, self.target.width as i32);
+        let ptr = out.as_ptr();
+        let mut dst = Mat::new_rows_cols_with_bytes_mut::<opencv::core::Vec3b>(rows, cols, out)?;
+        // Straight into `out`, or into a temporary that the blur then writes into `out`.
+        let mut resampled = Mat::default();
+        match (self.pre_sigma > 0.0, self.post_sigma > 0.0) {
+            (false, false) => self.remap(&src, &mut dst)?,
+            (true, false) => self.remap(&blurred, &mut dst)?,
+            (false, true) => self.remap(&src, &mut resampled)?,
+            (true, true) => self.remap(&blurred, &mut resampled)?,
+        }
+        if self.post_sigma > 0.0 {
+            imgproc::gaussian_blur_def(&resampled, &mut dst, Size::new(0, 0), self.post_sigma)?;
+        }
+        // OpenCV writes into a destination of the right size and type in place; anything else
+        // would have reallocated it and left `out` unwritten.
+        if dst.data() != ptr {
+            return Err(Error::Image(
+                "OpenCV reallocated the prepared frame instead of writing it in place".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The reference: the same OpenCV steps into freshly allocated matrices.
+    fn reference(p: &QueryPreparer, img: &RgbImage) -> Vec<u8> {
+        let mut src = img.to_mat_rgb().expect("mat");
+        if p.pre_sigma > 0.0 {
             let mut b = Mat::default();
-            imgproc::gaussian_blur_def(&src, &mut b, Size::new(0, 0), self.pre_sigma)?;
+            imgproc::gaussian_blur_def(&src, &mut b, Size::new(0, 0), p.pre_sigma).expect("blur");
             src = b;
         }
         let mut dst = Mat::default();
-        imgproc::remap(
-            &src,
-            &mut dst,
-            &self.map1,
-            &self.map2,
-            imgproc::INTER_LINEAR,
-            opencv::core::BORDER_CONSTANT,
-            Scalar::all(0.0),
-        )?;
-        if self.post_sigma > 0.0 {
+        p.remap(&src, &mut dst).expect("remap");
+        if p.post_sigma > 0.0 {
             let mut b = Mat::default();
-            imgproc::gaussian_blur_def(&dst, &mut b, Size::new(0, 0), self.post_sigma)?;
+            imgproc::gaussian_blur_def(&dst, &mut b, Size::new(0, 0), p.post_sigma).expect("blur");
             dst = b;
         }
-        RgbImage::new(
-            self.target.width as usize,
-            self.target.height as usize,
-            dst.data_bytes()?.to_vec(),
-        )
+        dst.data_bytes().expect("bytes").to_vec()
+    }
+
+    #[test]
+    fn prepared_in_place_equals_freshly_allocated_for_every_blur() {
+        let target = Camera::from_hfov(64, 48, 70.0).expect("camera");
+        // A finer, distorted query camera: anti-aliasing, undistortion and resampling all act.
+        let query = QueryCamera {
+            camera: Camera::from_hfov(96, 72, 72.0).expect("camera"),
+            dist: [-0.08, 0.01, 0.001, -0.001, 0.0],
+        };
+        // A deterministic texture with detail at every scale.
+        let bytes = (0..96 * 72 * 3u32)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8)
+            .collect();
+        let img = RgbImage::new(96, 72, bytes).expect("img");
+        for post in [0.0, 0.8] {
+            let mut p = QueryPreparer::new(query, target).expect("preparer");
+            assert!(p.pre_sigma > 0.0);
+            p.post_sigma = post;
+            for pre in [p.pre_sigma, 0.0] {
+                p.pre_sigma = pre;
+                let want = reference(&p, &img);
+                // A buffer with stale bytes in it, like a reused shared-memory sample.
+                let mut out = vec![7u8; p.prepared_len()];
+                p.prepare_into(&img, &mut out).expect("prepare");
+                assert_eq!(out, want, "pre {pre} post {post}");
+                assert_eq!(p.prepare(&img).expect("prepare").data, want);
+            }
+        }
+        let p = QueryPreparer::new(query, target).expect("preparer");
+        let mut short = vec![0u8; p.prepared_len() - 1];
+        assert!(p.prepare_into(&img, &mut short).is_err());
     }
 }
