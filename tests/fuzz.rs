@@ -375,7 +375,7 @@ fn fuzz_stage_messages() {
             assert_eq!(kp.len(), m.n as usize);
             assert_eq!(desc.len(), m.n as usize);
             assert_eq!(g.len(), db.manifest.features.global_dim);
-            assert!(kp.iter().flatten().chain(g).all(|x| x.is_finite()));
+            assert!(kp.iter().flatten().chain(g.iter()).all(|x| x.is_finite()));
         }
         let views = parse_candidates(&m, db.len());
         if let Some(v) = &views {

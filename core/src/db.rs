@@ -225,7 +225,7 @@ pub fn encode_descriptors(d: &Descriptors, enc: DescEncoding) -> Result<Vec<u8>,
             .iter()
             .map(|&x| x.round().clamp(0.0, 255.0) as u8)
             .collect()),
-        (Descriptors::Binary { data, .. }, DescEncoding::Bits) => Ok(data.clone()),
+        (Descriptors::Binary { data, .. }, DescEncoding::Bits) => Ok(data.to_vec()),
         _ => Err(Error::Backend(format!(
             "descriptors cannot be stored as {enc:?}"
         ))),
@@ -233,7 +233,7 @@ pub fn encode_descriptors(d: &Descriptors, enc: DescEncoding) -> Result<Vec<u8>,
 }
 
 /// Decodes stored descriptors.
-pub fn decode_descriptors(bytes: &[u8], enc: DescEncoding, dim: usize) -> Descriptors {
+pub fn decode_descriptors(bytes: &[u8], enc: DescEncoding, dim: usize) -> Descriptors<'static> {
     match enc {
         DescEncoding::F16 => {
             let data = bytes
@@ -248,7 +248,7 @@ pub fn decode_descriptors(bytes: &[u8], enc: DescEncoding, dim: usize) -> Descri
         },
         DescEncoding::Bits => Descriptors::Binary {
             bytes: dim,
-            data: bytes.to_vec(),
+            data: bytes.to_vec().into(),
         },
     }
 }
@@ -883,7 +883,7 @@ impl Database {
     }
 
     /// Decoded descriptors of view `i`.
-    pub fn descriptors(&self, i: usize) -> Descriptors {
+    pub fn descriptors(&self, i: usize) -> Descriptors<'static> {
         let fi = &self.manifest.features;
         decode_descriptors(self.descriptor_bytes(i), fi.desc_encoding, fi.desc_dim)
     }

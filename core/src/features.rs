@@ -6,6 +6,7 @@
 //! ([`crate::vlad`]). The database builder and the onboard services construct backends with the same
 //! [`FeatureConfig`], so both compute identical descriptors.
 
+use std::borrow::Cow;
 use std::path::PathBuf;
 
 use opencv::core::{KeyPoint, Mat, Vector};
@@ -92,16 +93,17 @@ pub struct FeatureConfig {
     pub threads: usize,
 }
 
-/// Descriptors of one image.
+/// Descriptors of one image: owned (`Descriptors<'static>`, from an extractor or the database) or
+/// borrowed in place from a stage message in shared memory (no copy).
 #[derive(Debug, Clone, PartialEq)]
-pub enum Descriptors {
+pub enum Descriptors<'a> {
     /// Row-major `n x dim` floats.
-    Float { dim: usize, data: Vec<f32> },
+    Float { dim: usize, data: Cow<'a, [f32]> },
     /// Row-major `n x bytes` packed bits.
-    Binary { bytes: usize, data: Vec<u8> },
+    Binary { bytes: usize, data: Cow<'a, [u8]> },
 }
 
-impl Descriptors {
+impl Descriptors<'_> {
     /// Number of rows.
     pub fn len(&self) -> usize {
         match self {
@@ -116,7 +118,7 @@ impl Descriptors {
     }
 
     /// Keeps the rows in `keep` (in that order).
-    pub fn select(&self, keep: &[usize]) -> Self {
+    pub fn select(&self, keep: &[usize]) -> Descriptors<'static> {
         match self {
             Descriptors::Float { dim, data } => Descriptors::Float {
                 dim: *dim,
@@ -166,7 +168,7 @@ impl Descriptors {
 pub struct LocalFeatures {
     pub keypoints: Vec<[f32; 2]>,
     pub scores: Vec<f32>,
-    pub descriptors: Descriptors,
+    pub descriptors: Descriptors<'static>,
 }
 
 impl LocalFeatures {
@@ -279,7 +281,7 @@ impl LocalExtractor for OpenCvExtractor {
         let descriptors = match enc {
             DescEncoding::Bits => Descriptors::Binary {
                 bytes: dim,
-                data: bytes,
+                data: bytes.into(),
             },
             _ => Descriptors::Float {
                 dim,

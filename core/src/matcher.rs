@@ -15,7 +15,7 @@ use crate::Error;
 #[derive(Debug, Clone, Copy)]
 pub struct MatchSide<'a> {
     pub keypoints: &'a [[f32; 2]],
-    pub descriptors: &'a Descriptors,
+    pub descriptors: &'a Descriptors<'a>,
     pub width: usize,
     pub height: usize,
 }
@@ -88,7 +88,7 @@ impl Matcher for GlueMatcher {
                 "LightGlue matchers need float descriptors".into(),
             ));
         };
-        if *d0 != self.dim || *d1 != self.dim {
+        if d0 != &self.dim || d1 != &self.dim {
             return Err(model_err(
                 &self.path,
                 format!(
@@ -103,8 +103,8 @@ impl Matcher for GlueMatcher {
         let inputs = ort::inputs![
             "kpts0" => TensorRef::from_array_view(([1usize, m, 2], k0.as_slice())).map_err(e)?,
             "kpts1" => TensorRef::from_array_view(([1usize, n, 2], k1.as_slice())).map_err(e)?,
-            "desc0" => TensorRef::from_array_view(([1usize, m, self.dim], q_desc.as_slice())).map_err(e)?,
-            "desc1" => TensorRef::from_array_view(([1usize, n, self.dim], d_desc.as_slice())).map_err(e)?,
+            "desc0" => TensorRef::from_array_view(([1usize, m, self.dim], &q_desc[..])).map_err(e)?,
+            "desc1" => TensorRef::from_array_view(([1usize, n, self.dim], &d_desc[..])).map_err(e)?,
         ];
         let path = self.path.clone();
         let out = self.session.run(inputs).map_err(|e| model_err(&path, e))?;
@@ -261,11 +261,11 @@ mod tests {
     fn mutual_nn_with_ratio() {
         let a = Descriptors::Float {
             dim: 2,
-            data: vec![0.0, 0.0, 10.0, 10.0, 5.0, 5.1],
+            data: vec![0.0, 0.0, 10.0, 10.0, 5.0, 5.1].into(),
         };
         let b = Descriptors::Float {
             dim: 2,
-            data: vec![10.1, 10.0, 0.1, 0.0, 5.0, 5.0, 5.0, 5.2],
+            data: vec![10.1, 10.0, 0.1, 0.0, 5.0, 5.0, 5.0, 5.2].into(),
         };
         let kp = [[0.0f32, 0.0]; 4];
         let side = |d| MatchSide {
@@ -280,11 +280,11 @@ mod tests {
         assert_eq!(got, vec![(0, 1), (1, 0)]);
         let x = Descriptors::Binary {
             bytes: 1,
-            data: vec![0b0000_0000, 0b1111_0000],
+            data: vec![0b0000_0000, 0b1111_0000].into(),
         };
         let y = Descriptors::Binary {
             bytes: 1,
-            data: vec![0b1111_0001, 0b0000_0001],
+            data: vec![0b1111_0001, 0b0000_0001].into(),
         };
         let got = m.match_pair(side(&x), side(&y)).expect("match");
         assert_eq!(got, vec![(0, 1), (1, 0)]);

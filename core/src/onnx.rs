@@ -346,7 +346,10 @@ impl LocalExtractor for OnnxExtractor {
         Ok(LocalFeatures {
             keypoints,
             scores,
-            descriptors: Descriptors::Float { dim, data: desc },
+            descriptors: Descriptors::Float {
+                dim,
+                data: desc.into(),
+            },
         })
     }
 }

@@ -152,7 +152,7 @@ mod tests {
             scores: vec![1.0; 2],
             descriptors: Descriptors::Float {
                 dim: 2,
-                data: vec![0.5, 0.0, 10.0, -9.0],
+                data: vec![0.5, 0.0, 10.0, -9.0].into(),
             },
         };
         let v = cb.aggregate(&f);

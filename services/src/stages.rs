@@ -2,6 +2,7 @@
 //! wait -> receive -> process -> publish, until a termination request. The processing is the shared
 //! library's (`geoloc_core::localize`); these loops only move data between processes.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -440,14 +441,46 @@ fn write_features(buf: &mut [u8], f: &LocalFeatures, g: &[f32]) {
     }
 }
 
-/// Query keypoints, descriptors and global descriptor of a features message.
-pub type QueryFeatures = (Vec<[f32; 2]>, Descriptors, Vec<f32>);
+/// Query keypoints, descriptors and global descriptor of a features message, borrowed in place
+/// from the message (the services' payloads are 8-byte aligned), copied only where a payload is
+/// not aligned for them (see [`features_copied`]).
+pub type QueryFeatures<'a> = (Cow<'a, [[f32; 2]]>, Descriptors<'a>, Cow<'a, [f32]>);
+
+/// Bytes of `f` that [`parse_features`] had to copy out of the message (0 for an aligned one).
+pub fn features_copied(f: &QueryFeatures<'_>) -> usize {
+    let kp = matches!(f.0, Cow::Owned(_)).then_some(f.0.len() * 8);
+    let d = match &f.1 {
+        Descriptors::Float {
+            data: Cow::Owned(v),
+            ..
+        } => v.len() * 4,
+        Descriptors::Binary {
+            data: Cow::Owned(v),
+            ..
+        } => v.len(),
+        _ => 0,
+    };
+    let g = matches!(f.2, Cow::Owned(_)).then_some(f.2.len() * 4);
+    kp.unwrap_or(0) + d + g.unwrap_or(0)
+}
+
+/// `p` as a slice of `T` in place, or copied where it is not aligned for `T`.
+fn pod_slice<T: bytemuck::Pod>(p: &[u8]) -> Cow<'_, [T]> {
+    match bytemuck::try_cast_slice(p) {
+        Ok(v) => Cow::Borrowed(v),
+        Err(_) => Cow::Owned(bytemuck::pod_collect_to_vec(p)),
+    }
+}
 
 /// Reads a features message (`FeaturesMeta` + payload) in the database's layout. `None` for
 /// anything a correct encoder never sends: a payload of another length than the header says, more
 /// keypoints than `MAX_KEYPOINTS`, another descriptor layout than the database's, non-finite
 /// coordinates or values. The receiving stage turns `None` into an error frame, never a crash.
-pub fn parse_features(m: &FeaturesMeta, p: &[u8], db: &Database) -> Option<QueryFeatures> {
+pub fn parse_features<'a>(
+    m: &FeaturesMeta,
+    p: &'a [u8],
+    db: &Database,
+) -> Option<QueryFeatures<'a>> {
     let f = &db.manifest.features;
     let binary = u32::from(f.desc_encoding == geoloc_core::features::DescEncoding::Bits);
     if m.binary != binary
@@ -459,16 +492,16 @@ pub fn parse_features(m: &FeaturesMeta, p: &[u8], db: &Database) -> Option<Query
         return None;
     }
     let n = m.n as usize;
-    let kp: Vec<[f32; 2]> = bytemuck::pod_collect_to_vec(&p[..n * 8]);
+    let kp: Cow<'a, [[f32; 2]]> = pod_slice(&p[..n * 8]);
     let db = m.desc_bytes();
     let d = &p[n * 8..n * 8 + n * db];
     let desc = if m.binary == 1 {
         Descriptors::Binary {
             bytes: m.dim as usize,
-            data: d.to_vec(),
+            data: Cow::Borrowed(d),
         }
     } else {
-        let v: Vec<f32> = bytemuck::pod_collect_to_vec(d);
+        let v: Cow<'a, [f32]> = pod_slice(d);
         if !v.iter().all(|x| x.is_finite()) {
             return None;
         }
@@ -477,32 +510,29 @@ pub fn parse_features(m: &FeaturesMeta, p: &[u8], db: &Database) -> Option<Query
             data: v,
         }
     };
-    let g: Vec<f32> = bytemuck::pod_collect_to_vec(&p[n * 8 + n * db..]);
-    if !kp.iter().flatten().chain(&g).all(|x| x.is_finite()) {
+    let g: Cow<'a, [f32]> = pod_slice(&p[n * 8 + n * db..]);
+    if !kp.iter().flatten().chain(g.iter()).all(|x| x.is_finite()) {
         return None;
     }
     Some((kp, desc, g))
 }
 
-/// The candidates' correspondences of a matches message (`MatchesMeta` + rows of u, v, x, y, z).
-/// `None` for a message a correct matcher never sends: more candidates than `MAX_CANDIDATES`, a
-/// view id outside the database (`views`), counts that do not add up to the payload, or non-finite
-/// values.
-pub fn parse_matches(
+/// The candidates' correspondences of a matches message (`MatchesMeta` + per candidate its
+/// `counts[j]` pixels (u, v) then as many points (x, y, z), f64), read in place (copied only from
+/// a payload that is not 8-byte aligned; see [`matches_copied`]). `None` for a message a correct
+/// matcher never sends: more candidates than `MAX_CANDIDATES`, a view id outside the database
+/// (`views`), counts that do not add up to the payload, or non-finite values.
+pub fn parse_matches<'a>(
     mm: &MatchesMeta,
-    payload: &[u8],
+    payload: &'a [u8],
     views: usize,
-) -> Option<Vec<Correspondences>> {
+) -> Option<Vec<Correspondences<'a>>> {
     let k = mm.n_candidates as usize;
-    if k > MAX_CANDIDATES || !payload.len().is_multiple_of(40) {
-        return None;
-    }
-    let rows: Vec<f64> = bytemuck::pod_collect_to_vec(payload);
-    if !rows.iter().all(|x| x.is_finite()) {
+    if k > MAX_CANDIDATES {
         return None;
     }
     let total: usize = mm.counts[..k].iter().map(|&c| c as usize).sum();
-    if total * 5 != rows.len() {
+    if total.checked_mul(40) != Some(payload.len()) {
         return None;
     }
     let mut at = 0;
@@ -513,16 +543,35 @@ pub fn parse_matches(
         if view >= views {
             return None;
         }
-        let chunk = &rows[at * 5..(at + cnt) * 5];
-        at += cnt;
+        let pts2: Cow<'a, [[f64; 2]]> = pod_slice(&payload[at..at + 16 * cnt]);
+        let pts3: Cow<'a, [[f64; 3]]> = pod_slice(&payload[at + 16 * cnt..at + 40 * cnt]);
+        at += 40 * cnt;
+        if !pts2
+            .iter()
+            .flatten()
+            .chain(pts3.iter().flatten())
+            .all(|x| x.is_finite())
+        {
+            return None;
+        }
         out.push(Correspondences {
             view,
-            pts2: chunk.chunks_exact(5).map(|r| [r[0], r[1]]).collect(),
-            pts3: chunk.chunks_exact(5).map(|r| [r[2], r[3], r[4]]).collect(),
+            pts2,
+            pts3,
             match_ms: mm.match_ms[j] as f64,
         });
     }
     Some(out)
+}
+
+/// Bytes of `c` that [`parse_matches`] had to copy out of the message (0 for an aligned one).
+pub fn matches_copied(c: &[Correspondences<'_>]) -> usize {
+    c.iter()
+        .map(|c| {
+            matches!(c.pts2, Cow::Owned(_)) as usize * c.pts2.len() * 16
+                + matches!(c.pts3, Cow::Owned(_)) as usize * c.pts3.len() * 24
+        })
+        .sum()
 }
 
 /// The candidate view ids of a candidates message, `None` when one lies outside the database or
@@ -631,26 +680,27 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
             let mut meta = *s.user_header();
             stamp_start(&mut meta.header, Stage::Retrieve);
             if meta.header.error == 0 {
-                let Some((kp, desc, g)) = parse_features(&meta, s.payload(), &ctx.db) else {
+                let Some(features) = parse_features(&meta, s.payload(), &ctx.db) else {
                     meta.header.error = ErrorCode::Internal as u32;
                     stamp_end(&mut meta.header, Stage::Retrieve);
                     out.send(meta, &[])?;
                     continue;
                 };
-                // Read into its own vectors (re-ranking), and forwarded to the candidates service.
-                ctx.count(2 * s.payload().len());
+                // Read in place (re-ranking), and forwarded to the candidates service.
+                ctx.count(features_copied(&features) + s.payload().len());
+                let (kp, desc, g) = &features;
                 let near = prior
                     .filter(|_| ctx.cfg.pipeline.tracking)
                     .map(|(_, p)| views_near(&ctx.db, p, lcfg.prior_radius_m));
                 let mut cands = match near.as_deref() {
                     Some(v) if !v.is_empty() => {
-                        retrieve_candidates(&ctx.db, &lcfg, &kp, &desc, &g, top_n, Some(v))?
+                        retrieve_candidates(&ctx.db, &lcfg, kp, desc, g, top_n, Some(v))?
                     }
                     _ => Vec::new(),
                 };
                 meta.from_prior = u32::from(!cands.is_empty());
                 if cands.is_empty() {
-                    cands = retrieve_candidates(&ctx.db, &lcfg, &kp, &desc, &g, top_n, None)?;
+                    cands = retrieve_candidates(&ctx.db, &lcfg, kp, desc, g, top_n, None)?;
                 }
                 meta.n_candidates = cands.len() as u32;
                 for (k, (v, _)) in cands.iter().enumerate() {
@@ -696,7 +746,7 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
             if fm.header.error == 0 {
                 let parsed = parse_features(&fm, s.payload(), &ctx.db)
                     .zip(parse_candidates(&fm, ctx.db.len()));
-                ctx.count(s.payload().len());
+                ctx.count(parsed.as_ref().map_or(0, |(f, _)| features_copied(f)));
                 if let Some(((kp, desc, _), views)) = parsed {
                     meta.n_candidates = views.len() as u32;
                     for (k, &view) in views.iter().enumerate() {
@@ -712,15 +762,18 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
             }
             drop(s);
             stamp_end(&mut meta.header, Stage::LocalMatch);
-            // Rows of (u, v, x, y, z), written straight into the loaned sample.
+            // Per candidate its pixels (u, v) then its points (x, y, z), written straight into the
+            // loaned sample, so that pnp reads both as slices in place.
             let len = found.iter().map(|c| c.pts2.len() * 40).sum();
             out.send_with(meta, len, |buf| {
                 let mut at = 0;
                 for c in &found {
-                    for (p2, p3) in c.pts2.iter().zip(&c.pts3) {
-                        let row = [p2[0], p2[1], p3[0], p3[1], p3[2]];
-                        buf[at..at + 40].copy_from_slice(bytemuck::cast_slice(&row));
-                        at += 40;
+                    for bytes in [
+                        bytemuck::cast_slice::<_, u8>(&c.pts2[..]),
+                        bytemuck::cast_slice(&c.pts3[..]),
+                    ] {
+                        buf[at..at + bytes.len()].copy_from_slice(bytes);
+                        at += bytes.len();
                     }
                 }
             })?;
@@ -750,8 +803,9 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
             stamp_start(&mut msg.header, Stage::Pnp);
             msg.header.set_replica(Stage::Pnp, ctx.replica);
             if mm.header.error == 0 {
-                ctx.count(s.payload().len());
-                let Some(cands) = parse_matches(&mm, s.payload(), ctx.db.len()) else {
+                let parsed = parse_matches(&mm, s.payload(), ctx.db.len());
+                ctx.count(parsed.as_deref().map_or(0, matches_copied));
+                let Some(cands) = parsed else {
                     msg.header.error = ErrorCode::Internal as u32;
                     drop(s);
                     stamp_end(&mut msg.header, Stage::Pnp);

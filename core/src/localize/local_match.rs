@@ -1,5 +1,6 @@
 //! Stage "local-match": query features matched against the stored features of candidate views.
 
+use std::borrow::Cow;
 use std::time::Instant;
 
 use crate::db::Database;
@@ -9,14 +10,15 @@ use crate::Error;
 
 use super::{model_path, resolve_threads, LocalizerConfig};
 
-/// 2D query keypoints matched to the stored 3D points of one database view.
+/// 2D query keypoints matched to the stored 3D points of one database view: owned (from the
+/// matcher) or borrowed in place from a matches message in shared memory.
 #[derive(Debug, Clone, PartialEq, Default)]
-pub struct Correspondences {
+pub struct Correspondences<'a> {
     pub view: usize,
     /// Query pixels.
-    pub pts2: Vec<[f64; 2]>,
+    pub pts2: Cow<'a, [[f64; 2]]>,
     /// ENU points (m).
-    pub pts3: Vec<[f64; 3]>,
+    pub pts3: Cow<'a, [[f64; 3]]>,
     pub match_ms: f64,
 }
 
@@ -24,7 +26,7 @@ pub struct Correspondences {
 pub struct CandidateMatcher {
     matcher: Box<dyn Matcher>,
     /// Database keypoints and decoded descriptors, cached per view on first use (bounded).
-    cache: std::collections::HashMap<usize, (Vec<[f32; 2]>, features::Descriptors)>,
+    cache: std::collections::HashMap<usize, (Vec<[f32; 2]>, features::Descriptors<'static>)>,
 }
 
 const MATCH_CACHE_VIEWS: usize = 4096;
@@ -58,7 +60,7 @@ impl CandidateMatcher {
         keypoints: &[[f32; 2]],
         descriptors: &features::Descriptors,
         view: usize,
-    ) -> Result<Correspondences, Error> {
+    ) -> Result<Correspondences<'static>, Error> {
         let cam = db.manifest.camera;
         let s = Instant::now();
         if self.cache.len() >= MATCH_CACHE_VIEWS && !self.cache.contains_key(&view) {

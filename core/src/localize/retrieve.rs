@@ -321,8 +321,14 @@ mod tests {
         let mut b: Vec<f32> = a[..60 * dim].iter().map(|x| x + 0.05 * rnd()).collect();
         b.extend((0..40 * dim).map(|_| rnd()));
         let (da, db) = (
-            features::Descriptors::Float { dim, data: a },
-            features::Descriptors::Float { dim, data: b },
+            features::Descriptors::Float {
+                dim,
+                data: a.into(),
+            },
+            features::Descriptors::Float {
+                dim,
+                data: b.into(),
+            },
         );
         let fast = mutual_nn(&da, &db, 0.9).expect("fast");
         let reference = crate::matcher::NearestNeighbourMatcher { ratio: 0.9 }
