@@ -91,8 +91,7 @@ fn pipeline_gives_the_same_poses_as_one_process() {
         }
     }
     assert!(ok >= 5, "only {ok} fixes");
-    // Zero copy: every stage reports the payload bytes it copied per frame; only retrieve still
-    // forwards the features to the candidates service.
+    // Zero copy: every stage reports the payload bytes it copied per frame, and none copies any.
     let err = String::from_utf8_lossy(&o.stderr);
     let copied = |stage: &str| -> Option<u64> {
         err.lines()
@@ -100,10 +99,9 @@ fn pipeline_gives_the_same_poses_as_one_process() {
             .and_then(|l| l.split_whitespace().nth(2))
             .and_then(|n| n.parse().ok())
     };
-    for stage in ["capture", "global-encode", "local-match", "pnp"] {
+    for stage in ["capture", "global-encode", "retrieve", "local-match", "pnp"] {
         assert_eq!(copied(stage), Some(0), "{stage} copies payloads:\n{err}");
     }
-    assert!(copied("retrieve").is_some_and(|n| n > 0), "{err}");
     assert!(s.dir.join("out/trace.json").exists() && s.dir.join("out/summary.json").exists());
     assert!(
         shm_leftovers(&inst).is_empty(),

@@ -93,6 +93,20 @@ pub fn heartbeat_id(stage: Stage, replica: usize) -> usize {
 pub const BUFFER: usize = 4;
 /// Samples a publisher may hold loaned at once.
 pub const MAX_LOANS: usize = 2;
+/// Frames whose features local-match holds (in place, in shared memory) until their candidates
+/// arrive from retrieve; the oldest held goes first when a newer one arrives.
+pub const FEATURES_HELD: usize = BUFFER;
+
+/// Samples one subscriber of the slice service `name` may hold at once: the features service's
+/// subscribers hold [`FEATURES_HELD`] frames and the one being matched, every other one 2 (the
+/// samples in hand). Every process opens a service with the same value.
+pub fn max_borrowed(name: &str) -> usize {
+    if name.ends_with("/features") {
+        FEATURES_HELD + 1
+    } else {
+        2
+    }
+}
 
 /// Per-frame header: sequence number, capture time and a start/end stamp per stage (monotonic
 /// nanoseconds, 0 = not passed). Plain data: no heap, no pointers.

@@ -150,7 +150,7 @@ fn slice_service<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static>(
         .enable_safe_overflow(true)
         .subscriber_max_buffer_size(BUFFER)
         .history_size(0)
-        .subscriber_max_borrowed_samples(2)
+        .subscriber_max_borrowed_samples(geoloc_ipc_types::max_borrowed(name))
         .max_subscribers(MAX_SUBSCRIBERS)
         .max_publishers(MAX_PUBLISHERS)
         .max_nodes(MAX_NODES)

@@ -3,7 +3,7 @@
 //! library's (`geoloc_core::localize`); these loops only move data between processes.
 
 use std::borrow::Cow;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -16,7 +16,7 @@ use geoloc_core::localize::{
 };
 use geoloc_ipc_types::{
     reject_code, ErrorCode, FeaturesMeta, FrameMeta, MatchesMeta, PoseMsg, ServiceNames, Stage,
-    MAX_CANDIDATES, MAX_KEYPOINTS,
+    FEATURES_HELD, MAX_CANDIDATES, MAX_KEYPOINTS,
 };
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
@@ -647,12 +647,9 @@ fn encode(mut ctx: Ctx) -> Result<(), StageError> {
 
 fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let input: In<FeaturesMeta> = In::open(&ctx.node, &ctx.names.features, &ctx.attrs)?;
-    let out: Out<FeaturesMeta> = Out::open(
-        &ctx.node,
-        &ctx.names.candidates,
-        &ctx.attrs,
-        features_capacity(&ctx.db),
-    )?;
+    // The candidates go without the features: local-match reads those in place from the
+    // features service (no forwarding copy).
+    let out: Out<FeaturesMeta> = Out::open(&ctx.node, &ctx.names.candidates, &ctx.attrs, 8)?;
     let poses = pose_service(&ctx.node, &ctx.names.poses, &ctx.attrs)?
         .subscriber_builder()
         .create()
@@ -686,8 +683,8 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
                     out.send(meta, &[])?;
                     continue;
                 };
-                // Read in place (re-ranking), and forwarded to the candidates service.
-                ctx.count(features_copied(&features) + s.payload().len());
+                // Read in place (re-ranking).
+                ctx.count(features_copied(&features));
                 let (kp, desc, g) = &features;
                 let near = prior
                     .filter(|_| ctx.cfg.pipeline.tracking)
@@ -708,22 +705,41 @@ fn retrieve_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 }
             }
             stamp_end(&mut meta.header, Stage::Retrieve);
-            out.send(
-                meta,
-                if meta.header.error == 0 {
-                    s.payload()
-                } else {
-                    &[]
-                },
-            )?;
+            out.send(meta, &[])?;
         }
     }
     report_drops("retrieve", dropped);
     Ok(())
 }
 
+/// Moves the features messages that arrived into `held` (those `mine` accepts; the others are
+/// released unread), at most [`FEATURES_HELD`]: the oldest held goes first (a frame retrieve
+/// dropped or never sent, or a stray message, so never a frame still to come).
+fn hold_features(
+    input: &In<FeaturesMeta>,
+    held: &mut VecDeque<iceoryx2::sample::Sample<Svc, [u8], FeaturesMeta>>,
+    mine: impl Fn(&FeaturesMeta) -> bool,
+) -> Result<(), StageError> {
+    while let Some(f) = input.subscriber.receive().map_err(|e| IpcError {
+        what: "receive features".into(),
+        msg: format!("{e:?}"),
+    })? {
+        if mine(f.user_header()) {
+            if held.len() >= FEATURES_HELD {
+                held.pop_front();
+            }
+            held.push_back(f);
+        }
+    }
+    Ok(())
+}
+
 fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
     let input: In<FeaturesMeta> = In::open(&ctx.node, &ctx.names.candidates, &ctx.attrs)?;
+    // The features of this replica's frames, held in place until their candidates arrive
+    // (encode sends them before retrieve can send the candidates, so they are here by then).
+    let features: In<FeaturesMeta> = In::open(&ctx.node, &ctx.names.features, &ctx.attrs)?;
+    let mut held: VecDeque<iceoryx2::sample::Sample<Svc, [u8], FeaturesMeta>> = VecDeque::new();
     let top_n = ctx.cfg.pipeline.top_n.min(MAX_CANDIDATES);
     let out: Out<MatchesMeta> =
         Out::open(&ctx.node, &ctx.names.matches, &ctx.attrs, top_n * 2048 * 40)?;
@@ -731,11 +747,24 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
     let mut dropped = 0;
     while input.wait(&ctx.node, WAIT, ctx.poll) {
         ctx.beat()?;
+        hold_features(&features, &mut held, |h| ctx.mine(h.header.sequence))?;
         for s in take(&input, ctx.realtime(), &mut dropped, |h| {
             ctx.mine(h.header.sequence)
         })? {
             ctx.check_db()?;
+            hold_features(&features, &mut held, |h| ctx.mine(h.header.sequence))?;
             let fm = *s.user_header();
+            let f = held
+                .iter()
+                .position(|f| f.user_header().header.sequence == fm.header.sequence)
+                .and_then(|k| held.remove(k));
+            if f.is_none() && fm.header.error == 0 {
+                eprintln!(
+                    "{}: frame {}: its features are no longer here (overwritten while held, or sent before a restart); the frame fails",
+                    ctx.label(),
+                    fm.header.sequence
+                );
+            }
             let mut meta = MatchesMeta {
                 header: fm.header,
                 ..Default::default()
@@ -744,7 +773,9 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
             meta.header.set_replica(Stage::LocalMatch, ctx.replica);
             let mut found: Vec<Correspondences> = Vec::new();
             if fm.header.error == 0 {
-                let parsed = parse_features(&fm, s.payload(), &ctx.db)
+                let parsed = f
+                    .as_ref()
+                    .and_then(|f| parse_features(f.user_header(), f.payload(), &ctx.db))
                     .zip(parse_candidates(&fm, ctx.db.len()));
                 ctx.count(parsed.as_ref().map_or(0, |(f, _)| features_copied(f)));
                 if let Some(((kp, desc, _), views)) = parsed {
@@ -761,6 +792,7 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
                 }
             }
             drop(s);
+            drop(f);
             stamp_end(&mut meta.header, Stage::LocalMatch);
             // Per candidate its pixels (u, v) then its points (x, y, z), written straight into the
             // loaned sample, so that pnp reads both as slices in place.
