@@ -445,6 +445,10 @@ fn bad_pipeline_configs_fail_before_anything_starts() {
         ),
         (good.replace("db = \"db\"", "db = \"nowhere\""), "nowhere"),
         (
+            good.replace("[pipeline]\n", "[pipeline]\nquery_keypoints = 0\n"),
+            "query_keypoints must be in 16..=4096",
+        ),
+        (
             good.replace("[stages.retrieve]\n", "[stages.retrieve]\nreplicas = 2\n"),
             "only global-encode, local-match and pnp may have replicas",
         ),

@@ -57,6 +57,10 @@ pub struct PipelineSection {
     pub models_dir: Option<PathBuf>,
     #[serde(default = "default_top_n")]
     pub top_n: usize,
+    /// Keypoints global-encode extracts per frame (default: the database's per-view count): the
+    /// matcher's cost grows with it (LighterGlue at 256 keypoints takes ~40 % of its time at 512;
+    /// `perf/results/2026-12-17-zero-copy-matching.md`), its robustness too.
+    pub query_keypoints: Option<usize>,
     /// Search near the last fix first.
     #[serde(default)]
     pub tracking: bool,
@@ -491,6 +495,14 @@ impl PipelineConfig {
             return Err(format!(
                 "[pipeline] max_in_flight must be in 1..={}",
                 geoloc_ipc_types::BUFFER
+            ));
+        }
+        if p.query_keypoints
+            .is_some_and(|k| !(16..=geoloc_ipc_types::MAX_KEYPOINTS).contains(&k))
+        {
+            return Err(format!(
+                "[pipeline] query_keypoints must be in 16..={}",
+                geoloc_ipc_types::MAX_KEYPOINTS
             ));
         }
         if p.top_n == 0 || p.top_n > geoloc_ipc_types::MAX_CANDIDATES {

@@ -163,6 +163,7 @@ impl Ctx {
             rerank_pool: self.cfg.pipeline.rerank,
             retrieval: self.cfg.pipeline.retrieval.clone(),
             nprobe: self.cfg.pipeline.nprobe,
+            query_max_keypoints: self.cfg.pipeline.query_keypoints,
             models_dir: self
                 .cfg
                 .pipeline
