@@ -90,6 +90,9 @@ enum Cmd {
         /// TensorRT engine cache folder (with --execution-provider tensorrt).
         #[arg(long, env = "GEOLOC_TRT_CACHE")]
         trt_cache: Option<PathBuf>,
+        /// GPU (CUDA device id) of --execution-provider cuda or tensorrt.
+        #[arg(long, env = "GEOLOC_GPU", default_value_t = 0)]
+        gpu: u32,
     },
     /// Join shard databases built with `--shard I/N` into one database.
     #[command(allow_negative_numbers = true)]
@@ -234,6 +237,9 @@ enum Cmd {
         /// TensorRT engine cache folder (with --execution-provider tensorrt).
         #[arg(long, env = "GEOLOC_TRT_CACHE")]
         trt_cache: Option<PathBuf>,
+        /// GPU (CUDA device id) of --execution-provider cuda or tensorrt.
+        #[arg(long, env = "GEOLOC_GPU", default_value_t = 0)]
+        gpu: u32,
         /// Threads for ONNX Runtime (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
@@ -404,9 +410,10 @@ fn run(cli: Cli) -> Result<()> {
             json,
             execution_provider,
             trt_cache,
+            gpu,
         } => {
             let cfg = AreaConfig::from_file(&config)?;
-            geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache)?;
+            geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache, gpu)?;
             if plan {
                 let p = geoloc_db_builder::plan(
                     &cfg,
@@ -570,9 +577,10 @@ fn run(cli: Cli) -> Result<()> {
             nprobe,
             execution_provider,
             trt_cache,
+            gpu,
             threads,
         } => {
-            geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache)?;
+            geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache, gpu)?;
             let cfg = LocalizerConfig {
                 retrieval,
                 nprobe,

@@ -20,19 +20,24 @@ use crate::image::RgbView;
 use crate::Error;
 
 static CONFIGURED: Mutex<Option<PathBuf>> = Mutex::new(None);
-static PROVIDER: Mutex<Option<(String, Option<PathBuf>)>> = Mutex::new(None);
+static PROVIDER: Mutex<Option<(String, Option<PathBuf>, u32)>> = Mutex::new(None);
 
 /// Selects the ONNX Runtime execution provider of this process: "cpu" (default), "cuda", or
-/// "tensorrt" (with its engine cache in `trt_cache`). A provider that does not load makes model
-/// loading fail; there is no silent CPU fallback.
-pub fn set_execution_provider(name: &str, trt_cache: Option<PathBuf>) -> Result<(), Error> {
+/// "tensorrt" (with its engine cache in `trt_cache`), on GPU `device` (the CUDA device id; ignored
+/// on the CPU). A provider that does not load makes model loading fail; there is no silent CPU
+/// fallback.
+pub fn set_execution_provider(
+    name: &str,
+    trt_cache: Option<PathBuf>,
+    device: u32,
+) -> Result<(), Error> {
     if !matches!(name, "cpu" | "cuda" | "tensorrt") {
         return Err(Error::Config(format!(
             "unknown execution provider '{name}' (cpu, cuda, tensorrt)"
         )));
     }
     if let Ok(mut g) = PROVIDER.lock() {
-        *g = Some((name.to_string(), trt_cache));
+        *g = Some((name.to_string(), trt_cache, device));
     }
     Ok(())
 }
@@ -165,21 +170,31 @@ pub(crate) fn open_session(
     }
     let (_, env) = ensure_runtime()?;
     let provider = PROVIDER.lock().ok().and_then(|g| g.clone());
-    let eps: Vec<ort::ep::ExecutionProviderDispatch> =
-        match provider.as_ref().map(|(n, c)| (n.as_str(), c)) {
-            Some(("cuda", _)) => vec![ort::ep::CUDA::default().build().error_on_failure()],
-            Some(("tensorrt", cache)) => {
-                let mut trt = ort::ep::TensorRT::default().with_engine_cache(true);
-                if let Some(c) = cache {
-                    trt = trt.with_engine_cache_path(c.display());
-                }
-                vec![
-                    trt.build().error_on_failure(),
-                    ort::ep::CUDA::default().build().error_on_failure(),
-                ]
+    let eps: Vec<ort::ep::ExecutionProviderDispatch> = match provider
+        .as_ref()
+        .map(|(n, c, d)| (n.as_str(), c, *d as i32))
+    {
+        Some(("cuda", _, dev)) => vec![ort::ep::CUDA::default()
+            .with_device_id(dev)
+            .build()
+            .error_on_failure()],
+        Some(("tensorrt", cache, dev)) => {
+            let mut trt = ort::ep::TensorRT::default()
+                .with_device_id(dev)
+                .with_engine_cache(true);
+            if let Some(c) = cache {
+                trt = trt.with_engine_cache_path(c.display());
             }
-            _ => Vec::new(),
-        };
+            vec![
+                trt.build().error_on_failure(),
+                ort::ep::CUDA::default()
+                    .with_device_id(dev)
+                    .build()
+                    .error_on_failure(),
+            ]
+        }
+        _ => Vec::new(),
+    };
     let ep_name = provider.map(|p| p.0).unwrap_or_else(|| "cpu".into());
     let session = Session::builder(env)
         .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::Level3)?))

@@ -173,6 +173,10 @@ pub struct StageSection {
     pub execution_provider: String,
     /// TensorRT engine cache folder (relative to the config); engines are built once and reused.
     pub trt_cache_dir: Option<PathBuf>,
+    /// GPUs (CUDA device ids) of a `cuda` or `tensorrt` stage; replica k runs on `gpus[k % len]`
+    /// (`replicas = 2`, `gpus = [0, 1]`: one GPU each). Default: device 0.
+    #[serde(default)]
+    pub gpus: Vec<u32>,
     /// SCHED_FIFO priority (1..=99) where the system permits it (CAP_SYS_NICE or an rtprio limit);
     /// without permission the stage warns and runs with normal scheduling.
     pub realtime_priority: Option<i32>,
@@ -215,6 +219,7 @@ impl Default for StageSection {
             hang_timeout_s: default_hang(),
             execution_provider: default_ep(),
             trt_cache_dir: None,
+            gpus: Vec::new(),
             realtime_priority: None,
             threads: None,
         }
@@ -597,6 +602,12 @@ impl PipelineConfig {
                     s.name()
                 ));
             }
+            if !st.gpus.is_empty() && st.execution_provider == "cpu" {
+                return Err(format!(
+                    "[stages.{}] gpus needs execution_provider = \"cuda\" or \"tensorrt\"",
+                    s.name()
+                ));
+            }
         }
         Ok(c)
     }
@@ -610,6 +621,16 @@ impl PipelineConfig {
             return st.cores.clone();
         }
         st.cores.iter().skip(k * per).take(per).copied().collect()
+    }
+
+    /// The GPU (CUDA device id) replica `k` of a stage runs on (`gpus[k % len]`, default 0).
+    pub fn replica_gpu(&self, s: Stage, k: usize) -> u32 {
+        let g = &self.stages.get(s).gpus;
+        if g.is_empty() {
+            0
+        } else {
+            g[k % g.len()]
+        }
     }
 
     /// A config path resolved against the config's folder.
@@ -660,5 +681,26 @@ mod tests {
             let e = with(bad).expect_err(bad);
             assert!(e.contains(why), "{bad}: {e}");
         }
+    }
+
+    #[test]
+    fn each_replica_gets_its_gpu_and_gpus_need_a_gpu_provider() {
+        let cfg = |stage: &str| {
+            PipelineConfig::from_str(
+                &BASE.replace(
+                    "[stages.local-match]\n",
+                    &format!("[stages.local-match]\n{stage}\n"),
+                ),
+                Path::new("/tmp"),
+            )
+        };
+        let c = cfg("replicas = 3\nexecution_provider = \"cuda\"\ngpus = [2, 5]").expect("valid");
+        let gpus: Vec<u32> = (0..3)
+            .map(|k| c.replica_gpu(Stage::LocalMatch, k))
+            .collect();
+        assert_eq!(gpus, [2, 5, 2]);
+        assert_eq!(c.replica_gpu(Stage::GlobalEncode, 0), 0, "default device 0");
+        let e = cfg("gpus = [0]").expect_err("cpu with gpus");
+        assert!(e.contains("gpus needs execution_provider"), "{e}");
     }
 }

@@ -133,7 +133,8 @@ pub fn stage_main(stage: Stage) -> ExitCode {
         }
     }
     let cache = st.trt_cache_dir.as_ref().map(|p| cfg.resolve(p));
-    if let Err(e) = geoloc_core::onnx::set_execution_provider(&st.execution_provider, cache) {
+    let gpu = cfg.replica_gpu(stage, replica);
+    if let Err(e) = geoloc_core::onnx::set_execution_provider(&st.execution_provider, cache, gpu) {
         eprintln!("{}: error: {e}", stage.name());
         return ExitCode::from(2);
     }
