@@ -49,22 +49,26 @@ fn shm_leftovers(instance: &str) -> Vec<String> {
     geoloc_services::ipc::leftover_files(instance)
 }
 
-#[test]
-fn pipeline_gives_the_same_poses_as_one_process() {
+/// Runs `geoloc localize --no-tracking` with `localize_extra` and the pipeline with
+/// `pipeline_extra` on the same 6 frames, checks that they give the same poses (at least 5 fixes)
+/// and leave no shared memory, and returns the pipeline's stderr.
+fn same_poses_as_one_process(name: &str, pipeline_extra: &str, localize_extra: &[&str]) -> String {
     let s = setup(6);
-    let inst = instance("same");
-    let cfg = pipeline_config(&s.dir, &inst, "", "");
+    let inst = instance(name);
+    let cfg = pipeline_config(&s.dir, &inst, pipeline_extra, "");
     let d = |p: &str| s.dir.join(p).to_string_lossy().to_string();
-    let o = geoloc(&[
-        "localize",
-        "--db",
-        &d("db"),
-        "--queries",
-        &d("flight"),
-        "--out",
-        &d("single"),
-        "--no-tracking",
-    ]);
+    let mut args = vec![
+        "localize".to_string(),
+        "--db".into(),
+        d("db"),
+        "--queries".into(),
+        d("flight"),
+        "--out".into(),
+        d("single"),
+        "--no-tracking".into(),
+    ];
+    args.extend(localize_extra.iter().map(|a| a.to_string()));
+    let o = geoloc(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = geoloc(&["launch", "--config", cfg.to_str().expect("utf8")]);
     assert!(
@@ -91,8 +95,19 @@ fn pipeline_gives_the_same_poses_as_one_process() {
         }
     }
     assert!(ok >= 5, "only {ok} fixes");
+    assert!(s.dir.join("out/trace.json").exists() && s.dir.join("out/summary.json").exists());
+    assert!(
+        shm_leftovers(&inst).is_empty(),
+        "left behind: {:?}",
+        shm_leftovers(&inst)
+    );
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+#[test]
+fn pipeline_gives_the_same_poses_as_one_process() {
+    let err = same_poses_as_one_process("same", "", &[]);
     // Zero copy: every stage reports the payload bytes it copied per frame, and none copies any.
-    let err = String::from_utf8_lossy(&o.stderr);
     let copied = |stage: &str| -> Option<u64> {
         err.lines()
             .find(|l| l.starts_with(&format!("{stage}: copied ")))
@@ -102,12 +117,23 @@ fn pipeline_gives_the_same_poses_as_one_process() {
     for stage in ["capture", "global-encode", "retrieve", "local-match", "pnp"] {
         assert_eq!(copied(stage), Some(0), "{stage} copies payloads:\n{err}");
     }
-    assert!(s.dir.join("out/trace.json").exists() && s.dir.join("out/summary.json").exists());
-    assert!(
-        shm_leftovers(&inst).is_empty(),
-        "left behind: {:?}",
-        shm_leftovers(&inst)
-    );
+}
+
+#[test]
+fn early_exit_in_the_pipeline_matches_fewer_candidates_with_the_same_poses() {
+    // 10 inliers: the first accepted candidate of a frame on this easy flight ends its matching.
+    let err = same_poses_as_one_process("early", "early_accept = 10", &["--early-accept", "10"]);
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("local-match: early exit at 10 inliers: matched "))
+        .unwrap_or_else(|| panic!("no early-exit report:\n{err}"));
+    let n: Vec<usize> = line
+        .split_whitespace()
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    // [10, matched, offered]
+    assert_eq!(n.len(), 3, "{line}");
+    assert!(n[1] < n[2] && n[1] >= 6, "{line}");
 }
 
 fn pid_of(binary: &str, cfg: &Path) -> Option<i32> {

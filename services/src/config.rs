@@ -61,6 +61,10 @@ pub struct PipelineSection {
     /// matcher's cost grows with it (LighterGlue at 256 keypoints takes ~40 % of its time at 512;
     /// `perf/results/2026-12-17-zero-copy-matching.md`), its robustness too.
     pub query_keypoints: Option<usize>,
+    /// Early exit, as `geoloc localize --early-accept N`: local-match stops matching a frame's
+    /// candidates once one passes PnP with at least N inliers (pnp then chooses among those
+    /// matched). Default: every candidate is matched.
+    pub early_accept: Option<usize>,
     /// Search near the last fix first.
     #[serde(default)]
     pub tracking: bool,

@@ -164,6 +164,7 @@ impl Ctx {
             retrieval: self.cfg.pipeline.retrieval.clone(),
             nprobe: self.cfg.pipeline.nprobe,
             query_max_keypoints: self.cfg.pipeline.query_keypoints,
+            early_accept_inliers: self.cfg.pipeline.early_accept,
             models_dir: self
                 .cfg
                 .pipeline
@@ -744,8 +745,11 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
     let top_n = ctx.cfg.pipeline.top_n.min(MAX_CANDIDATES);
     let out: Out<MatchesMeta> =
         Out::open(&ctx.node, &ctx.names.matches, &ctx.attrs, top_n * 2048 * 40)?;
-    let mut matcher = CandidateMatcher::new(&ctx.db, &ctx.localizer_config())?;
+    let lcfg = ctx.localizer_config();
+    let mut matcher = CandidateMatcher::new(&ctx.db, &lcfg)?;
     let mut dropped = 0;
+    // Candidates retrieve offered and candidates matched (fewer with the early exit).
+    let (mut offered, mut matched) = (0usize, 0usize);
     while input.wait(&ctx.node, WAIT, ctx.poll) {
         ctx.beat()?;
         hold_features(&features, &mut held, |h| ctx.mine(h.header.sequence))?;
@@ -780,14 +784,25 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
                     .zip(parse_candidates(&fm, ctx.db.len()));
                 ctx.count(parsed.as_ref().map_or(0, |(f, _)| features_copied(f)));
                 if let Some(((kp, desc, _), views)) = parsed {
-                    meta.n_candidates = views.len() as u32;
                     for (k, &view) in views.iter().enumerate() {
                         let c = matcher.match_view(&ctx.db, &kp, &desc, view)?;
                         meta.candidates[k] = view as u32;
                         meta.counts[k] = c.pts2.len() as u32;
                         meta.match_ms[k] = c.match_ms as f32;
+                        // Early exit: a candidate PnP accepts with enough inliers ends the frame's
+                        // matching (the same check as the single process; pnp decides as always).
+                        let done = lcfg.early_accept_inliers.is_some_and(|n| {
+                            solve_candidate(&ctx.db, &lcfg, &c)
+                                .is_ok_and(|r| r.reject.is_none() && r.inliers >= n)
+                        });
                         found.push(c);
+                        if done {
+                            break;
+                        }
                     }
+                    meta.n_candidates = found.len() as u32;
+                    offered += views.len();
+                    matched += found.len();
                 } else {
                     meta.header.error = ErrorCode::Internal as u32;
                 }
@@ -811,6 +826,12 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
                 }
             })?;
         }
+    }
+    if let Some(n) = lcfg.early_accept_inliers {
+        eprintln!(
+            "{}: early exit at {n} inliers: matched {matched} of the {offered} candidates offered",
+            ctx.label()
+        );
     }
     report_drops(&ctx.label(), dropped);
     Ok(())
