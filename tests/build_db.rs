@@ -347,7 +347,10 @@ fn sigterm_stops_a_build_at_a_checkpoint_and_a_second_build_of_the_same_path_is_
         );
         std::thread::sleep(std::time::Duration::from_millis(10));
     }
-    // While it runs, a second build of the same path is refused (the lock), exit 2.
+    // Stopped (SIGSTOP) so that it cannot finish meanwhile on a fast machine, it still holds its
+    // lock: a second build of the same path is refused, exit 2.
+    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
+    nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGSTOP).expect("SIGSTOP");
     let mut again = args.to_vec();
     again.push("--resume");
     let o = geoloc(&again);
@@ -362,11 +365,9 @@ fn sigterm_stops_a_build_at_a_checkpoint_and_a_second_build_of_the_same_path_is_
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    nix::sys::signal::kill(
-        nix::unistd::Pid::from_raw(child.id() as i32),
-        nix::sys::signal::Signal::SIGTERM,
-    )
-    .expect("SIGTERM");
+    // SIGTERM while stopped, delivered when it continues: it stops at its next checkpoint.
+    nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).expect("SIGTERM");
+    nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGCONT).expect("SIGCONT");
     let o = child.wait_with_output().expect("wait");
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(143), "{err}");
