@@ -450,20 +450,21 @@ pub type QueryFeatures<'a> = (Cow<'a, [[f32; 2]]>, Descriptors<'a>, Cow<'a, [f32
 
 /// Bytes of `f` that [`parse_features`] had to copy out of the message (0 for an aligned one).
 pub fn features_copied(f: &QueryFeatures<'_>) -> usize {
-    let kp = matches!(f.0, Cow::Owned(_)).then_some(f.0.len() * 8);
     let d = match &f.1 {
-        Descriptors::Float {
-            data: Cow::Owned(v),
-            ..
-        } => v.len() * 4,
-        Descriptors::Binary {
-            data: Cow::Owned(v),
-            ..
-        } => v.len(),
-        _ => 0,
+        Descriptors::Float { data, .. } => owned_bytes(data),
+        Descriptors::Binary { data, .. } => owned_bytes(data),
     };
-    let g = matches!(f.2, Cow::Owned(_)).then_some(f.2.len() * 4);
-    kp.unwrap_or(0) + d + g.unwrap_or(0)
+    owned_bytes(&f.0) + d + owned_bytes(&f.2)
+}
+
+/// The bytes of `c` when it had to be copied ([`pod_slice`] of an unaligned payload), else 0.
+// The variant is the point, so it takes the `Cow` itself, not the slice clippy suggests.
+#[allow(clippy::ptr_arg)]
+fn owned_bytes<T: Clone>(c: &Cow<'_, [T]>) -> usize {
+    match c {
+        Cow::Owned(v) => std::mem::size_of_val(v.as_slice()),
+        Cow::Borrowed(_) => 0,
+    }
 }
 
 /// `p` as a slice of `T` in place, or copied where it is not aligned for `T`.
@@ -569,10 +570,7 @@ pub fn parse_matches<'a>(
 /// Bytes of `c` that [`parse_matches`] had to copy out of the message (0 for an aligned one).
 pub fn matches_copied(c: &[Correspondences<'_>]) -> usize {
     c.iter()
-        .map(|c| {
-            matches!(c.pts2, Cow::Owned(_)) as usize * c.pts2.len() * 16
-                + matches!(c.pts3, Cow::Owned(_)) as usize * c.pts3.len() * 24
-        })
+        .map(|c| owned_bytes(&c.pts2) + owned_bytes(&c.pts3))
         .sum()
 }
 
