@@ -4,7 +4,8 @@
 #! Environment: EP=cpu|cuda|tensorrt (execution provider of the network stages and of the single
 #! process), REPLICAS=N (processes of local-match; the one knob integrators turn first),
 #! ENCODE_REPLICAS=N, MODE=fast|realtime (realtime: capture at RATE_HZ, default 2), GEOLOC=path,
-#! QUERY_KEYPOINTS=N (keypoints per frame, both runs; default the database's), EARLY_ACCEPT=N (early
+#! QUERY_KEYPOINTS=N (keypoints per frame, both runs; default the database's), VIEW_KEYPOINTS=N
+#! (stored keypoints per view given to the matcher, both runs; default all), EARLY_ACCEPT=N (early
 #! exit at N inliers, both runs).
 #! Prints frames/s of both, how close the pipeline comes to its slowest stage's own rate, and the
 #! capture-to-pose latency against the single process's per-frame latency.
@@ -16,6 +17,7 @@ work=$(mktemp -d)
 n=$(ls "$qs/images" | wc -l)
 margs=(); [ -n "$models" ] && margs=(--models-dir "$(realpath "$models")")
 [ -n "${QUERY_KEYPOINTS:-}" ] && margs+=(--query-keypoints "$QUERY_KEYPOINTS")
+[ -n "${VIEW_KEYPOINTS:-}" ] && margs+=(--view-keypoints "$VIEW_KEYPOINTS")
 [ -n "${EARLY_ACCEPT:-}" ] && margs+=(--early-accept "$EARLY_ACCEPT")
 t0=$(date +%s.%N)
 "$bin" localize --db "$db" --queries "$qs" --out "$work/single" --no-tracking --threads "$threads" \
@@ -31,6 +33,7 @@ mode = "$mode"
 $( [ "$mode" = realtime ] && echo "rate_hz = ${RATE_HZ:-2}" )
 max_in_flight = 4
 $( [ -n "${QUERY_KEYPOINTS:-}" ] && echo "query_keypoints = $QUERY_KEYPOINTS" )
+$( [ -n "${VIEW_KEYPOINTS:-}" ] && echo "view_keypoints = $VIEW_KEYPOINTS" )
 $( [ -n "${EARLY_ACCEPT:-}" ] && echo "early_accept = $EARLY_ACCEPT" )
 $( [ -n "$models" ] && echo "models_dir = \"$(realpath "$models")\"" )
 [stages.capture]
@@ -48,7 +51,7 @@ execution_provider = "$ep"
 TOML
 "$bin" launch --config "$work/pipeline.toml" > "$work/pipe.log" 2>&1
 single=$(python3 -c "import json;d=json.load(open('$work/single/summary.json'));print(f\"{1000/d['mean_latency_ms']:.2f} frames/s (mean {d['mean_latency_ms']:.1f} ms per frame; wall incl. start-up {$n/($t1-$t0):.2f} frames/s)\")")
-echo "frames: $n, query keypoints: ${QUERY_KEYPOINTS:-as the database}, early exit: ${EARLY_ACCEPT:-off}, ONNX/compute threads per stage: $threads, local-match replicas: $replicas, global-encode replicas: $encode_replicas, provider: $ep, mode: $mode, machine: $(nproc) cores"
+echo "frames: $n, query keypoints: ${QUERY_KEYPOINTS:-as the database}, view keypoints: ${VIEW_KEYPOINTS:-all}, early exit: ${EARLY_ACCEPT:-off}, ONNX/compute threads per stage: $threads, local-match replicas: $replicas, global-encode replicas: $encode_replicas, provider: $ep, mode: $mode, machine: $(nproc) cores"
 echo "single process (geoloc localize --no-tracking): $single"
 grep -E "throughput|^  (capture|global-encode|retrieve|local-match|pnp|  local-match#[0-9]|  global-encode#[0-9]) |end to end|accepted" "$work/pipe.log" || true
 grep -E "copied .* payload bytes per frame|early exit at" "$work/pipe.log" || true

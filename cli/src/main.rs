@@ -35,6 +35,8 @@ struct Cli {
     cmd: Cmd,
 }
 
+// Parsed once per run: the size of the largest variant (`localize`'s options) costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Cmd {
     /// Build a localization database for an area (render every candidate pose, extract features).
@@ -216,9 +218,14 @@ enum Cmd {
         /// (default there: twice the grid spacing); with `geometric` only applied when given.
         #[arg(long)]
         max_correction_m: Option<f64>,
-        /// Keypoints extracted per query (default: the database's per-view count).
-        #[arg(long)]
+        /// Keypoints extracted per query (default: the database's per-view count). The learned
+        /// matcher's cost grows with it, and so does its robustness.
+        #[arg(long, value_parser = parse_keypoint_budget)]
         query_keypoints: Option<usize>,
+        /// Stored keypoints per database view given to the matcher, the strongest by score
+        /// (default: all the database holds). The other side of the matcher's keypoint budget.
+        #[arg(long, value_parser = parse_keypoint_budget)]
+        view_keypoints: Option<usize>,
         /// Do not blur the query to the effective resolution of the database's renders (which come
         /// from an ortho of `map_resolution_m`, usually coarser than a drone photo).
         #[arg(long)]
@@ -338,6 +345,17 @@ fn parse_shard(s: &str) -> Result<(usize, usize), String> {
         return Err(format!("shard index {i} must be below the count {n}"));
     }
     Ok((i, n))
+}
+
+/// A keypoint budget: 16..=4096 (what a stage message can carry).
+fn parse_keypoint_budget(s: &str) -> Result<usize, String> {
+    let max = geoloc_ipc_types::MAX_KEYPOINTS;
+    match s.trim().parse::<usize>() {
+        Ok(k) if (16..=max).contains(&k) => Ok(k),
+        _ => Err(format!(
+            "expected a keypoint count in 16..={max}, got '{s}'"
+        )),
+    }
 }
 
 fn parse_local(s: &str) -> Result<LocalKind, String> {
@@ -572,6 +590,7 @@ fn run(cli: Cli) -> Result<()> {
             acceptance,
             max_correction_m,
             query_keypoints,
+            view_keypoints,
             no_resolution_match,
             retrieval,
             nprobe,
@@ -595,6 +614,7 @@ fn run(cli: Cli) -> Result<()> {
                 acceptance,
                 max_correction_m,
                 query_max_keypoints: query_keypoints,
+                view_max_keypoints: view_keypoints,
                 match_resolution: !no_resolution_match,
                 models_dir,
                 threads,

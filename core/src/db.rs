@@ -19,6 +19,7 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use bytemuck::{Pod, Zeroable};
+use half::slice::HalfFloatSliceExt;
 use memmap2::Mmap;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -234,22 +235,62 @@ pub fn encode_descriptors(d: &Descriptors, enc: DescEncoding) -> Result<Vec<u8>,
 
 /// Decodes stored descriptors.
 pub fn decode_descriptors(bytes: &[u8], enc: DescEncoding, dim: usize) -> Descriptors<'static> {
+    let b = desc_bytes(enc, dim).max(1);
+    let rows: Vec<usize> = (0..bytes.len() / b).collect();
+    decode_descriptor_rows(bytes, enc, dim, &rows)
+}
+
+/// Decoded descriptors of the rows `rows` (indices into `bytes`' rows) only, in that order; rows
+/// past the end are skipped.
+pub fn decode_descriptor_rows(
+    bytes: &[u8],
+    enc: DescEncoding,
+    dim: usize,
+    rows: &[usize],
+) -> Descriptors<'static> {
+    let b = desc_bytes(enc, dim);
+    let row = |r: usize| bytes.get(r * b..(r + 1) * b);
     match enc {
-        DescEncoding::F16 => {
-            let data = bytes
-                .chunks_exact(2)
-                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect();
-            Descriptors::Float { dim, data }
-        }
-        DescEncoding::U8 => Descriptors::Float {
-            dim,
-            data: bytes.iter().map(|&b| b as f32).collect(),
-        },
         DescEncoding::Bits => Descriptors::Binary {
             bytes: dim,
-            data: bytes.to_vec().into(),
+            data: rows
+                .iter()
+                .filter_map(|&r| row(r))
+                .flatten()
+                .copied()
+                .collect::<Vec<u8>>()
+                .into(),
         },
+        DescEncoding::U8 => Descriptors::Float {
+            dim,
+            data: rows
+                .iter()
+                .filter_map(|&r| row(r))
+                .flatten()
+                .map(|&v| v as f32)
+                .collect::<Vec<f32>>()
+                .into(),
+        },
+        DescEncoding::F16 => {
+            let mut out = Vec::with_capacity(rows.len() * dim);
+            for x in rows.iter().filter_map(|&r| row(r)) {
+                let start = out.len();
+                out.resize(start + dim, 0.0);
+                match bytemuck::try_cast_slice::<u8, half::f16>(x) {
+                    // Aligned: the vectorised conversion (F16C where the CPU has it).
+                    Ok(h) => h.convert_to_f32_slice(&mut out[start..]),
+                    Err(_) => {
+                        for (o, c) in out[start..].iter_mut().zip(x.chunks_exact(2)) {
+                            *o = half::f16::from_le_bytes([c[0], c[1]]).to_f32();
+                        }
+                    }
+                }
+            }
+            Descriptors::Float {
+                dim,
+                data: out.into(),
+            }
+        }
     }
 }
 
@@ -888,6 +929,17 @@ impl Database {
         decode_descriptors(self.descriptor_bytes(i), fi.desc_encoding, fi.desc_dim)
     }
 
+    /// Decoded descriptors of the keypoints `rows` of view `i` only, in that order.
+    pub fn descriptor_rows(&self, i: usize, rows: &[usize]) -> Descriptors<'static> {
+        let fi = &self.manifest.features;
+        decode_descriptor_rows(
+            self.descriptor_bytes(i),
+            fi.desc_encoding,
+            fi.desc_dim,
+            rows,
+        )
+    }
+
     /// The compact retrieval index, if the database has one ([`crate::index`]).
     pub fn index(&self) -> Option<&CompactIndex<Mmap>> {
         self.index.as_ref()
@@ -947,5 +999,70 @@ impl Database {
     /// Total bytes of the database files.
     pub fn total_bytes(&self) -> u64 {
         self.manifest.files.values().map(|e| e.bytes).sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Decoding chosen rows gives the rows of the whole decode, for every encoding, aligned or not.
+    #[test]
+    fn decoding_rows_matches_decoding_all_then_selecting() {
+        let dim = 8;
+        let data: Vec<f32> = (0..5 * dim).map(|i| (i as f32 * 0.37).sin()).collect();
+        let float = Descriptors::Float {
+            dim,
+            data: data.clone().into(),
+        };
+        let bits = Descriptors::Binary {
+            bytes: dim,
+            data: (0..5 * dim as u8).collect::<Vec<u8>>().into(),
+        };
+        let rows = [4, 0, 2, 2];
+        for (d, enc) in [
+            (&float, DescEncoding::F16),
+            (&float, DescEncoding::U8),
+            (&bits, DescEncoding::Bits),
+        ] {
+            let d = match enc {
+                DescEncoding::U8 => &Descriptors::Float {
+                    dim,
+                    data: data
+                        .iter()
+                        .map(|v| (v.abs() * 200.0).round())
+                        .collect::<Vec<_>>()
+                        .into(),
+                },
+                _ => d,
+            };
+            let bytes = encode_descriptors(d, enc).expect("encode");
+            let all = decode_descriptors(&bytes, enc, dim);
+            assert_eq!(all.len(), 5, "{enc:?}");
+            let want = all.select(&rows);
+            assert_eq!(
+                decode_descriptor_rows(&bytes, enc, dim, &rows),
+                want,
+                "{enc:?}"
+            );
+            // One byte off the alignment of the f16 values.
+            let mut shifted = vec![0u8];
+            shifted.extend_from_slice(&bytes);
+            assert_eq!(
+                decode_descriptor_rows(&shifted[1..], enc, dim, &rows),
+                want,
+                "{enc:?} unaligned"
+            );
+            // Rows past the end are skipped.
+            assert_eq!(decode_descriptor_rows(&bytes, enc, dim, &[9]).len(), 0);
+        }
+        // f16 keeps the values to its precision.
+        let bytes = encode_descriptors(&float, DescEncoding::F16).expect("encode");
+        let Descriptors::Float { data: back, .. } =
+            decode_descriptors(&bytes, DescEncoding::F16, dim)
+        else {
+            panic!("f16 decodes to floats");
+        };
+        assert!(back.iter().zip(&data).all(|(a, b)| (a - b).abs() < 1e-3));
     }
 }

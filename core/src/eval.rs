@@ -433,10 +433,11 @@ pub fn write_poses(path: &Path, rows: &[Row]) -> Result<(), Error> {
 }
 
 /// Writes `candidates.csv`: per frame and candidate tried, the matches, inliers, the evidence of
-/// the acceptance rule, the candidate's distance from the truth, and why it was rejected.
+/// the acceptance rule (with the 1-sigma horizontal uncertainty of its pose), the candidate's
+/// distance from the truth, and why it was rejected.
 fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
     let mut s = String::from(
-        "image,truth_rank,order,view,matches,inliers,inlier_ratio,spread,overlap,height_agl_m,correction_m,err_3d_m,reject\n",
+        "image,truth_rank,order,view,matches,inliers,inlier_ratio,spread,overlap,height_agl_m,sigma_h_m,correction_m,err_3d_m,reject\n",
     );
     let o = |v: f64| {
         if v.is_finite() {
@@ -451,7 +452,7 @@ fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
         for (k, c) in f.candidates.iter().enumerate() {
             let (e3, _) = position_errors(c.pose, r.truth_enu);
             s.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 r.image,
                 rank,
                 k,
@@ -462,6 +463,8 @@ fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
                 o(c.spread),
                 o(c.overlap),
                 o(c.height_above_ground_m),
+                o(c.position_cov
+                    .map_or(f64::NAN, |c| (c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt())),
                 o(c.correction_m),
                 e3.map(o).unwrap_or_default(),
                 c.reject.unwrap_or("accepted")

@@ -61,6 +61,10 @@ pub struct PipelineSection {
     /// matcher's cost grows with it (LighterGlue at 256 keypoints takes ~40 % of its time at 512;
     /// `perf/results/2026-12-17-zero-copy-matching.md`), its robustness too.
     pub query_keypoints: Option<usize>,
+    /// Stored keypoints per database view local-match gives the matcher, the strongest by score
+    /// (default: all the database holds), as `geoloc localize --view-keypoints N`: the other side
+    /// of the matcher's keypoint budget.
+    pub view_keypoints: Option<usize>,
     /// Early exit, as `geoloc localize --early-accept N`: local-match stops matching a frame's
     /// candidates once one passes PnP with at least N inliers (pnp then chooses among those
     /// matched). Default: every candidate is matched.
@@ -506,13 +510,16 @@ impl PipelineConfig {
                 geoloc_ipc_types::BUFFER
             ));
         }
-        if p.query_keypoints
-            .is_some_and(|k| !(16..=geoloc_ipc_types::MAX_KEYPOINTS).contains(&k))
-        {
-            return Err(format!(
-                "[pipeline] query_keypoints must be in 16..={}",
-                geoloc_ipc_types::MAX_KEYPOINTS
-            ));
+        for (key, v) in [
+            ("query_keypoints", p.query_keypoints),
+            ("view_keypoints", p.view_keypoints),
+        ] {
+            if v.is_some_and(|k| !(16..=geoloc_ipc_types::MAX_KEYPOINTS).contains(&k)) {
+                return Err(format!(
+                    "[pipeline] {key} must be in 16..={}",
+                    geoloc_ipc_types::MAX_KEYPOINTS
+                ));
+            }
         }
         if p.top_n == 0 || p.top_n > geoloc_ipc_types::MAX_CANDIDATES {
             return Err(format!(

@@ -164,6 +164,7 @@ impl Ctx {
             retrieval: self.cfg.pipeline.retrieval.clone(),
             nprobe: self.cfg.pipeline.nprobe,
             query_max_keypoints: self.cfg.pipeline.query_keypoints,
+            view_max_keypoints: self.cfg.pipeline.view_keypoints,
             early_accept_inliers: self.cfg.pipeline.early_accept,
             models_dir: self
                 .cfg

@@ -25,8 +25,37 @@ pub struct Correspondences<'a> {
 /// Stage "local-match": matches query features against database views.
 pub struct CandidateMatcher {
     matcher: Box<dyn Matcher>,
-    /// Database keypoints and decoded descriptors, cached per view on first use (bounded).
-    cache: std::collections::HashMap<usize, (Vec<[f32; 2]>, features::Descriptors<'static>)>,
+    /// Stored keypoints per view the matcher sees, the strongest by score (`None`: all).
+    view_keypoints: Option<usize>,
+    /// Per view, cached on first use (bounded): the pixels and decoded descriptors of the
+    /// keypoints the matcher sees, and their indices among the view's stored keypoints.
+    cache: std::collections::HashMap<usize, ViewSide>,
+}
+
+/// One database view as the matcher sees it.
+struct ViewSide {
+    pixels: Vec<[f32; 2]>,
+    descriptors: features::Descriptors<'static>,
+    stored: Vec<usize>,
+}
+
+impl ViewSide {
+    /// The strongest `budget` stored keypoints of `view` (all of them without a budget), in
+    /// their stored order.
+    fn new(db: &Database, view: usize, budget: Option<usize>) -> Self {
+        let kps = db.keypoints(view);
+        let mut stored: Vec<usize> = (0..kps.len()).collect();
+        if let Some(k) = budget.filter(|&k| k < kps.len()) {
+            stored.sort_by(|&a, &b| kps[b].score.total_cmp(&kps[a].score).then(a.cmp(&b)));
+            stored.truncate(k);
+            stored.sort_unstable();
+        }
+        Self {
+            pixels: stored.iter().map(|&i| [kps[i].u, kps[i].v]).collect(),
+            descriptors: db.descriptor_rows(view, &stored),
+            stored,
+        }
+    }
 }
 
 const MATCH_CACHE_VIEWS: usize = 4096;
@@ -49,6 +78,7 @@ impl CandidateMatcher {
         }
         Ok(Self {
             matcher: matcher_for(kind, model.as_deref(), resolve_threads(cfg.threads))?,
+            view_keypoints: cfg.view_max_keypoints,
             cache: Default::default(),
         })
     }
@@ -66,10 +96,11 @@ impl CandidateMatcher {
         if self.cache.len() >= MATCH_CACHE_VIEWS && !self.cache.contains_key(&view) {
             self.cache.clear();
         }
-        let (dk, dd) = self.cache.entry(view).or_insert_with(|| {
-            let k: Vec<[f32; 2]> = db.keypoints(view).iter().map(|k| [k.u, k.v]).collect();
-            (k, db.descriptors(view))
-        });
+        let budget = self.view_keypoints;
+        let side = self
+            .cache
+            .entry(view)
+            .or_insert_with(|| ViewSide::new(db, view, budget));
         let (w, h) = (cam.width as usize, cam.height as usize);
         let pairs = self.matcher.match_pair(
             MatchSide {
@@ -79,8 +110,8 @@ impl CandidateMatcher {
                 height: h,
             },
             MatchSide {
-                keypoints: dk,
-                descriptors: dd,
+                keypoints: &side.pixels,
+                descriptors: &side.descriptors,
                 width: w,
                 height: h,
             },
@@ -94,7 +125,10 @@ impl CandidateMatcher {
                 .collect(),
             pts3: pairs
                 .iter()
-                .map(|&(_, j)| [kps[j].x as f64, kps[j].y as f64, kps[j].z as f64])
+                .map(|&(_, j)| {
+                    let k = &kps[side.stored[j]];
+                    [k.x as f64, k.y as f64, k.z as f64]
+                })
                 .collect(),
             match_ms: s.elapsed().as_secs_f64() * 1e3,
         })

@@ -84,6 +84,10 @@ pub struct LocalizerConfig {
     pub prior_radius_m: f64,
     /// Keypoints extracted from the query (default: the database's per-view count).
     pub query_max_keypoints: Option<usize>,
+    /// Stored keypoints per database view the matcher uses, the strongest by score (default: all
+    /// the database holds). With `query_max_keypoints` the keypoint budget of the learned matcher,
+    /// whose cost grows with both sides.
+    pub view_max_keypoints: Option<usize>,
     /// Bring the query to the effective resolution of the database's renders before extracting
     /// features ([`resolution_match_sigma`]).
     pub match_resolution: bool,
@@ -111,6 +115,7 @@ impl Default for LocalizerConfig {
             accept: Acceptance::default(),
             prior_radius_m: 150.0,
             query_max_keypoints: None,
+            view_max_keypoints: None,
             match_resolution: true,
             models_dir: None,
             threads: None,
