@@ -120,9 +120,22 @@ fn pipeline_gives_the_same_poses_as_one_process() {
 }
 
 #[test]
-fn early_exit_in_the_pipeline_matches_fewer_candidates_with_the_same_poses() {
+fn early_exit_and_keypoint_budget_in_the_pipeline_give_the_same_poses() {
     // 10 inliers: the first accepted candidate of a frame on this easy flight ends its matching.
-    let err = same_poses_as_one_process("early", "early_accept = 10", &["--early-accept", "10"]);
+    // The matcher sees 120 of each view's stored keypoints and 200 of the frame's, in both runs:
+    // a pipeline that dropped either budget would match other keypoints and give other poses.
+    let err = same_poses_as_one_process(
+        "early",
+        "early_accept = 10\nview_keypoints = 120\nquery_keypoints = 200",
+        &[
+            "--early-accept",
+            "10",
+            "--view-keypoints",
+            "120",
+            "--query-keypoints",
+            "200",
+        ],
+    );
     let line = err
         .lines()
         .find(|l| l.starts_with("local-match: early exit at 10 inliers: matched "))
@@ -473,6 +486,10 @@ fn bad_pipeline_configs_fail_before_anything_starts() {
         (
             good.replace("[pipeline]\n", "[pipeline]\nquery_keypoints = 0\n"),
             "query_keypoints must be in 16..=4096",
+        ),
+        (
+            good.replace("[pipeline]\n", "[pipeline]\nview_keypoints = 5000\n"),
+            "view_keypoints must be in 16..=4096",
         ),
         (
             good.replace("[stages.retrieve]\n", "[stages.retrieve]\nreplicas = 2\n"),
