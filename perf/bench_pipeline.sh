@@ -13,6 +13,7 @@ set -euo pipefail
 db=$(realpath "$1"); qs=$(realpath "$2"); models=${3:-}; threads=${4:-1}
 ep=${EP:-cpu}; replicas=${REPLICAS:-1}; encode_replicas=${ENCODE_REPLICAS:-1}; mode=${MODE:-fast}
 bin=${GEOLOC:-$(dirname "$(realpath "$0")")/../target/release/geoloc}
+case "$bin" in */debug/*) echo "warning: $bin is a dev-profile build (this workspace at opt-level 1): time the release build" >&2 ;; esac
 work=$(mktemp -d)
 n=$(ls "$qs/images" | wc -l)
 margs=(); [ -n "$models" ] && margs=(--models-dir "$(realpath "$models")")
