@@ -212,51 +212,24 @@ fn mutual_nn(
     let nb: Vec<f32> = mb.rows().into_iter().map(|r| r.dot(&r)).collect();
     let r2 = ratio * ratio;
     // Walk `dots` row by row (view descriptor j), keeping each query row's best two and each view
-    // descriptor's best query row. The per-query update is branch-free (selects), so it runs
-    // vectorised; the row's own best is a separate scan.
-    let (mut b1, mut b2, mut bj) = (vec![f32::MAX; m], vec![f32::MAX; m], vec![0u32; m]);
+    // descriptor's best query row.
+    let (mut b1, mut b2, mut bj) = (vec![f32::MAX; m], vec![f32::MAX; m], vec![0usize; m]);
     let mut best_b = vec![(f32::MAX, 0usize); n];
-    let mut x = vec![0f32; m];
-    let dots = dots.as_standard_layout();
-    let dots = dots
-        .as_slice()
-        .expect("an array in standard layout is one slice");
-    for (j, row) in dots.chunks_exact(m).enumerate() {
-        let (x, b1, b2, bj, na, row) = (
-            &mut x[..m],
-            &mut b1[..m],
-            &mut b2[..m],
-            &mut bj[..m],
-            &na[..m],
-            &row[..m],
-        );
-        let nbj = nb[j];
-        let ju = j as u32;
-        for i in 0..m {
-            let v = na[i] + nbj - 2.0 * row[i];
-            x[i] = v;
-            let (p1, p2) = (b1[i], b2[i]);
-            let lt = v < p1;
-            let lt2 = v < p2;
-            b2[i] = if lt {
-                p1
-            } else if lt2 {
-                v
-            } else {
-                p2
-            };
-            bj[i] = if lt { ju } else { bj[i] };
-            b1[i] = if lt { v } else { p1 };
-        }
-        let mut best = (f32::MAX, 0usize);
-        for (i, &v) in x.iter().enumerate() {
-            if v < best.0 {
-                best = (v, i);
+    for (j, col) in dots.rows().into_iter().enumerate() {
+        for (i, &dot) in col.iter().enumerate() {
+            let x = na[i] + nb[j] - 2.0 * dot;
+            if x < b1[i] {
+                b2[i] = b1[i];
+                b1[i] = x;
+                bj[i] = j;
+            } else if x < b2[i] {
+                b2[i] = x;
+            }
+            if x < best_b[j].0 {
+                best_b[j] = (x, i);
             }
         }
-        best_b[j] = best;
     }
-    let bj: Vec<usize> = bj.into_iter().map(|j| j as usize).collect();
     let fwd: Vec<(usize, f32, f32)> = (0..m).map(|i| (bj[i], b1[i], b2[i])).collect();
     Ok(fwd
         .iter()
