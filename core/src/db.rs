@@ -929,6 +929,16 @@ impl Database {
         decode_descriptors(self.descriptor_bytes(i), fi.desc_encoding, fi.desc_dim)
     }
 
+    /// Indices of view `i`'s `k` strongest stored keypoints by score, strongest first (ties in
+    /// stored order); all of them when it has no more than `k`.
+    pub fn strongest_keypoints(&self, i: usize, k: usize) -> Vec<usize> {
+        let kps = self.keypoints(i);
+        let mut idx: Vec<usize> = (0..kps.len()).collect();
+        idx.sort_by(|&a, &b| kps[b].score.total_cmp(&kps[a].score));
+        idx.truncate(k);
+        idx
+    }
+
     /// Decoded descriptors of the keypoints `rows` of view `i` only, in that order.
     pub fn descriptor_rows(&self, i: usize, rows: &[usize]) -> Descriptors<'static> {
         let fi = &self.manifest.features;

@@ -790,10 +790,9 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
                         meta.match_ms[k] = c.match_ms as f32;
                         // Early exit: a candidate PnP accepts with enough inliers ends the frame's
                         // matching (the same check as the single process; pnp decides as always).
-                        let done = lcfg.early_accept_inliers.is_some_and(|n| {
-                            solve_candidate(&ctx.db, &lcfg, &c)
-                                .is_ok_and(|r| r.reject.is_none() && r.inliers >= n)
-                        });
+                        let done = lcfg.early_accept_inliers.is_some()
+                            && solve_candidate(&ctx.db, &lcfg, &c)
+                                .is_ok_and(|r| lcfg.ends_matching(&r));
                         found.push(c);
                         if done {
                             break;

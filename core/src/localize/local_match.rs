@@ -44,12 +44,8 @@ impl ViewSide {
     /// their stored order.
     fn new(db: &Database, view: usize, budget: Option<usize>) -> Self {
         let kps = db.keypoints(view);
-        let mut stored: Vec<usize> = (0..kps.len()).collect();
-        if let Some(k) = budget.filter(|&k| k < kps.len()) {
-            stored.sort_by(|&a, &b| kps[b].score.total_cmp(&kps[a].score).then(a.cmp(&b)));
-            stored.truncate(k);
-            stored.sort_unstable();
-        }
+        let mut stored = db.strongest_keypoints(view, budget.unwrap_or(kps.len()));
+        stored.sort_unstable();
         Self {
             pixels: stored.iter().map(|&i| [kps[i].u, kps[i].v]).collect(),
             descriptors: db.descriptor_rows(view, &stored),

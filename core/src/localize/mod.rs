@@ -123,6 +123,14 @@ impl Default for LocalizerConfig {
     }
 }
 
+impl LocalizerConfig {
+    /// The early exit: a candidate accepted with at least `early_accept_inliers` inliers ends the
+    /// matching of its frame (in one process and in the pipeline's local-match alike).
+    pub fn ends_matching(&self, r: &CandidateResult) -> bool {
+        r.reject.is_none() && self.early_accept_inliers.is_some_and(|n| r.inliers >= n)
+    }
+}
+
 /// Thresholds of the geometric acceptance rule. A PnP solution is a fix only if every check holds;
 /// none depends on the grid spacing, and the flight envelope comes from the database's own manifest.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -372,11 +380,7 @@ impl Localizer {
         let mut results = Vec::with_capacity(cands.len());
         for &(view, _) in &cands {
             let r = self.try_candidate(f, view)?;
-            let done = r.reject.is_none()
-                && self
-                    .cfg
-                    .early_accept_inliers
-                    .is_some_and(|n| r.inliers >= n);
+            let done = self.cfg.ends_matching(&r);
             results.push(r);
             if done {
                 break;

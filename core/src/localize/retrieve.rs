@@ -94,9 +94,7 @@ pub fn rerank(
         .par_iter()
         .map(|&(view, sim)| -> Result<_, Error> {
             let kps = db.keypoints(view);
-            let mut vi: Vec<usize> = (0..kps.len()).collect();
-            vi.sort_by(|&a, &b| kps[b].score.total_cmp(&kps[a].score));
-            vi.truncate(k);
+            let vi = db.strongest_keypoints(view, k);
             let vd = db.descriptor_rows(view, &vi);
             let pairs = mutual_nn(&qd, &vd, 0.9)?;
             let o = db.pose(view).position;
