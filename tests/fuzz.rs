@@ -424,7 +424,7 @@ fn fuzz_stage_messages() {
                 assert!(c.view < db.len());
                 assert_eq!(c.pts2.len(), c.pts3.len());
                 // Solving may reject; it must not panic.
-                let _ = geoloc_core::localize::solve_candidate(&db, &cfg, c);
+                let _ = geoloc_core::localize::solve_candidate(&db, &cfg, c, None);
             }
         }
         Ok(())

@@ -45,7 +45,7 @@ fn rendered_views_localize_back_exactly_and_off_grid_within_bounds() {
         let p = loc.db.pose(view);
         let r = render(&map, &cam, &p, &ropts);
         let img = RgbImage::new(r.width, r.height, r.rgb).expect("img");
-        let fix = loc.localize(&img, None, None).expect("localize");
+        let fix = loc.localize(&img, None, None, None).expect("localize");
         assert_eq!(fix.status, "ok", "view {view}: {fix:?}");
         let e = fix.pose.expect("pose");
         let d = (0..3)
@@ -86,7 +86,7 @@ fn rendered_views_localize_back_exactly_and_off_grid_within_bounds() {
     };
     let r = render(&map, &cam, &p, &ropts);
     let img = RgbImage::new(r.width, r.height, r.rgb).expect("img");
-    let fix = loc.localize(&img, None, None).expect("localize");
+    let fix = loc.localize(&img, None, None, None).expect("localize");
     assert_eq!(fix.status, "ok", "{fix:?}");
     let e = fix.pose.expect("pose");
     let d = (0..3)
@@ -134,7 +134,7 @@ fn places_outside_the_map_are_refused() {
     {
         let r = render(&other, &cam, pose, &RenderOptions::default());
         let img = RgbImage::new(r.width, r.height, r.rgb).expect("img");
-        let fix = loc.localize(&img, None, None).expect("localize");
+        let fix = loc.localize(&img, None, None, None).expect("localize");
         assert_ne!(
             fix.status, "ok",
             "case {k}: a place outside the map got a fix: {fix:?}"
@@ -148,7 +148,7 @@ fn places_outside_the_map_are_refused() {
         vec![0; (cam.width * cam.height * 3) as usize],
     )
     .expect("img");
-    let fix = loc.localize(&black, None, None).expect("localize");
+    let fix = loc.localize(&black, None, None, None).expect("localize");
     assert_ne!(fix.status, "ok");
     // A query camera far narrower than the database camera cannot be mapped onto it.
     let mut narrow = cam;

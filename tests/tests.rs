@@ -16,3 +16,4 @@ mod security;
 mod slurm;
 mod soak;
 mod trust;
+mod uncertainty;

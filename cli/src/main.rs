@@ -250,6 +250,21 @@ enum Cmd {
         /// Threads for ONNX Runtime (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
+        /// Attitude priors (image,tilt_deg,roll_deg,sigma_deg): the camera's gravity direction from
+        /// the vehicle's IMU. Default: the query set's attitude.csv when it has one. The solve must
+        /// agree with it, and it decides between poses the matches explain about equally well.
+        #[arg(long, conflicts_with = "no_attitude")]
+        attitude: Option<PathBuf>,
+        /// Ignore the query set's attitude.csv (decide from the image alone).
+        #[arg(long)]
+        no_attitude: bool,
+        /// 1-sigma horizontal co-registration error (m, per axis) of the database's ortho against
+        /// its surface model and the world; default: what the database's manifest says.
+        #[arg(long, value_parser = parse_metres)]
+        coregistration_sigma_m: Option<f64>,
+        /// 1-sigma height error of the database's surface model (m); default: the manifest's.
+        #[arg(long, value_parser = parse_metres)]
+        dsm_sigma_m: Option<f64>,
     },
     /// Make a query set from a map: a simulated flight over the config's search area with off-grid
     /// positions and headings, varying altitude, tilt and roll, and real-camera effects (exposure,
@@ -286,6 +301,10 @@ enum Cmd {
         /// Clean pinhole renders: no distortion, no photometric changes.
         #[arg(long)]
         clean: bool,
+        /// 1-sigma noise (deg) of the tilt and roll written to attitude.csv (what an IMU and the
+        /// camera mount would report); 0 = no attitude.csv.
+        #[arg(long, default_value_t = 1.0, value_parser = parse_metres)]
+        attitude_noise_deg: f64,
     },
     /// Run the multi-process pipeline (capture, global-encode, retrieve, local-match, pnp, sink over
     /// iceoryx2 shared memory) from a pipeline config, supervise it, and print a per-stage summary
@@ -598,6 +617,10 @@ fn run(cli: Cli) -> Result<()> {
             trt_cache,
             gpu,
             threads,
+            attitude,
+            no_attitude,
+            coregistration_sigma_m,
+            dsm_sigma_m,
         } => {
             geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache, gpu)?;
             let cfg = LocalizerConfig {
@@ -618,9 +641,18 @@ fn run(cli: Cli) -> Result<()> {
                 match_resolution: !no_resolution_match,
                 models_dir,
                 threads,
+                map_error: geoloc_core::localize::MapErrorOverride {
+                    coregistration_m: coregistration_sigma_m,
+                    dsm_vertical_m: dsm_sigma_m,
+                },
                 ..LocalizerConfig::default()
             };
-            localize(&db, &queries, &out, &top_n, !no_tracking, cfg).map(|_| ())
+            let att = match (attitude, no_attitude) {
+                (Some(p), _) => AttitudeChoice::File(p),
+                (None, true) => AttitudeChoice::None,
+                (None, false) => AttitudeChoice::QuerySet,
+            };
+            localize(&db, &queries, &out, &top_n, !no_tracking, cfg, att).map(|_| ())
         }
         Cmd::SimulateFlight {
             config,
@@ -634,6 +666,7 @@ fn run(cli: Cli) -> Result<()> {
             tilt_max,
             off_nominal,
             clean,
+            attitude_noise_deg,
         } => {
             let cfg = match (demo, config) {
                 (true, _) => config::demo_config(LocalKind::Sift),
@@ -657,6 +690,7 @@ fn run(cli: Cli) -> Result<()> {
                 tilt_min_deg: tilt_min.unwrap_or(t_lo),
                 tilt_max_deg: tilt_max.unwrap_or(t_hi),
                 realistic: !clean,
+                attitude_noise_deg: (attitude_noise_deg > 0.0).then_some(attitude_noise_deg),
                 ..FlightOptions::default()
             };
             let r = simulate_flight(&cfg, &out, &opts)?;
@@ -913,6 +947,21 @@ fn render_one(
     Ok(())
 }
 
+/// Where `localize` takes attitude priors from.
+enum AttitudeChoice {
+    QuerySet,
+    File(PathBuf),
+    None,
+}
+
+/// A non-negative, finite number (metres or degrees).
+fn parse_metres(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("'{s}' is not a number >= 0")),
+    }
+}
+
 fn localize(
     db: &Path,
     queries: &Path,
@@ -920,11 +969,17 @@ fn localize(
     top_n: &[usize],
     tracking: bool,
     cfg: LocalizerConfig,
+    attitude: AttitudeChoice,
 ) -> Result<Summary> {
     if top_n.is_empty() || top_n.contains(&0) {
         bail!("--top-n needs positive numbers");
     }
     let qs = QuerySet::open(queries)?;
+    let qs = match attitude {
+        AttitudeChoice::QuerySet => qs,
+        AttitudeChoice::File(p) => qs.with_attitude(Some(&p))?,
+        AttitudeChoice::None => qs.with_attitude(None)?,
+    };
     if qs.images.is_empty() {
         bail!(
             "{} has no PNG or JPEG images",
@@ -1141,6 +1196,7 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) 
             &[3],
             true,
             LocalizerConfig::default(),
+            AttitudeChoice::QuerySet,
         )?;
     }
     println!(

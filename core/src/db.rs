@@ -126,6 +126,10 @@ pub struct Manifest {
     /// brings its query to this effective resolution. `None` in databases built before it existed.
     #[serde(default)]
     pub map_resolution_m: Option<f64>,
+    /// What the map may be wrong by (rasters' resolutions, declared co-registration and height
+    /// error), for the fixes' error model; `None` in databases built before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map_error: Option<crate::localize::MapError>,
     /// A small picture of the map for plots (`overview.png`), with its ENU extent.
     #[serde(default)]
     pub overview: Option<OverviewInfo>,

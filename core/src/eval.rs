@@ -64,6 +64,129 @@ pub struct Metrics {
     pub rejected: usize,
     /// Why frames were not accepted (status -> frames).
     pub reject_reasons: std::collections::BTreeMap<String, usize>,
+    /// How honest the claimed sigmas of the accepted fixes were (`None` without truth).
+    pub calibration: Option<Calibration>,
+}
+
+/// Calibration of the claimed uncertainty over the accepted fixes with truth. sigma_h is the radial
+/// RMS of the horizontal covariance: for an honest, isotropic Gaussian error the horizontal error is
+/// within k sigma_h with probability 1 - exp(-k^2) (63.2 %, 98.2 %, 99.99 %); the vertical error
+/// within k sigma_v with 68.3 %, 95.4 %, 99.7 %.
+#[derive(Debug, Clone, Serialize)]
+pub struct Calibration {
+    pub fixes: usize,
+    /// Share within 1, 2 and 3 sigma.
+    pub within_sigma_h: [f64; 3],
+    pub within_sigma_v: [f64; 3],
+    /// What an honest sigma gives.
+    pub expected_h: [f64; 3],
+    pub expected_v: [f64; 3],
+    /// Largest error / sigma.
+    pub max_ratio_h: f64,
+    pub max_ratio_v: f64,
+    pub median_ratio_h: f64,
+    pub median_sigma_h_m: f64,
+    pub median_sigma_v_m: f64,
+    /// Reliability diagram: per claimed probability, the share of fixes whose error is within the
+    /// radius (horizontal) or interval (vertical) of that probability.
+    pub reliability: Vec<ReliabilityPoint>,
+}
+
+/// One point of the reliability diagram.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ReliabilityPoint {
+    pub claimed: f64,
+    pub observed_h: f64,
+    pub observed_v: f64,
+}
+
+/// Claimed probabilities of the reliability diagram.
+pub const RELIABILITY_LEVELS: [f64; 10] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95];
+
+/// Inverse of the standard normal CDF's two-sided interval: k with P(|z| <= k) = p (bisection on erf).
+fn normal_half_width(p: f64) -> f64 {
+    let (mut lo, mut hi) = (0.0f64, 10.0f64);
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if erf(mid / std::f64::consts::SQRT_2) < p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// The error function (Abramowitz and Stegun 7.1.26, |error| < 1.5e-7).
+fn erf(x: f64) -> f64 {
+    let t = 1.0 / (1.0 + 0.3275911 * x.abs());
+    let y = 1.0
+        - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t
+            + 0.254829592)
+            * t
+            * (-x * x).exp();
+    if x >= 0.0 {
+        y
+    } else {
+        -y
+    }
+}
+
+/// Per accepted fix with truth: (horizontal error, sigma_h, vertical error, sigma_v).
+fn claimed_errors(rows: &[Row]) -> Vec<(f64, f64, f64, f64)> {
+    rows.iter()
+        .filter(|r| r.status == "ok")
+        .filter_map(|r| {
+            let f = r.fix.as_ref()?;
+            let (p, t) = (f.pose?, r.truth_enu?);
+            let eh = ((p.position[0] - t[0]).powi(2) + (p.position[1] - t[1]).powi(2)).sqrt();
+            let ev = (p.position[2] - t[2]).abs();
+            Some((eh, f.sigma_h_m?, ev, f.sigma_v_m?))
+        })
+        .collect()
+}
+
+/// The calibration of the rows' accepted fixes (`None` when none has truth and a sigma).
+pub fn calibration(rows: &[Row]) -> Option<Calibration> {
+    let e = claimed_errors(rows);
+    if e.is_empty() {
+        return None;
+    }
+    let n = e.len() as f64;
+    let share =
+        |f: &dyn Fn(&(f64, f64, f64, f64)) -> bool| e.iter().filter(|x| f(x)).count() as f64 / n;
+    let ratio = |a: f64, s: f64| if s > 0.0 { a / s } else { f64::INFINITY };
+    let within_sigma_h = [1.0, 2.0, 3.0].map(|k| share(&|x| x.0 <= k * x.1));
+    let within_sigma_v = [1.0, 2.0, 3.0].map(|k| share(&|x| x.2 <= k * x.3));
+    let rh: Vec<f64> = e.iter().map(|x| ratio(x.0, x.1)).collect();
+    let rv: Vec<f64> = e.iter().map(|x| ratio(x.2, x.3)).collect();
+    let sh: Vec<f64> = e.iter().map(|x| x.1).collect();
+    let sv: Vec<f64> = e.iter().map(|x| x.3).collect();
+    let reliability = RELIABILITY_LEVELS
+        .iter()
+        .map(|&p| {
+            let kh = (-(1.0 - p).ln()).sqrt();
+            let kv = normal_half_width(p);
+            ReliabilityPoint {
+                claimed: p,
+                observed_h: share(&|x| x.0 <= kh * x.1),
+                observed_v: share(&|x| x.2 <= kv * x.3),
+            }
+        })
+        .collect();
+    Some(Calibration {
+        fixes: e.len(),
+        within_sigma_h,
+        within_sigma_v,
+        expected_h: [1.0, 2.0, 3.0].map(|k: f64| 1.0 - (-k * k).exp()),
+        expected_v: [1.0, 2.0, 3.0].map(|k: f64| erf(k / std::f64::consts::SQRT_2)),
+        max_ratio_h: rh.iter().copied().fold(0.0, f64::max),
+        max_ratio_v: rv.iter().copied().fold(0.0, f64::max),
+        median_ratio_h: percentile(&rh, 0.5).unwrap_or(f64::NAN),
+        median_sigma_h_m: percentile(&sh, 0.5).unwrap_or(f64::NAN),
+        median_sigma_v_m: percentile(&sv, 0.5).unwrap_or(f64::NAN),
+        reliability,
+    })
 }
 
 /// Retrieval diagnostics: share of frames with a truth attitude whose footprint-seeing view is
@@ -139,6 +262,7 @@ pub fn metrics(top_n: usize, rows: &[Row]) -> Metrics {
         false_accepts: ok_err(10.0, f64::INFINITY),
         rejected: truthed.iter().filter(|r| r.status != "ok").count(),
         reject_reasons,
+        calibration: calibration(rows),
         top_n,
         queries: rows.len(),
         accepted: acc.len(),
@@ -314,7 +438,7 @@ pub fn run_query_set(
             retrieve_ms += s.elapsed().as_secs_f64() * 1e3;
             let mut res = Vec::new();
             for &(v, _) in &cands {
-                let r = loc.try_candidate(&f, v)?;
+                let r = loc.try_candidate(&f, v, qs.attitude.get(&name))?;
                 let done = r.reject.is_none()
                     && loc.cfg.early_accept_inliers.is_some_and(|n| r.inliers >= n);
                 res.push(r);
@@ -354,7 +478,7 @@ pub fn run_query_set(
 /// Writes `poses.csv` (and `details.csv` with errors and uncertainties).
 pub fn write_poses(path: &Path, rows: &[Row]) -> Result<(), Error> {
     let mut s = String::from(
-        "image,status,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg,inliers,candidate,latency_ms\n",
+        "image,status,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg,inliers,candidate,latency_ms,sigma_h_m,sigma_v_m\n",
     );
     let mut d = String::from("image,status,err_3d_m,err_2d_m,sigma_h_m,sigma_v_m,qw,qx,qy,qz,candidate_x,candidate_y,candidate_z,x,y,z\n");
     let o = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_default();
@@ -376,7 +500,7 @@ pub fn write_poses(path: &Path, rows: &[Row]) -> Result<(), Error> {
                     alt_m: f64::NAN,
                 });
                 s.push_str(&format!(
-                    "{},ok,{:.9},{:.9},{:.3},{:.3},{:.3},{:.3},{},{},{:.1}\n",
+                    "{},ok,{:.9},{:.9},{:.3},{:.3},{:.3},{:.3},{},{},{:.1},{},{}\n",
                     r.image,
                     g.lat_deg,
                     g.lon_deg,
@@ -386,7 +510,9 @@ pub fn write_poses(path: &Path, rows: &[Row]) -> Result<(), Error> {
                     p.roll_deg,
                     f.inliers,
                     f.candidate.map(|c| c.to_string()).unwrap_or_default(),
-                    r.latency_ms
+                    r.latency_ms,
+                    o(f.sigma_h_m),
+                    o(f.sigma_v_m)
                 ));
                 let q = p.quaternion_wxyz();
                 let c = f
@@ -419,7 +545,7 @@ pub fn write_poses(path: &Path, rows: &[Row]) -> Result<(), Error> {
                     .map(|f| f.inliers.to_string())
                     .unwrap_or_default();
                 s.push_str(&format!(
-                    "{},{},,,,,,,{},,{:.1}\n",
+                    "{},{},,,,,,,{},,{:.1},,\n",
                     r.image, r.status, inl, r.latency_ms
                 ));
                 d.push_str(&format!("{},{},,,,,,,,,,,,,,\n", r.image, r.status));
@@ -437,7 +563,7 @@ pub fn write_poses(path: &Path, rows: &[Row]) -> Result<(), Error> {
 /// distance from the truth, and why it was rejected.
 fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
     let mut s = String::from(
-        "image,truth_rank,order,view,matches,inliers,inlier_ratio,spread,overlap,height_agl_m,sigma_h_m,correction_m,err_3d_m,reject\n",
+        "image,truth_rank,order,view,matches,inliers,inlier_ratio,spread,overlap,height_agl_m,sigma_h_m,correction_m,err_3d_m,reject,pnp_sigma_h_m,design_effect,map_sigma_h_m,alternatives_sigma_h_m,alternative_m,attitude_deg\n",
     );
     let o = |v: f64| {
         if v.is_finite() {
@@ -451,8 +577,11 @@ fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
         let rank = r.truth_rank.map(|k| k.to_string()).unwrap_or_default();
         for (k, c) in f.candidates.iter().enumerate() {
             let (e3, _) = position_errors(c.pose, r.truth_enu);
+            let t = c.terms;
+            let term =
+                |g: fn(&crate::localize::ErrorTerms) -> f64| o(t.as_ref().map_or(f64::NAN, g));
             s.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 r.image,
                 rank,
                 k,
@@ -464,10 +593,16 @@ fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
                 o(c.overlap),
                 o(c.height_above_ground_m),
                 o(c.position_cov
-                    .map_or(f64::NAN, |c| (c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt())),
+                    .map_or(f64::NAN, |c| crate::localize::uncertainty::sigma_h(&c))),
                 o(c.correction_m),
                 e3.map(o).unwrap_or_default(),
-                c.reject.unwrap_or("accepted")
+                c.reject.unwrap_or("accepted"),
+                term(|t| t.pnp_h_m),
+                term(|t| t.design_effect),
+                term(|t| t.map_h_m),
+                term(|t| t.alternatives_h_m),
+                term(|t| t.alternative_m),
+                term(|t| t.attitude_deg),
             ));
         }
     }
@@ -511,6 +646,9 @@ pub fn write_outputs(
     }
     if summary.retrieval.frames > 0 {
         plot_recall(&summary.retrieval, &out.join("retrieval_recall.png"))?;
+    }
+    if let Some(c) = &summary.main.calibration {
+        plot_reliability(c, &out.join("reliability.png"))?;
     }
     Ok(summary)
 }
@@ -732,6 +870,133 @@ fn plot_recall(r: &RetrievalRecall, path: &Path) -> Result<(), Error> {
         ),
         Point::new(10, 22),
     )?;
+    let ok = opencv::imgcodecs::imwrite(path.to_string_lossy().as_ref(), &m, &Vector::new())?;
+    if !ok {
+        return Err(Error::Image(format!("cannot write {}", path.display())));
+    }
+    Ok(())
+}
+
+/// Reliability diagram: claimed probability (x) against the share of fixes whose error is inside
+/// the claimed region (y), horizontal (blue) and vertical (orange); an honest sigma lies on the
+/// diagonal, an optimistic one below it.
+fn plot_reliability(c: &Calibration, path: &Path) -> Result<(), Error> {
+    let (w, h, margin) = (520usize, 520usize, 60i32);
+    let blank = RgbImage {
+        width: w,
+        height: h,
+        data: vec![255; w * h * 3],
+    };
+    let mut m = to_mat(&blank)?;
+    let (w, h) = (w as i32, h as i32);
+    let p = |x: f64, y: f64| {
+        Point::new(
+            margin + (x * (w - 2 * margin) as f64) as i32,
+            h - margin - (y * (h - 2 * margin) as f64) as i32,
+        )
+    };
+    let black = Scalar::all(0.0);
+    let grey = Scalar::all(170.0);
+    for (a, b) in [((0.0, 0.0), (1.0, 0.0)), ((0.0, 0.0), (0.0, 1.0))] {
+        imgproc::line(
+            &mut m,
+            p(a.0, a.1),
+            p(b.0, b.1),
+            black,
+            1,
+            imgproc::LINE_8,
+            0,
+        )?;
+    }
+    imgproc::line(
+        &mut m,
+        p(0.0, 0.0),
+        p(1.0, 1.0),
+        grey,
+        1,
+        imgproc::LINE_AA,
+        0,
+    )?;
+    let curves = [
+        (Scalar::new(200.0, 80.0, 0.0, 0.0), true),
+        (Scalar::new(0.0, 140.0, 255.0, 0.0), false),
+    ];
+    for (colour, horizontal) in curves {
+        let pts: Vector<Point> = std::iter::once(p(0.0, 0.0))
+            .chain(c.reliability.iter().map(|r| {
+                p(
+                    r.claimed,
+                    if horizontal {
+                        r.observed_h
+                    } else {
+                        r.observed_v
+                    },
+                )
+            }))
+            .collect();
+        let mut poly = Vector::<Vector<Point>>::new();
+        poly.push(pts.clone());
+        imgproc::polylines(&mut m, &poly, false, colour, 2, imgproc::LINE_AA, 0)?;
+        for q in pts.iter().skip(1) {
+            imgproc::circle(&mut m, q, 3, colour, -1, imgproc::LINE_AA, 0)?;
+        }
+    }
+    let put = |m: &mut Mat, s: &str, at: Point, colour: Scalar| {
+        imgproc::put_text(
+            m,
+            s,
+            at,
+            imgproc::FONT_HERSHEY_SIMPLEX,
+            0.42,
+            colour,
+            1,
+            imgproc::LINE_AA,
+            false,
+        )
+    };
+    put(
+        &mut m,
+        &format!(
+            "claimed vs observed coverage of {} fixes (diagonal = honest)",
+            c.fixes
+        ),
+        Point::new(10, 22),
+        black,
+    )?;
+    put(
+        &mut m,
+        &format!(
+            "horizontal (blue): within 1/2/3 sigma {:.0}/{:.0}/{:.0}%, max {:.1} sigma",
+            c.within_sigma_h[0] * 100.0,
+            c.within_sigma_h[1] * 100.0,
+            c.within_sigma_h[2] * 100.0,
+            c.max_ratio_h
+        ),
+        Point::new(10, 40),
+        curves[0].0,
+    )?;
+    put(
+        &mut m,
+        &format!(
+            "vertical (orange): within 1/2/3 sigma {:.0}/{:.0}/{:.0}%, max {:.1} sigma",
+            c.within_sigma_v[0] * 100.0,
+            c.within_sigma_v[1] * 100.0,
+            c.within_sigma_v[2] * 100.0,
+            c.max_ratio_v
+        ),
+        Point::new(10, 56),
+        curves[1].0,
+    )?;
+    put(
+        &mut m,
+        "claimed probability",
+        p(1.0, 0.0) + Point::new(-150, 36),
+        black,
+    )?;
+    put(&mut m, "observed", p(0.0, 1.0) + Point::new(-55, -8), black)?;
+    put(&mut m, "0", p(0.0, 0.0) + Point::new(-15, 15), black)?;
+    put(&mut m, "1", p(1.0, 0.0) + Point::new(-4, 18), black)?;
+    put(&mut m, "1", p(0.0, 1.0) + Point::new(-15, 4), black)?;
     let ok = opencv::imgcodecs::imwrite(path.to_string_lossy().as_ref(), &m, &Vector::new())?;
     if !ok {
         return Err(Error::Image(format!("cannot write {}", path.display())));

@@ -1,6 +1,7 @@
 //! Query sets on disk: `camera.toml` (intrinsics and optional OpenCV distortion), `images/` (PNG or
-//! JPEG) and an optional `truth.csv` (`image,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg`, the last
-//! three may be empty).
+//! JPEG), an optional `truth.csv` (`image,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg`, the last
+//! three may be empty) and an optional `attitude.csv` (`image,tilt_deg,roll_deg,sigma_deg`: the
+//! camera's gravity direction as the vehicle's IMU knows it, with its 1-sigma angle).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -8,7 +9,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Camera;
-use crate::localize::QueryCamera;
+use crate::localize::{AttitudePrior, QueryCamera};
 use crate::Error;
 
 /// `camera.toml`.
@@ -92,7 +93,12 @@ pub struct QuerySet {
     pub images: Vec<PathBuf>,
     /// Truth by image file name.
     pub truth: BTreeMap<String, Truth>,
+    /// Attitude priors by image file name (`attitude.csv`; empty without one).
+    pub attitude: BTreeMap<String, AttitudePrior>,
 }
+
+/// The header of `attitude.csv`.
+pub const ATTITUDE_HEADER: &str = "image,tilt_deg,roll_deg,sigma_deg";
 
 fn qerr(path: &Path, msg: impl std::fmt::Display) -> Error {
     Error::Config(format!("{}: {msg}", path.display()))
@@ -130,23 +136,100 @@ impl QuerySet {
         } else {
             BTreeMap::new()
         };
+        let ap = dir.join("attitude.csv");
+        let attitude = if ap.exists() {
+            match_truth(&ap, read_attitude(&ap)?, &images)?
+        } else {
+            BTreeMap::new()
+        };
         Ok(Self {
             dir: dir.to_path_buf(),
             camera,
             images,
             truth,
+            attitude,
         })
     }
+
+    /// Replaces the attitude priors with those of another `attitude.csv` (or none).
+    pub fn with_attitude(mut self, path: Option<&Path>) -> Result<Self, Error> {
+        self.attitude = match path {
+            Some(p) => match_truth(p, read_attitude(p)?, &self.images)?,
+            None => BTreeMap::new(),
+        };
+        Ok(self)
+    }
+}
+
+/// Reads `attitude.csv`.
+pub fn read_attitude(path: &Path) -> Result<BTreeMap<String, AttitudePrior>, Error> {
+    let text = std::fs::read_to_string(path).map_err(|e| qerr(path, e))?;
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or("").trim();
+    if header != ATTITUDE_HEADER {
+        return Err(qerr(
+            path,
+            format!("header must be '{ATTITUDE_HEADER}', found '{header}'"),
+        ));
+    }
+    let mut out = BTreeMap::new();
+    for (n, line) in lines.enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != 4 {
+            return Err(qerr(path, format!("line {}: expected 4 fields", n + 2)));
+        }
+        let num = |s: &str| {
+            opt(s)
+                .and_then(|v| v.ok_or_else(|| "empty".to_string()))
+                .map_err(|e| qerr(path, format!("line {}: {e}", n + 2)))
+        };
+        let a = AttitudePrior {
+            tilt_deg: num(f[1])?,
+            roll_deg: num(f[2])?,
+            sigma_deg: num(f[3])?,
+        };
+        if !(a.tilt_deg.abs() <= 90.0
+            && a.roll_deg.abs() <= 180.0
+            && a.sigma_deg > 0.0
+            && a.sigma_deg <= 90.0)
+        {
+            return Err(qerr(
+                path,
+                format!(
+                    "line {}: tilt must be in [-90, 90], roll in [-180, 180] and sigma in (0, 90] degrees",
+                    n + 2
+                ),
+            ));
+        }
+        out.insert(f[0].trim().to_string(), a);
+    }
+    Ok(out)
+}
+
+/// Writes `attitude.csv`.
+pub fn write_attitude(path: &Path, rows: &[(String, AttitudePrior)]) -> Result<(), Error> {
+    let mut s = String::from(ATTITUDE_HEADER);
+    s.push('\n');
+    for (name, a) in rows {
+        s.push_str(&format!(
+            "{name},{:.4},{:.4},{:.4}\n",
+            a.tilt_deg, a.roll_deg, a.sigma_deg
+        ));
+    }
+    std::fs::write(path, s).map_err(|e| Error::io(path, e))
 }
 
 /// Keys truth rows by image file name, matching a row by the file name or by its stem
 /// (`IMG_0001` or `IMG_0001.png` for `images/IMG_0001.jpg`). A truth file none of whose rows names
 /// an image is an error, not an evaluation without truth.
-fn match_truth(
+fn match_truth<T>(
     path: &Path,
-    rows: BTreeMap<String, Truth>,
+    rows: BTreeMap<String, T>,
     images: &[PathBuf],
-) -> Result<BTreeMap<String, Truth>, Error> {
+) -> Result<BTreeMap<String, T>, Error> {
     let stem = |s: &str| {
         Path::new(s)
             .file_stem()

@@ -75,6 +75,10 @@ pub fn load_map(cfg: &AreaConfig, cam: &Camera) -> Result<MapData, BuildError> {
     if let Some(r) = cfg.map.ortho_resolution_m {
         map.coarsen_texture(r);
     }
+    if let Some([e, n]) = cfg.map.ortho_shift_m {
+        map.texture.x0 += e;
+        map.texture.y0 += n;
+    }
     Ok(map)
 }
 
@@ -783,6 +787,12 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
         keypoints: 0,
         map_source: map.source.clone(),
         map_resolution_m: Some(map.texture_resolution_m()),
+        map_error: Some(geoloc_core::localize::MapError::new(
+            map.texture_resolution_m(),
+            map.terrain.res,
+            cfg.map.coregistration_sigma_m,
+            cfg.map.dsm_sigma_m,
+        )),
         overview: Some(db::OverviewInfo {
             min_x: ob.0,
             min_y: ob.1,

@@ -44,6 +44,18 @@ pub struct MapSection {
     /// database from a satellite-grade ortho behaves when only a finer one is at hand.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ortho_resolution_m: Option<f64>,
+    /// Move the orthophoto by (east, north) metres against the surface model after loading: apply a
+    /// known co-registration correction, or see what an uncorrected one does to the fixes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ortho_shift_m: Option<[f64; 2]>,
+    /// 1-sigma horizontal co-registration error (m, per axis) of the ortho against the surface model
+    /// and the world, when the integrator knows it (e.g. from check points); default: the rasters'
+    /// quantisation. Stored in the manifest; every fix's uncertainty includes it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coregistration_sigma_m: Option<f64>,
+    /// 1-sigma height error of the surface model (m); default: its cell size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dsm_sigma_m: Option<f64>,
 }
 
 /// `[map.synthetic]`: the built-in demo area.
@@ -229,6 +241,25 @@ impl AreaConfig {
                 )));
             }
         }
+        for (key, v) in [
+            ("coregistration_sigma_m", m.coregistration_sigma_m),
+            ("dsm_sigma_m", m.dsm_sigma_m),
+        ] {
+            if let Some(v) = v {
+                if !(v >= 0.0 && v.is_finite()) {
+                    return Err(BuildError::Config(format!(
+                        "[map] {key} must be a number of metres >= 0, not {v}"
+                    )));
+                }
+            }
+        }
+        if let Some(s) = m.ortho_shift_m {
+            if s.iter().any(|v| !v.is_finite()) {
+                return Err(BuildError::Config(
+                    "[map] ortho_shift_m must be two finite numbers of metres [east, north]".into(),
+                ));
+            }
+        }
         self.index
             .validate()
             .map_err(|e| BuildError::Config(e.to_string()))?;
@@ -407,6 +438,9 @@ pub fn demo_config(local: LocalKind) -> AreaConfig {
                 origin,
             }),
             ortho_resolution_m: None,
+            ortho_shift_m: None,
+            coregistration_sigma_m: None,
+            dsm_sigma_m: None,
         },
         camera: CameraSection {
             width: 640,

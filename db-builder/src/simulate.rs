@@ -8,8 +8,8 @@ use std::path::Path;
 
 use geoloc_core::camera::{Camera, Pose};
 use geoloc_core::image::RgbImage;
-use geoloc_core::localize::QueryCamera;
-use geoloc_core::queryset::{write_truth, CameraFile, Truth};
+use geoloc_core::localize::{AttitudePrior, QueryCamera};
+use geoloc_core::queryset::{write_attitude, write_truth, CameraFile, Truth};
 use geoloc_core::render::{render, RenderOptions};
 use opencv::core::{Mat, Point2f, Size, Vector};
 use opencv::prelude::*;
@@ -39,6 +39,9 @@ pub struct FlightOptions {
     pub realistic: bool,
     /// Fraction of the search area's half-size the trajectory spans.
     pub extent: f64,
+    /// Write `attitude.csv`: each frame's tilt and roll from the truth plus Gaussian noise of this
+    /// 1-sigma (deg), as an IMU and camera mount would report them; `None` = no file.
+    pub attitude_noise_deg: Option<f64>,
 }
 
 impl Default for FlightOptions {
@@ -54,6 +57,7 @@ impl Default for FlightOptions {
             max_roll_deg: 3.0,
             realistic: true,
             extent: 0.75,
+            attitude_noise_deg: Some(1.0),
         }
     }
 }
@@ -381,6 +385,30 @@ pub fn simulate_flight(
         })
         .collect();
     write_truth(&out.join("truth.csv"), &rows)?;
+    if let Some(sigma) = opts.attitude_noise_deg {
+        let mut rng = Rng(opts.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+        let mut gauss = || {
+            let (u1, u2) = (rng.next().max(1e-12), rng.next());
+            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+        };
+        let att: Vec<(String, AttitudePrior)> = rows
+            .iter()
+            .zip(&poses)
+            .map(|((n, _), p)| {
+                let tilt = (p.tilt_deg + sigma * gauss()).clamp(-90.0, 90.0);
+                let roll = p.roll_deg + sigma * gauss();
+                (
+                    n.clone(),
+                    AttitudePrior {
+                        tilt_deg: tilt,
+                        roll_deg: roll,
+                        sigma_deg: sigma.max(0.01),
+                    },
+                )
+            })
+            .collect();
+        write_attitude(&out.join("attitude.csv"), &att)?;
+    }
     let cf = toml::to_string(&CameraFile::from_query(&q))
         .map_err(|e| BuildError::Config(e.to_string()))?;
     let cp = out.join("camera.toml");

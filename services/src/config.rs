@@ -327,8 +327,8 @@ pub struct MavlinkSection {
     /// Filter: how late a fix may arrive and still be fused at its capture time (s).
     #[serde(default = "default_history")]
     pub history_s: f64,
-    /// Filter: 1-sigma error of the map (m, per axis), added in quadrature to every fix's PnP
-    /// uncertainty (default: the database's ortho ground resolution, 0.5 m when unknown).
+    /// Filter: an extra 1-sigma error (m, per axis) added in quadrature to every fix's claimed
+    /// uncertainty, which already holds the map's errors from the database's manifest (default 0).
     pub map_sigma_m: Option<f64>,
     /// Filter: smallest 1-sigma error credited to a fix (m).
     #[serde(default = "default_floor")]

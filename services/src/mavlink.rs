@@ -518,9 +518,9 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         max_accel_mps2: mcfg.max_accel_mps2,
         history_s: mcfg.history_s,
         fix_sigma_floor_m: mcfg.fix_sigma_floor_m,
-        map_sigma_m: mcfg
-            .map_sigma_m
-            .unwrap_or_else(|| ctx.db.manifest.map_resolution_m.unwrap_or(0.5)),
+        // The fixes' covariance already holds the map's errors (core's error model); this is only
+        // an integrator's extra term.
+        map_sigma_m: mcfg.map_sigma_m.unwrap_or(0.0),
         ..FilterConfig::default()
     };
     let mut filter = FixFilter::new(fcfg);

@@ -57,6 +57,7 @@ pub fn source_set(cfg: &PipelineConfig) -> Result<QuerySet, StageError> {
         camera: source_camera(cfg)?,
         images: Vec::new(),
         truth: Default::default(),
+        attitude: Default::default(),
     })
 }
 

@@ -791,7 +791,7 @@ fn local_match(mut ctx: Ctx) -> Result<(), StageError> {
                         // Early exit: a candidate PnP accepts with enough inliers ends the frame's
                         // matching (the same check as the single process; pnp decides as always).
                         let done = lcfg.early_accept_inliers.is_some()
-                            && solve_candidate(&ctx.db, &lcfg, &c)
+                            && solve_candidate(&ctx.db, &lcfg, &c, None)
                                 .is_ok_and(|r| lcfg.ends_matching(&r));
                         found.push(c);
                         if done {
@@ -868,7 +868,7 @@ fn pnp(mut ctx: Ctx) -> Result<(), StageError> {
                 for c in &cands {
                     // A candidate whose solve fails (degenerate points) is one rejected
                     // candidate, never the end of the stage.
-                    match solve_candidate(&ctx.db, &lcfg, c) {
+                    match solve_candidate(&ctx.db, &lcfg, c, None) {
                         Ok(r) => results.push(r),
                         Err(e) => eprintln!(
                             "pnp: frame {}: candidate view {} not solved: {e}",

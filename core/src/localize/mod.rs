@@ -13,12 +13,14 @@ mod global_encode;
 mod local_match;
 mod pnp;
 mod retrieve;
+pub mod uncertainty;
 
 pub use capture::*;
 pub use global_encode::*;
 pub use local_match::*;
 pub use pnp::*;
 pub use retrieve::*;
+pub use uncertainty::{AttitudePrior, ErrorTerms, MapError, MapErrorOverride};
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -80,6 +82,9 @@ pub struct LocalizerConfig {
     pub max_correction_m: Option<f64>,
     /// The geometric rule's thresholds.
     pub accept: Acceptance,
+    /// The integrator's overrides of the database's map error (co-registration, surface-model
+    /// height error) that every fix's uncertainty includes ([`uncertainty`]).
+    pub map_error: MapErrorOverride,
     /// With a prior fix, first search views within this horizontal radius (m) of it.
     pub prior_radius_m: f64,
     /// Keypoints extracted from the query (default: the database's per-view count).
@@ -113,6 +118,7 @@ impl Default for LocalizerConfig {
             acceptance: "geometric".into(),
             max_correction_m: None,
             accept: Acceptance::default(),
+            map_error: MapErrorOverride::default(),
             prior_radius_m: 150.0,
             query_max_keypoints: None,
             view_max_keypoints: None,
@@ -150,7 +156,7 @@ pub struct Acceptance {
     pub height_factor: [f64; 2],
     /// Solved tilt at most this far below the database's lowest tilt (deg; tilt is at most 90).
     pub max_tilt_below_db_deg: f64,
-    /// Largest 1-sigma horizontal uncertainty from the PnP Jacobian (m).
+    /// Largest 1-sigma horizontal uncertainty of the error model (m).
     pub max_sigma_h_m: f64,
     /// Two accepted candidates farther apart than this (m) with inlier counts within
     /// `ambiguity_ratio` of each other make the frame ambiguous: no fix.
@@ -212,8 +218,11 @@ pub struct CandidateResult {
     pub spread: f64,
     pub overlap: f64,
     pub height_above_ground_m: f64,
-    /// 3x3 covariance of the camera position (ENU m^2) from the PnP Jacobian.
+    /// 3x3 covariance of the camera position (ENU m^2) that the fix claims: the error model of
+    /// [`uncertainty`] (PnP scatter x design effect + the map's shared errors + other minima).
     pub position_cov: Option<Matrix3<f64>>,
+    /// The terms of that covariance.
+    pub terms: Option<ErrorTerms>,
     pub match_ms: f64,
     pub pnp_ms: f64,
     /// Why it was not accepted, if it was not.
@@ -230,8 +239,9 @@ pub struct Fix {
     pub inliers: usize,
     pub candidate: Option<usize>,
     pub candidate_pose: Option<Pose>,
-    /// 1-sigma horizontal and vertical position uncertainty (m): measurement-noise covariance from the
-    /// PnP Jacobian; it does not include errors of the map's 3D points.
+    /// 1-sigma horizontal (radial RMS) and vertical position uncertainty (m) of the error model
+    /// ([`uncertainty`]): PnP scatter with its spatial correlation, the map's shared errors, and the
+    /// other poses the matches explain nearly as well.
     pub sigma_h_m: Option<f64>,
     pub sigma_v_m: Option<f64>,
     pub times: StageTimes,
@@ -335,6 +345,7 @@ impl Localizer {
         img: &RgbImage,
         mask: Option<&[bool]>,
         prior: Option<[f64; 3]>,
+        attitude: Option<&AttitudePrior>,
     ) -> Result<Fix, Error> {
         let cam = self.camera();
         if img.width != cam.width as usize || img.height != cam.height as usize {
@@ -348,13 +359,13 @@ impl Localizer {
         if let Some(p) = prior {
             let near = views_near(&self.db, p, self.cfg.prior_radius_m);
             if !near.is_empty() {
-                let fix = self.solve(&f, &g, Some(&near), self.cfg.top_n, times)?;
+                let fix = self.solve(&f, &g, Some(&near), self.cfg.top_n, times, attitude)?;
                 if fix.status == "ok" {
                     return Ok(fix);
                 }
             }
         }
-        self.solve(&f, &g, None, self.cfg.top_n, times)
+        self.solve(&f, &g, None, self.cfg.top_n, times, attitude)
     }
 
     /// Retrieval, matching and PnP for given query features.
@@ -365,6 +376,7 @@ impl Localizer {
         subset: Option<&[usize]>,
         top_n: usize,
         mut times: StageTimes,
+        attitude: Option<&AttitudePrior>,
     ) -> Result<Fix, Error> {
         let s = Instant::now();
         let cands = retrieve_candidates(
@@ -379,7 +391,7 @@ impl Localizer {
         times.retrieve_ms = s.elapsed().as_secs_f64() * 1e3;
         let mut results = Vec::with_capacity(cands.len());
         for &(view, _) in &cands {
-            let r = self.try_candidate(f, view)?;
+            let r = self.try_candidate(f, view, attitude)?;
             let done = self.cfg.ends_matching(&r);
             results.push(r);
             if done {
@@ -401,10 +413,11 @@ impl Localizer {
         &mut self,
         f: &LocalFeatures,
         view: usize,
+        attitude: Option<&AttitudePrior>,
     ) -> Result<CandidateResult, Error> {
         let c = self
             .matcher
             .match_view(&self.db, &f.keypoints, &f.descriptors, view)?;
-        solve_candidate(&self.db, &self.cfg, &c)
+        solve_candidate(&self.db, &self.cfg, &c, attitude)
     }
 }

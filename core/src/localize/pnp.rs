@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use nalgebra::{Matrix3, Vector3, Vector6};
 use opencv::core::{Mat, Point2f, Point3f, TermCriteria, Vector, CV_64F};
 use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
@@ -13,6 +13,10 @@ use crate::db::Database;
 use crate::geodesy::EnuFrame;
 use crate::Error;
 
+use super::uncertainty::{
+    centre_of, design_effect, hypothesis_weights, map_cov, other_minima, residuals, rot_from_rvec,
+    sigma_h, AttitudePrior, ErrorTerms, Linearisation, MapError, Minimum,
+};
 use super::{
     k_mat, Acceptance, CandidateResult, Correspondences, Fix, LocalizerConfig, StageTimes,
 };
@@ -22,6 +26,7 @@ pub fn solve_candidate(
     db: &Database,
     cfg: &LocalizerConfig,
     c: &Correspondences,
+    attitude: Option<&AttitudePrior>,
 ) -> Result<CandidateResult, Error> {
     let cam = db.manifest.camera;
     let s = Instant::now();
@@ -43,6 +48,7 @@ pub fn solve_candidate(
         overlap: f64::NAN,
         height_above_ground_m: f64::NAN,
         position_cov: None,
+        terms: None,
         match_ms: c.match_ms,
         pnp_ms: 0.0,
         reject: None,
@@ -75,16 +81,25 @@ pub fn solve_candidate(
         method,
     )? {
         None => res.reject = Some("pnp_failed"),
-        Some(p) => {
+        Some(mut p) => {
+            let map = cfg.map_error.apply(MapError::of(&db.manifest));
+            let model = assess(&cam, &mut p, &pts3, &c.pts2, &map, attitude)?;
             res.inliers = p.inliers;
             let centre = p.centre + origin;
             let pose = Pose::from_rotation([centre.x, centre.y, centre.z], &p.r_world_from_cam);
             res.pose = Some(pose);
             res.correction_m = (centre - origin).norm();
-            res.position_cov = p.cov;
+            res.position_cov = model.map(|m| m.0);
+            res.terms = model.map(|m| m.1);
             evidence(db, &cam, c, &p, &pose, &mut res)?;
+            let attitude_off = match (attitude, res.terms) {
+                (Some(a), Some(t)) => t.attitude_deg > ATTITUDE_GATE_SIGMAS * a.sigma_deg,
+                _ => false,
+            };
             res.reject = if p.inliers < cfg.min_inliers {
                 Some("too_few_inliers")
+            } else if attitude_off {
+                Some("attitude_mismatch")
             } else if max_correction.is_some_and(|m| res.correction_m > m) {
                 Some("correction_too_large")
             } else if published {
@@ -170,9 +185,7 @@ fn geometric_reject(
         .fold(f64::INFINITY, f64::min);
     let hi_alt = g.altitudes_agl_m.iter().copied().fold(0.0, f64::max);
     let lo_tilt = g.tilts_deg.iter().copied().fold(90.0, f64::min);
-    let sigma_h = r
-        .position_cov
-        .map(|c| (c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt());
+    let sigma_h = r.position_cov.map(|c| sigma_h(&c));
     let agl = r.height_above_ground_m;
     if !at_least(r.inlier_ratio, a.min_inlier_ratio) {
         Some("low_inlier_ratio")
@@ -245,7 +258,8 @@ pub fn choose(
             fix.candidate = Some(r.view);
             fix.candidate_pose = Some(db.pose(r.view));
             if let Some(c) = r.position_cov {
-                fix.sigma_h_m = Some((c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt());
+                let c = c + candidate_spread(&results, i);
+                fix.sigma_h_m = Some(sigma_h(&c));
                 fix.sigma_v_m = Some(c[(2, 2)].max(0.0).sqrt());
             }
         }
@@ -270,6 +284,33 @@ pub fn choose(
     fix
 }
 
+/// The measured spread between the chosen candidate and the other accepted candidates that agree
+/// with it: each is the same frame solved against another render (another view position and
+/// heading), so their differences measure what depends on the render rather than the map (its
+/// sampling of the ground, occlusions, the appearance at that view angle). Covariance of one
+/// solution: the mean of d d^T / 2 over the differences d (each holds two solutions' errors); zero
+/// with fewer than two accepted candidates.
+pub fn candidate_spread(results: &[CandidateResult], best: usize) -> Matrix3<f64> {
+    let Some(b) = results.get(best).and_then(|r| r.pose) else {
+        return Matrix3::zeros();
+    };
+    let mut s = Matrix3::zeros();
+    let mut n = 0usize;
+    for (j, r) in results.iter().enumerate() {
+        let Some(p) = r.pose.filter(|_| j != best && r.reject.is_none()) else {
+            continue;
+        };
+        let d = Vector3::from(p.position) - Vector3::from(b.position);
+        s += d * d.transpose() / 2.0;
+        n += 1;
+    }
+    if n == 0 {
+        s
+    } else {
+        s / n as f64
+    }
+}
+
 fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
@@ -282,30 +323,10 @@ pub struct PnpSolution {
     pub inliers: usize,
     /// Indices (into the input points) of the inliers after refinement.
     pub inlier_idx: Vec<usize>,
+    /// The pose as OpenCV's (rvec, tvec), world (shifted) to camera.
+    pub params: Vector6<f64>,
+    /// Covariance of the centre from the reprojection scatter alone (independent pixel noise).
     pub cov: Option<Matrix3<f64>>,
-}
-
-fn rot_from_rvec(r: &Vector3<f64>) -> Matrix3<f64> {
-    *nalgebra::Rotation3::from_scaled_axis(*r).matrix()
-}
-
-fn residuals(
-    cam: &Camera,
-    p: &Vector6<f64>,
-    pts3: &[Vector3<f64>],
-    pts2: &[[f64; 2]],
-    idx: &[usize],
-) -> Vec<f64> {
-    let r = rot_from_rvec(&Vector3::new(p[0], p[1], p[2]));
-    let t = Vector3::new(p[3], p[4], p[5]);
-    let mut out = Vec::with_capacity(idx.len() * 2);
-    for &i in idx {
-        let q = r * pts3[i] + t;
-        let (u, v) = cam.project(&q).unwrap_or((f64::NAN, f64::NAN));
-        out.push(u - pts2[i][0]);
-        out.push(v - pts2[i][1]);
-    }
-    out
 }
 
 /// OpenCV RANSAC PnP (EPnP hypotheses), Levenberg-Marquardt refinement on the inliers, and the
@@ -387,46 +408,105 @@ pub fn solve_pnp(
         })
         .collect();
     let rcw = rot_from_rvec(&Vector3::new(p[0], p[1], p[2]));
-    let tt = Vector3::new(p[3], p[4], p[5]);
-    let centre = -(rcw.transpose() * tt);
-    // Covariance of the camera centre by numeric Jacobians.
-    let cov = (inliers.len() > 6).then(|| {
-        let base = residuals(cam, &p, pts3, pts2, &inliers);
-        let n = base.len();
-        let mut jt = nalgebra::DMatrix::<f64>::zeros(6, n);
-        for k in 0..6 {
-            let mut q = p;
-            let h = if k < 3 { 1e-6 } else { 1e-4 };
-            q[k] += h;
-            let r1 = residuals(cam, &q, pts3, pts2, &inliers);
-            for (j, (a, b)) in r1.iter().zip(&base).enumerate() {
-                jt[(k, j)] = (a - b) / h;
-            }
-        }
-        let jtj: Matrix6<f64> = Matrix6::from_iterator((&jt * jt.transpose()).iter().copied());
-        let sigma2 = base.iter().map(|r| r * r).sum::<f64>() / (n as f64 - 6.0).max(1.0);
-        let cp = jtj.try_inverse()? * sigma2;
-        let mut jc = nalgebra::Matrix3x6::<f64>::zeros();
-        let c0 = centre;
-        for k in 0..6 {
-            let mut q = p;
-            let h = if k < 3 { 1e-6 } else { 1e-4 };
-            q[k] += h;
-            let rk = rot_from_rvec(&Vector3::new(q[0], q[1], q[2]));
-            let ck = -(rk.transpose() * Vector3::new(q[3], q[4], q[5]));
-            for a in 0..3 {
-                jc[(a, k)] = (ck[a] - c0[a]) / h;
-            }
-        }
-        Some(jc * cp * jc.transpose())
-    });
+    let centre = centre_of(&p);
+    let cov = (inliers.len() > 6)
+        .then(|| Linearisation::at(cam, &p, pts3, pts2, &inliers))
+        .flatten()
+        .map(|l| l.centre_cov(l.sigma2()));
     Ok(Some(PnpSolution {
         centre,
         r_world_from_cam: rcw.transpose(),
+        params: p,
         inliers: inliers.len(),
-        cov: cov.flatten(),
+        cov,
         inlier_idx: inliers,
     }))
+}
+
+/// Gate of the attitude prior: a solved gravity farther than this many prior sigmas from the
+/// prior's is refused (sqrt of the 99.9 % point of chi-square with 2 degrees of freedom).
+pub const ATTITUDE_GATE_SIGMAS: f64 = 3.72;
+
+/// The error model of a solution ([`super::uncertainty`]): looks for other local minima on the
+/// solution's inliers, moves the solution to the most probable hypothesis (reprojection error and,
+/// with one, the attitude prior), and returns the position covariance a fix claims with its terms.
+/// `None` when the solve cannot be linearised (then the candidate is refused as uncertain).
+pub fn assess(
+    cam: &Camera,
+    sol: &mut PnpSolution,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    map: &MapError,
+    attitude: Option<&AttitudePrior>,
+) -> Result<Option<(Matrix3<f64>, ErrorTerms)>, Error> {
+    let idx = sol.inlier_idx.clone();
+    if idx.len() <= 6 {
+        return Ok(None);
+    }
+    let Some(lin0) = Linearisation::at(cam, &sol.params, pts3, pts2, &idx) else {
+        return Ok(None);
+    };
+    let s2 = lin0.sigma2().max(1e-6);
+    let pix: Vec<[f64; 2]> = idx.iter().map(|&i| pts2[i]).collect();
+    let deff = design_effect(cam, &pix, &lin0.base);
+    let k = k_mat(cam)?;
+    let ssr0: f64 = lin0.base.iter().map(|r| r * r).sum();
+    let mut hyps = vec![Minimum {
+        p: sol.params,
+        ssr: ssr0,
+    }];
+    hyps.extend(other_minima(cam, &k, &sol.params, pts3, pts2, &idx)?);
+    let att = |p: &Vector6<f64>| {
+        let r_wc = rot_from_rvec(&Vector3::new(p[0], p[1], p[2])).transpose();
+        attitude.map_or(f64::NAN, |a| a.angle_deg(&r_wc))
+    };
+    let chi2: Vec<f64> = hyps
+        .iter()
+        .map(|h| {
+            let a = attitude.map_or(0.0, |a| (att(&h.p) / a.sigma_deg.max(1e-3)).powi(2));
+            (h.ssr - ssr0) / (s2 * deff) + a
+        })
+        .collect();
+    let w = hypothesis_weights(&chi2);
+    let best = (0..hyps.len())
+        .max_by(|&a, &b| w[a].total_cmp(&w[b]))
+        .unwrap_or(0);
+    let lin = if best == 0 {
+        lin0
+    } else {
+        let p = hyps[best].p;
+        let Some(l) = Linearisation::at(cam, &p, pts3, pts2, &idx) else {
+            return Ok(None);
+        };
+        sol.params = p;
+        sol.centre = centre_of(&p);
+        sol.r_world_from_cam = rot_from_rvec(&Vector3::new(p[0], p[1], p[2])).transpose();
+        l
+    };
+    let cb = centre_of(&hyps[best].p);
+    let mut alt = Matrix3::zeros();
+    let mut farthest: f64 = 0.0;
+    for (h, &wk) in hyps.iter().zip(&w) {
+        let d = centre_of(&h.p) - cb;
+        alt += d * d.transpose() * wk;
+        if wk >= 0.01 {
+            farthest = farthest.max(d.norm());
+        }
+    }
+    let s2b = lin.sigma2().max(1e-6);
+    let pnp = lin.centre_cov(s2b);
+    let map_c = map_cov(cam, &lin, &sol.params, pts3, pts2, &idx, map);
+    let total = pnp * deff + map_c + alt;
+    sol.cov = Some(pnp);
+    let terms = ErrorTerms {
+        pnp_h_m: sigma_h(&pnp),
+        design_effect: deff,
+        map_h_m: sigma_h(&map_c),
+        alternatives_h_m: sigma_h(&alt),
+        alternative_m: farthest,
+        attitude_deg: att(&sol.params),
+    };
+    Ok(Some((total, terms)))
 }
 
 #[cfg(test)]

@@ -1,0 +1,595 @@
+//! The error model of a fix (part of stage "pnp"): the covariance a fix claims is the PnP term
+//! (reprojection scatter, inflated by the residuals' measured spatial correlation), plus the errors
+//! every inlier shares (the map's co-registration and ground resolution, the surface model's height
+//! error and slope), plus the other poses the same matches explain nearly as well (the tilt/position
+//! trade-off of a near-planar scene), plus, when the camera's attitude is known, its agreement.
+//!
+//! Every number comes from the geometry of the solve, the database's manifest (the rasters'
+//! resolutions, what the integrator declared) or the residuals of the frame itself; nothing is fitted
+//! to a data set. ARCHITECTURE.md ("The error model of a fix") lists the terms.
+
+use nalgebra::{DMatrix, Matrix3, Matrix3x6, Matrix6, Rotation3, Unit, Vector3, Vector6};
+use opencv::core::{Mat, Point2f, Point3f, TermCriteria, Vector, CV_64F};
+use opencv::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::camera::Camera;
+use crate::db::Manifest;
+use crate::Error;
+
+/// What the map itself may be wrong by, as the database's builder knew it (stored in the manifest).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MapError {
+    /// Ground resolution of the orthophoto the views were rendered from (m).
+    pub ortho_resolution_m: f64,
+    /// Cell size of the surface model (m).
+    pub dsm_resolution_m: f64,
+    /// 1-sigma horizontal co-registration error per axis of the ortho against the surface model and
+    /// the world (m): declared in the area config (`[map] coregistration_sigma_m`), else
+    /// [`MapError::default_coregistration`].
+    pub coregistration_m: f64,
+    /// 1-sigma height error of the surface model (m): declared (`[map] dsm_sigma_m`), else the
+    /// surface model's cell size.
+    pub dsm_vertical_m: f64,
+    /// Whether either sigma above was declared by the integrator (true) or both defaulted.
+    #[serde(default)]
+    pub declared: bool,
+    /// What the integrator declared (the sigmas above are recomputed from these and the rasters'
+    /// resolutions when a database is opened, so the defaults follow the current rule).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub declared_coregistration_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub declared_dsm_sigma_m: Option<f64>,
+}
+
+impl MapError {
+    /// The map error of rasters of these resolutions with optional declared sigmas. Undeclared:
+    /// - co-registration per axis: twice the ortho's ground sample distance (the horizontal RMSE
+    ///   that orthoimagery accuracy classes such as ASPRS 2014's state as a multiple of the pixel,
+    ///   2 px for a standard product) and the surface model's quantisation (an edge is placed only
+    ///   within its cell: cell / sqrt(12)), in quadrature;
+    /// - the surface model's height error: its cell size (a height model holds no relief finer than
+    ///   its cells, and its vertical accuracy is rarely better than that).
+    ///
+    /// Both are conventions about the rasters, true of any site; an integrator who knows the map's
+    /// accuracy (check points, the producer's report) declares it.
+    pub fn new(ortho_m: f64, dsm_m: f64, coreg: Option<f64>, dsm_sigma: Option<f64>) -> Self {
+        Self {
+            ortho_resolution_m: ortho_m,
+            dsm_resolution_m: dsm_m,
+            coregistration_m: coreg.unwrap_or_else(|| Self::default_coregistration(ortho_m, dsm_m)),
+            dsm_vertical_m: dsm_sigma.unwrap_or(dsm_m),
+            declared: coreg.is_some() || dsm_sigma.is_some(),
+            declared_coregistration_m: coreg,
+            declared_dsm_sigma_m: dsm_sigma,
+        }
+    }
+
+    /// The undeclared co-registration (m, per axis): 2 ortho pixels and the surface model's
+    /// quantisation in quadrature.
+    pub fn default_coregistration(ortho_m: f64, dsm_m: f64) -> f64 {
+        ((2.0 * ortho_m).powi(2) + dsm_m * dsm_m / 12.0).sqrt()
+    }
+
+    /// The database's map error; databases built before it was stored fall back to their ortho's
+    /// resolution for both rasters (1 m when not even that is known).
+    pub fn of(manifest: &Manifest) -> Self {
+        match manifest.map_error {
+            Some(m) => Self::new(
+                m.ortho_resolution_m,
+                m.dsm_resolution_m,
+                m.declared_coregistration_m,
+                m.declared_dsm_sigma_m,
+            ),
+            None => {
+                let r = manifest
+                    .map_resolution_m
+                    .filter(|r| *r > 0.0)
+                    .unwrap_or(1.0);
+                Self::new(r, r, None, None)
+            }
+        }
+    }
+
+    /// Per-axis horizontal sigma of the whole map's placement (m).
+    pub fn horizontal_m(&self) -> f64 {
+        self.coregistration_m
+    }
+}
+
+/// The integrator's overrides of the database's map error at localization time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MapErrorOverride {
+    pub coregistration_m: Option<f64>,
+    pub dsm_vertical_m: Option<f64>,
+}
+
+impl MapErrorOverride {
+    /// `base` with the overrides applied.
+    pub fn apply(&self, base: MapError) -> MapError {
+        MapError::new(
+            base.ortho_resolution_m,
+            base.dsm_resolution_m,
+            self.coregistration_m.or(base.declared_coregistration_m),
+            self.dsm_vertical_m.or(base.declared_dsm_sigma_m),
+        )
+    }
+}
+
+/// A prior on the camera's attitude: the gravity direction (tilt and roll) from the vehicle's IMU
+/// and the camera mount, with its 1-sigma angle. Heading is not used (magnetometers are often wrong
+/// near metal and the image fixes heading well).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudePrior {
+    pub tilt_deg: f64,
+    pub roll_deg: f64,
+    pub sigma_deg: f64,
+}
+
+impl AttitudePrior {
+    /// Gravity (world down) in the camera frame of this tilt and roll (heading does not matter).
+    pub fn gravity_in_camera(&self) -> Vector3<f64> {
+        let p = crate::camera::Pose {
+            position: [0.0; 3],
+            heading_deg: 0.0,
+            tilt_deg: self.tilt_deg,
+            roll_deg: self.roll_deg,
+        };
+        p.r_world_from_cam().transpose() * Vector3::new(0.0, 0.0, -1.0)
+    }
+
+    /// Angle (deg) between this prior's gravity and that of a camera orientation.
+    pub fn angle_deg(&self, r_world_from_cam: &Matrix3<f64>) -> f64 {
+        let g = r_world_from_cam.transpose() * Vector3::new(0.0, 0.0, -1.0);
+        g.dot(&self.gravity_in_camera())
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees()
+    }
+}
+
+/// The terms of a fix's uncertainty, kept for diagnostics (`candidates.csv`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ErrorTerms {
+    /// Horizontal 1-sigma of the PnP term alone, before the correlation inflation (m).
+    pub pnp_h_m: f64,
+    /// Design effect of the residuals' spatial correlation (>= 1): the PnP covariance is scaled by it.
+    pub design_effect: f64,
+    /// Horizontal 1-sigma of the map's shared errors (shift, height, slope) at this geometry (m).
+    pub map_h_m: f64,
+    /// Horizontal 1-sigma of the spread between the solution and the other local minima (m).
+    pub alternatives_h_m: f64,
+    /// Farthest other local minimum with a weight of at least 1 % (m; 0 when none).
+    pub alternative_m: f64,
+    /// Angle between the solved gravity and the attitude prior (deg; NaN without a prior).
+    pub attitude_deg: f64,
+}
+
+/// Rotation of a rotation vector.
+pub(crate) fn rot_from_rvec(r: &Vector3<f64>) -> Matrix3<f64> {
+    *Rotation3::from_scaled_axis(*r).matrix()
+}
+
+/// Reprojection residuals (u, v interleaved) of `idx` under pose `p` = (rvec, tvec).
+pub(crate) fn residuals(
+    cam: &Camera,
+    p: &Vector6<f64>,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    idx: &[usize],
+) -> Vec<f64> {
+    let r = rot_from_rvec(&Vector3::new(p[0], p[1], p[2]));
+    let t = Vector3::new(p[3], p[4], p[5]);
+    let mut out = Vec::with_capacity(idx.len() * 2);
+    for &i in idx {
+        let q = r * pts3[i] + t;
+        let (u, v) = cam.project(&q).unwrap_or((f64::NAN, f64::NAN));
+        out.push(u - pts2[i][0]);
+        out.push(v - pts2[i][1]);
+    }
+    out
+}
+
+/// Camera centre of a pose vector.
+pub(crate) fn centre_of(p: &Vector6<f64>) -> Vector3<f64> {
+    let r = rot_from_rvec(&Vector3::new(p[0], p[1], p[2]));
+    -(r.transpose() * Vector3::new(p[3], p[4], p[5]))
+}
+
+fn step(k: usize) -> f64 {
+    if k < 3 {
+        1e-6
+    } else {
+        1e-4
+    }
+}
+
+/// The linearised solve at a pose: the residual Jacobian's normal matrix, its inverse, and the
+/// Jacobian of the camera centre with respect to the pose vector.
+pub(crate) struct Linearisation {
+    jt: DMatrix<f64>,
+    jtj_inv: Matrix6<f64>,
+    jc: Matrix3x6<f64>,
+    pub(crate) base: Vec<f64>,
+}
+
+impl Linearisation {
+    pub(crate) fn at(
+        cam: &Camera,
+        p: &Vector6<f64>,
+        pts3: &[Vector3<f64>],
+        pts2: &[[f64; 2]],
+        idx: &[usize],
+    ) -> Option<Self> {
+        let base = residuals(cam, p, pts3, pts2, idx);
+        if base.iter().any(|r| !r.is_finite()) {
+            return None;
+        }
+        let mut jt = DMatrix::<f64>::zeros(6, base.len());
+        let mut jc = Matrix3x6::<f64>::zeros();
+        let c0 = centre_of(p);
+        for k in 0..6 {
+            let mut q = *p;
+            q[k] += step(k);
+            let r1 = residuals(cam, &q, pts3, pts2, idx);
+            for (j, (a, b)) in r1.iter().zip(&base).enumerate() {
+                jt[(k, j)] = (a - b) / step(k);
+            }
+            let ck = centre_of(&q);
+            for a in 0..3 {
+                jc[(a, k)] = (ck[a] - c0[a]) / step(k);
+            }
+        }
+        let jtj: Matrix6<f64> = Matrix6::from_iterator((&jt * jt.transpose()).iter().copied());
+        let jtj_inv = jtj.try_inverse()?;
+        Some(Self {
+            jt,
+            jtj_inv,
+            jc,
+            base,
+        })
+    }
+
+    /// Residual variance per component (px^2).
+    pub(crate) fn sigma2(&self) -> f64 {
+        let n = self.base.len() as f64;
+        self.base.iter().map(|r| r * r).sum::<f64>() / (n - 6.0).max(1.0)
+    }
+
+    /// Covariance of the camera centre for independent pixel noise of variance `s2`.
+    pub(crate) fn centre_cov(&self, s2: f64) -> Matrix3<f64> {
+        self.jc * (self.jtj_inv * s2) * self.jc.transpose()
+    }
+
+    /// How the camera centre moves when the residuals change by `dr` (one Gauss-Newton step).
+    fn centre_shift(&self, dr: &[f64]) -> Vector3<f64> {
+        let d = nalgebra::DVector::from_column_slice(dr);
+        let g = &self.jt * d;
+        let dp = -(self.jtj_inv * Vector6::from_iterator(g.iter().copied()));
+        self.jc * dp
+    }
+}
+
+/// Image cells per side over which the residuals' spatial correlation is measured.
+const CELLS: usize = 4;
+
+/// The design effect of spatially correlated residuals (Kish: 1 + (m - 1) rho, rho the intra-cell
+/// correlation from a one-way analysis of variance over a 4 x 4 grid of image cells, m the mean
+/// inliers per cell). Matches of a real photo against a render share errors over image regions (a
+/// surface model that misses a roof, a seam in the ortho, an unmodelled lens); independent noise gives
+/// 1, errors shared by whole regions give up to m. Both residual components are pooled.
+pub fn design_effect(cam: &Camera, pix: &[[f64; 2]], res: &[f64]) -> f64 {
+    let n = pix.len();
+    if n < 2 * CELLS || res.len() != 2 * n {
+        return 1.0;
+    }
+    let cell = |p: &[f64; 2]| {
+        let cx = ((p[0] / cam.width as f64) * CELLS as f64).clamp(0.0, CELLS as f64 - 1.0) as usize;
+        let cy =
+            ((p[1] / cam.height as f64) * CELLS as f64).clamp(0.0, CELLS as f64 - 1.0) as usize;
+        cy * CELLS + cx
+    };
+    let mut cnt = [0usize; CELLS * CELLS];
+    let mut sum = [[0.0f64; 2]; CELLS * CELLS];
+    for (i, p) in pix.iter().enumerate() {
+        let c = cell(p);
+        cnt[c] += 1;
+        sum[c][0] += res[2 * i];
+        sum[c][1] += res[2 * i + 1];
+    }
+    let k = cnt.iter().filter(|&&c| c > 0).count();
+    if k < 2 {
+        return 1.0;
+    }
+    let mut ssb = 0.0;
+    let mut ssw = 0.0;
+    for a in 0..2 {
+        let grand = res.iter().skip(a).step_by(2).sum::<f64>() / n as f64;
+        for c in 0..CELLS * CELLS {
+            if cnt[c] > 0 {
+                let m = sum[c][a] / cnt[c] as f64;
+                ssb += cnt[c] as f64 * (m - grand).powi(2);
+            }
+        }
+        for (i, p) in pix.iter().enumerate() {
+            let c = cell(p);
+            ssw += (res[2 * i + a] - sum[c][a] / cnt[c] as f64).powi(2);
+        }
+    }
+    let msb = ssb / (2.0 * (k as f64 - 1.0));
+    let msw = ssw / (2.0 * (n as f64 - k as f64)).max(1.0);
+    let sq: f64 = cnt.iter().map(|&c| (c * c) as f64).sum();
+    let m0 = (n as f64 - sq / n as f64) / (k as f64 - 1.0);
+    let rho = ((msb - msw) / (msb + (m0 - 1.0) * msw)).clamp(0.0, 1.0);
+    if !rho.is_finite() {
+        return 1.0;
+    }
+    1.0 + (n as f64 / k as f64 - 1.0) * rho
+}
+
+/// Covariance of the camera centre from the map's errors that every inlier shares: the whole map
+/// shifted horizontally (co-registration) and vertically (the surface model's height error), and
+/// tilted (the surface model's slope over the footprint). The slope's sigma is that of a plane
+/// fitted to height errors independent per surface-model cell: sigma_z sqrt(2) / (R sqrt(N)), R the
+/// inliers' RMS ground radius and N = 2 pi R^2 / cell^2 the cells under them (at least one): a coarse
+/// model under a small footprint tilts the solve, a fine one hardly. Each mode's 1-sigma perturbation
+/// of the 3D points is carried through the linearised solve; the modes are independent.
+pub(crate) fn map_cov(
+    cam: &Camera,
+    lin: &Linearisation,
+    p: &Vector6<f64>,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    idx: &[usize],
+    m: &MapError,
+) -> Matrix3<f64> {
+    let n = idx.len().max(1) as f64;
+    let g: Vector3<f64> = idx.iter().map(|&i| pts3[i]).sum::<Vector3<f64>>() / n;
+    let radius = (idx
+        .iter()
+        .map(|&i| (pts3[i].x - g.x).powi(2) + (pts3[i].y - g.y).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt()
+        .max(1.0);
+    let h = m.horizontal_m();
+    let z = m.dsm_vertical_m;
+    let cells = (2.0 * std::f64::consts::PI * radius * radius
+        / m.dsm_resolution_m.max(1e-3).powi(2))
+    .max(1.0);
+    let slope = z * std::f64::consts::SQRT_2 / cells.sqrt();
+    let modes: [Box<dyn Fn(&Vector3<f64>) -> Vector3<f64>>; 5] = [
+        Box::new(move |_| Vector3::new(h, 0.0, 0.0)),
+        Box::new(move |_| Vector3::new(0.0, h, 0.0)),
+        Box::new(move |_| Vector3::new(0.0, 0.0, z)),
+        Box::new(move |q| Vector3::new(0.0, 0.0, slope * (q.x - g.x) / radius)),
+        Box::new(move |q| Vector3::new(0.0, 0.0, slope * (q.y - g.y) / radius)),
+    ];
+    let mut cov = Matrix3::zeros();
+    let mut moved = pts3.to_vec();
+    for mode in &modes {
+        for &i in idx {
+            moved[i] = pts3[i] + mode(&pts3[i]);
+        }
+        let r1 = residuals(cam, p, &moved, pts2, idx);
+        let dr: Vec<f64> = r1.iter().zip(&lin.base).map(|(a, b)| a - b).collect();
+        if dr.iter().all(|v| v.is_finite()) {
+            let dc = lin.centre_shift(&dr);
+            cov += dc * dc.transpose();
+        }
+    }
+    cov
+}
+
+/// Levenberg-Marquardt refinement (OpenCV) of a pose vector on the given correspondences.
+pub(crate) fn refine_lm(
+    k: &Mat,
+    obj: &Vector<Point3f>,
+    img: &Vector<Point2f>,
+    p: &Vector6<f64>,
+) -> Result<Option<Vector6<f64>>, Error> {
+    let crit = TermCriteria::new(
+        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+        30,
+        1e-10,
+    )?;
+    let mut rv = Mat::from_slice(&[p[0], p[1], p[2]])?.try_clone()?;
+    let mut tv = Mat::from_slice(&[p[3], p[4], p[5]])?.try_clone()?;
+    let (mut rv2, mut tv2) = (Mat::default(), Mat::default());
+    rv.convert_to(&mut rv2, CV_64F, 1.0, 0.0)?;
+    tv.convert_to(&mut tv2, CV_64F, 1.0, 0.0)?;
+    rv = rv2.reshape(1, 3)?.try_clone()?;
+    tv = tv2.reshape(1, 3)?.try_clone()?;
+    opencv::calib3d::solve_pnp_refine_lm(obj, img, k, &Mat::default(), &mut rv, &mut tv, crit)?;
+    let r = rv.data_typed::<f64>()?;
+    let t = tv.data_typed::<f64>()?;
+    if r.len() != 3 || t.len() != 3 || r.iter().chain(t).any(|v| !v.is_finite()) {
+        return Ok(None);
+    }
+    Ok(Some(Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2])))
+}
+
+/// The pose vector of a camera rotated, centre and orientation together, by `angle` about a world
+/// axis through `pivot` (the image of the pivot stays put: the tilt/position trade-off).
+fn rotated_about(
+    p: &Vector6<f64>,
+    pivot: &Vector3<f64>,
+    axis: Vector3<f64>,
+    angle: f64,
+) -> Vector6<f64> {
+    let rot = Rotation3::from_axis_angle(&Unit::new_normalize(axis), angle);
+    let r_cw = rot_from_rvec(&Vector3::new(p[0], p[1], p[2]));
+    let c = centre_of(p);
+    let c2 = pivot + rot * (c - pivot);
+    let r_wc2 = rot * r_cw.transpose();
+    let r_cw2 = r_wc2.transpose();
+    let t2 = -(r_cw2 * c2);
+    let rv = Rotation3::from_matrix_unchecked(r_cw2).scaled_axis();
+    Vector6::new(rv.x, rv.y, rv.z, t2.x, t2.y, t2.z)
+}
+
+/// A local minimum of the reprojection error other than the solution.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Minimum {
+    pub p: Vector6<f64>,
+    pub ssr: f64,
+}
+
+/// Other local minima of the reprojection error on the solution's inliers: refinements started from
+/// the solution rotated about its inliers' centroid by 5, 12 and 25 deg, both ways, about the east,
+/// north and viewing-perpendicular axes (the tilt/position trade-off of a near-planar scene, and the
+/// planar pose ambiguity). Minima whose centre lies within 0.5 m of the solution's are the solution.
+pub(crate) fn other_minima(
+    cam: &Camera,
+    k: &Mat,
+    p: &Vector6<f64>,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    idx: &[usize],
+) -> Result<Vec<Minimum>, Error> {
+    let obj: Vector<Point3f> = idx
+        .iter()
+        .map(|&i| Point3f::new(pts3[i].x as f32, pts3[i].y as f32, pts3[i].z as f32))
+        .collect();
+    let img: Vector<Point2f> = idx
+        .iter()
+        .map(|&i| Point2f::new(pts2[i][0] as f32, pts2[i][1] as f32))
+        .collect();
+    let n = idx.len().max(1) as f64;
+    let pivot: Vector3<f64> = idx.iter().map(|&i| pts3[i]).sum::<Vector3<f64>>() / n;
+    let c0 = centre_of(p);
+    let view = (pivot - c0).normalize();
+    let side = view.cross(&Vector3::z());
+    let mut axes = vec![Vector3::x(), Vector3::y()];
+    if side.norm() > 0.1 {
+        axes.push(side);
+    }
+    let mut out: Vec<Minimum> = Vec::new();
+    for axis in axes {
+        for deg in [5.0f64, 12.0, 25.0, -5.0, -12.0, -25.0] {
+            let start = rotated_about(p, &pivot, axis, deg.to_radians());
+            let Some(q) = refine_lm(k, &obj, &img, &start)? else {
+                continue;
+            };
+            let c = centre_of(&q);
+            if (c - c0).norm() < 0.5 || out.iter().any(|m| (centre_of(&m.p) - c).norm() < 0.5) {
+                continue;
+            }
+            let r = residuals(cam, &q, pts3, pts2, idx);
+            let ssr: f64 = r.iter().map(|v| v * v).sum();
+            // A minimum that puts points behind the camera is no explanation of the image.
+            if ssr.is_finite() {
+                out.push(Minimum { p: q, ssr });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Weights of the solution (index 0) and the other minima as hypotheses: exp(-chi^2 / 2) with chi^2
+/// the reprojection error above the best, in units of the residual variance times the design
+/// effect, plus the attitude prior's (angle / sigma)^2 when there is one.
+pub(crate) fn hypothesis_weights(chi2: &[f64]) -> Vec<f64> {
+    let lo = chi2.iter().copied().fold(f64::INFINITY, f64::min);
+    let w: Vec<f64> = chi2.iter().map(|c| (-(c - lo) / 2.0).exp()).collect();
+    let s: f64 = w.iter().sum();
+    w.iter().map(|x| x / s).collect()
+}
+
+/// Horizontal 1-sigma (m) of a 3x3 position covariance: sqrt of the trace of its horizontal block
+/// (the radial RMS).
+pub fn sigma_h(c: &Matrix3<f64>) -> f64 {
+    (c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cam() -> Camera {
+        Camera::from_hfov(640, 480, 80.0).expect("camera")
+    }
+
+    fn grid_pixels(n: usize) -> Vec<[f64; 2]> {
+        (0..n)
+            .map(|i| [((i * 37) % 640) as f64, ((i * 53) % 480) as f64])
+            .collect()
+    }
+
+    #[test]
+    fn independent_residuals_have_no_design_effect_and_shared_ones_do() {
+        let pix = grid_pixels(160);
+        let mut s = 7u64;
+        let mut noise = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 2001) as f64 / 1000.0 - 1.0
+        };
+        let indep: Vec<f64> = (0..320).map(|_| noise()).collect();
+        let d0 = design_effect(&cam(), &pix, &indep);
+        assert!(d0 < 1.6, "independent noise: {d0}");
+        // The same noise plus an offset shared by each image cell.
+        let shared: Vec<f64> = pix
+            .iter()
+            .enumerate()
+            .flat_map(|(i, p)| {
+                let c = ((p[0] / 160.0) as usize + 4 * (p[1] / 120.0) as usize) as f64;
+                let off = if (c as usize) % 2 == 0 { 2.0 } else { -2.0 };
+                [indep[2 * i] + off, indep[2 * i + 1] - off]
+            })
+            .collect();
+        let d1 = design_effect(&cam(), &pix, &shared);
+        assert!(d1 > 4.0, "cell-shared errors: {d1}");
+    }
+
+    #[test]
+    fn a_map_shifted_horizontally_moves_the_camera_by_the_shift() {
+        let cam = cam();
+        let pose = crate::camera::Pose {
+            position: [0.0, 0.0, 60.0],
+            heading_deg: 20.0,
+            tilt_deg: 70.0,
+            roll_deg: 0.0,
+        };
+        let r_cw = pose.r_world_from_cam().transpose();
+        let c = Vector3::from(pose.position);
+        let (mut p3, mut p2) = (Vec::new(), Vec::new());
+        for i in 0..100 {
+            let (u, v) = (((i * 61) % 640) as f64, ((i * 29) % 480) as f64);
+            let ray = pose.r_world_from_cam() * cam.ray(u, v);
+            let t = -c.z / ray.z;
+            p3.push(c + ray * t + Vector3::new(0.0, 0.0, (i % 5) as f64));
+            let q = r_cw * (p3[i] - c);
+            let (pu, pv) = cam.project(&q).expect("in front");
+            p2.push([pu, pv]);
+        }
+        let rv = Rotation3::from_matrix_unchecked(r_cw).scaled_axis();
+        let t = -(r_cw * c);
+        let p = Vector6::new(rv.x, rv.y, rv.z, t.x, t.y, t.z);
+        let idx: Vec<usize> = (0..100).collect();
+        let lin = Linearisation::at(&cam, &p, &p3, &p2, &idx).expect("linearisation");
+        let m = MapError {
+            ortho_resolution_m: 0.0,
+            dsm_resolution_m: 1.0,
+            coregistration_m: 2.0,
+            dsm_vertical_m: 0.0,
+            declared: true,
+            declared_coregistration_m: Some(2.0),
+            declared_dsm_sigma_m: Some(0.0),
+        };
+        let cov = map_cov(&cam, &lin, &p, &p3, &p2, &idx, &m);
+        assert!((cov[(0, 0)] - 4.0).abs() < 0.05, "{cov}");
+        assert!((cov[(1, 1)] - 4.0).abs() < 0.05, "{cov}");
+        assert!((sigma_h(&cov) - 8f64.sqrt()).abs() < 0.02);
+    }
+
+    #[test]
+    fn hypothesis_weights_favour_the_better_fit() {
+        let w = hypothesis_weights(&[0.0, 2.0, 40.0]);
+        assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert!(w[0] > w[1] && w[1] > w[2] && w[2] < 1e-6);
+    }
+}
