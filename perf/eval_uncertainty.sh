@@ -73,7 +73,7 @@ for set in "caliterra:$W/cal.db:$CQ:$W/caliterra-attitude.csv" "caliterra-hard:$
   "autzen-off-nominal:$W/autzen10.db:$W/autzen-off:set" "autzen-oblique:$W/autzen10.db:$W/autzen-oblique:set" \
   "autzen-low-steep:$W/autzenlow.db:$W/autzen-low-flight:set" "autzen-outside-db-area:$W/autzen10.db:$W/outside-flight:set"; do
   IFS=: read -r name db q att <<<"$set"
-  for opts in "" "--query-keypoints 256 --early-accept 60" "--rerank 0"; do
+  for opts in "" "--query-keypoints 256 --early-accept 60" "--early-accept 100" "--rerank 0"; do
     # shellcheck disable=SC2086
     run "$name" "$db" "$q" none $opts
     # shellcheck disable=SC2086

@@ -29,14 +29,28 @@ fn fixture() -> &'static Fixture {
     F.get_or_init(|| {
         let tmp = tempfile::tempdir().expect("tmp");
         let dir = tmp.path().to_path_buf();
-        small_db_and_flight(
-            &dir,
-            FlightOptions {
-                frames: 80,
-                extent: 0.6,
+        // The flight is rendered from this same map, so the map is exact: the integrator declares
+        // it (the fixes' error model then holds only what the images and the solve show).
+        let text = small_synthetic_config("sift", "").replace(
+            "[map]\n",
+            "[map]\ncoregistration_sigma_m = 0.0\ndsm_sigma_m = 0.0\n",
+        );
+        let cfg = geoloc_db_builder::AreaConfig::from_str(&text, &dir).expect("config");
+        geoloc_db_builder::build(
+            &cfg,
+            &geoloc_db_builder::BuildOptions {
+                out: dir.join("db"),
                 ..Default::default()
             },
-        );
+        )
+        .expect("build");
+        let flight = FlightOptions {
+            frames: 80,
+            extent: 0.6,
+            ..Default::default()
+        };
+        geoloc_db_builder::simulate::simulate_flight(&cfg, &dir.join("flight"), &flight)
+            .expect("flight");
         Fixture { _tmp: tmp, dir }
     })
 }
@@ -743,6 +757,42 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
             .arg(&keep)
             .status();
     }
+    // The bridge fuses each fix with the covariance the fix claims: filtered.csv's raw_sigma_h of
+    // every fix is details.csv's sigma_h_m of its image.
+    let details = std::fs::read_to_string(out.join("details.csv")).expect("details.csv");
+    let mut dh = details.lines();
+    let head: Vec<&str> = dh.next().expect("header").split(',').collect();
+    let col = head
+        .iter()
+        .position(|h| *h == "sigma_h_m")
+        .expect("sigma_h_m");
+    let claimed: HashMap<String, f64> = dh
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Some((f[0].to_string(), f.get(col)?.parse().ok()?))
+        })
+        .collect();
+    let images = geoloc_core::queryset::QuerySet::open(&fx.dir.join("flight"))
+        .expect("flight")
+        .images;
+    let mut compared = 0;
+    for r in filtered(&out).iter().filter(|r| r["kind"] == "fix") {
+        let k: usize = r["image_index"].parse().expect("image_index");
+        let name = images[k]
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default();
+        let Some(&sh) = claimed.get(&name) else {
+            continue;
+        };
+        let raw = num(r, "raw_sigma_h");
+        assert!(
+            (raw - sh).abs() <= 1e-3 + 1e-3 * sh,
+            "{name}: fused with sigma_h {raw}, the fix claims {sh}"
+        );
+        compared += 1;
+    }
+    assert!(compared >= 40, "fixes traced to details.csv: {compared}");
     let raw = sum["raw_rmse_h_m"].as_f64().expect("raw rmse");
     let filt = sum["filtered_rmse_h_m"].as_f64().expect("filtered rmse");
     assert!(sum["evaluated_fixes"].as_u64() >= Some(60), "{sum}");

@@ -563,7 +563,7 @@ pub fn write_poses(path: &Path, rows: &[Row]) -> Result<(), Error> {
 /// distance from the truth, and why it was rejected.
 fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
     let mut s = String::from(
-        "image,truth_rank,order,view,matches,inliers,inlier_ratio,spread,overlap,height_agl_m,sigma_h_m,correction_m,err_3d_m,reject,pnp_sigma_h_m,design_effect,map_sigma_h_m,alternatives_sigma_h_m,alternative_m,attitude_deg\n",
+        "image,truth_rank,order,view,matches,inliers,inlier_ratio,spread,overlap,height_agl_m,sigma_h_m,correction_m,err_3d_m,reject,pnp_sigma_h_m,design_effect,map_sigma_h_m,split_sigma_h_m,alternatives_sigma_h_m,alternative_m,attitude_deg\n",
     );
     let o = |v: f64| {
         if v.is_finite() {
@@ -581,7 +581,7 @@ fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
             let term =
                 |g: fn(&crate::localize::ErrorTerms) -> f64| o(t.as_ref().map_or(f64::NAN, g));
             s.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 r.image,
                 rank,
                 k,
@@ -600,6 +600,7 @@ fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
                 term(|t| t.pnp_h_m),
                 term(|t| t.design_effect),
                 term(|t| t.map_h_m),
+                term(|t| t.split_h_m),
                 term(|t| t.alternatives_h_m),
                 term(|t| t.alternative_m),
                 term(|t| t.attitude_deg),

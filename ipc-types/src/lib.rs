@@ -324,7 +324,7 @@ pub struct AutopilotMsg {
 
 /// Reject reasons carried by [`PoseMsg::reason`], in the order of their codes (code = index + 1).
 /// Codes are never reordered: new reasons are appended.
-pub const REJECT_REASONS: [&str; 13] = [
+pub const REJECT_REASONS: [&str; 14] = [
     "no_candidates",
     "too_few_matches",
     "pnp_failed",
@@ -338,6 +338,7 @@ pub const REJECT_REASONS: [&str; 13] = [
     "tilt_outside_envelope",
     "uncertain",
     "ambiguous",
+    "attitude_mismatch",
 ];
 
 /// The text of a reason code.

@@ -14,8 +14,8 @@ use crate::geodesy::EnuFrame;
 use crate::Error;
 
 use super::uncertainty::{
-    centre_of, design_effect, hypothesis_weights, map_cov, other_minima, residuals, rot_from_rvec,
-    sigma_h, AttitudePrior, ErrorTerms, Linearisation, MapError, Minimum,
+    centre_of, design_effect, hypothesis_weights, map_cov, other_minima, residuals, robust_cost,
+    rot_from_rvec, sigma_h, split_cov, AttitudePrior, ErrorTerms, Linearisation, MapError, Minimum,
 };
 use super::{
     k_mat, Acceptance, CandidateResult, Correspondences, Fix, LocalizerConfig, StageTimes,
@@ -83,7 +83,8 @@ pub fn solve_candidate(
         None => res.reject = Some("pnp_failed"),
         Some(mut p) => {
             let map = cfg.map_error.apply(MapError::of(&db.manifest));
-            let model = assess(&cam, &mut p, &pts3, &c.pts2, &map, attitude)?;
+            let tau = inlier_threshold(cfg.ransac_reproj_px);
+            let model = assess(&cam, &mut p, &pts3, &c.pts2, &map, attitude, tau)?;
             res.inliers = p.inliers;
             let centre = p.centre + origin;
             let pose = Pose::from_rotation([centre.x, centre.y, centre.z], &p.r_world_from_cam);
@@ -404,7 +405,7 @@ pub fn solve_pnp(
         .copied()
         .filter(|&i| {
             (res_all[2 * i].powi(2) + res_all[2 * i + 1].powi(2)).sqrt()
-                <= reproj_px.max(1e-6) * 1.5
+                <= inlier_threshold(reproj_px)
         })
         .collect();
     let rcw = rot_from_rvec(&Vector3::new(p[0], p[1], p[2]));
@@ -423,6 +424,11 @@ pub fn solve_pnp(
     }))
 }
 
+/// Inliers after refinement: residual at most 1.5 x the RANSAC threshold (px).
+pub fn inlier_threshold(ransac_px: f64) -> f64 {
+    ransac_px.max(1e-6) * 1.5
+}
+
 /// Gate of the attitude prior: a solved gravity farther than this many prior sigmas from the
 /// prior's is refused (sqrt of the 99.9 % point of chi-square with 2 degrees of freedom).
 pub const ATTITUDE_GATE_SIGMAS: f64 = 3.72;
@@ -438,6 +444,7 @@ pub fn assess(
     pts2: &[[f64; 2]],
     map: &MapError,
     attitude: Option<&AttitudePrior>,
+    tau: f64,
 ) -> Result<Option<(Matrix3<f64>, ErrorTerms)>, Error> {
     let idx = sol.inlier_idx.clone();
     if idx.len() <= 6 {
@@ -450,12 +457,13 @@ pub fn assess(
     let pix: Vec<[f64; 2]> = idx.iter().map(|&i| pts2[i]).collect();
     let deff = design_effect(cam, &pix, &lin0.base);
     let k = k_mat(cam)?;
-    let ssr0: f64 = lin0.base.iter().map(|r| r * r).sum();
+    let (cost0, _) = robust_cost(cam, &sol.params, pts3, pts2, tau);
     let mut hyps = vec![Minimum {
         p: sol.params,
-        ssr: ssr0,
+        cost: cost0,
+        inliers: idx.clone(),
     }];
-    hyps.extend(other_minima(cam, &k, &sol.params, pts3, pts2, &idx)?);
+    hyps.extend(other_minima(cam, &k, &sol.params, pts3, pts2, &idx, tau)?);
     let att = |p: &Vector6<f64>| {
         let r_wc = rot_from_rvec(&Vector3::new(p[0], p[1], p[2])).transpose();
         attitude.map_or(f64::NAN, |a| a.angle_deg(&r_wc))
@@ -464,13 +472,14 @@ pub fn assess(
         .iter()
         .map(|h| {
             let a = attitude.map_or(0.0, |a| (att(&h.p) / a.sigma_deg.max(1e-3)).powi(2));
-            (h.ssr - ssr0) / (s2 * deff) + a
+            (h.cost - cost0) / (s2 * deff) + a
         })
         .collect();
     let w = hypothesis_weights(&chi2);
     let best = (0..hyps.len())
         .max_by(|&a, &b| w[a].total_cmp(&w[b]))
         .unwrap_or(0);
+    let idx = hyps[best].inliers.clone();
     let lin = if best == 0 {
         lin0
     } else {
@@ -481,6 +490,8 @@ pub fn assess(
         sol.params = p;
         sol.centre = centre_of(&p);
         sol.r_world_from_cam = rot_from_rvec(&Vector3::new(p[0], p[1], p[2])).transpose();
+        sol.inliers = idx.len();
+        sol.inlier_idx = idx.clone();
         l
     };
     let cb = centre_of(&hyps[best].p);
@@ -496,12 +507,14 @@ pub fn assess(
     let s2b = lin.sigma2().max(1e-6);
     let pnp = lin.centre_cov(s2b);
     let map_c = map_cov(cam, &lin, &sol.params, pts3, pts2, &idx, map);
-    let total = pnp * deff + map_c + alt;
+    let split = split_cov(cam, &k, &sol.params, pts3, pts2, &idx, s2b * deff)?;
+    let total = pnp * deff + map_c + alt + split;
     sol.cov = Some(pnp);
     let terms = ErrorTerms {
         pnp_h_m: sigma_h(&pnp),
         design_effect: deff,
         map_h_m: sigma_h(&map_c),
+        split_h_m: sigma_h(&split),
         alternatives_h_m: sigma_h(&alt),
         alternative_m: farthest,
         attitude_deg: att(&sol.params),

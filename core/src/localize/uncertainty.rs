@@ -159,6 +159,8 @@ pub struct ErrorTerms {
     pub design_effect: f64,
     /// Horizontal 1-sigma of the map's shared errors (shift, height, slope) at this geometry (m).
     pub map_h_m: f64,
+    /// Horizontal 1-sigma of the image halves' disagreement beyond their noise (m).
+    pub split_h_m: f64,
     /// Horizontal 1-sigma of the spread between the solution and the other local minima (m).
     pub alternatives_h_m: f64,
     /// Farthest other local minimum with a weight of at least 1 % (m; 0 when none).
@@ -430,25 +432,50 @@ fn rotated_about(
     Vector6::new(rv.x, rv.y, rv.z, t2.x, t2.y, t2.z)
 }
 
-/// A local minimum of the reprojection error other than the solution.
-#[derive(Debug, Clone, Copy)]
+/// A local minimum of the robust reprojection cost other than the solution.
+#[derive(Debug, Clone)]
 pub(crate) struct Minimum {
     pub p: Vector6<f64>,
-    pub ssr: f64,
+    /// [`robust_cost`] over all matches.
+    pub cost: f64,
+    /// Its inliers (residual at most tau).
+    pub inliers: Vec<usize>,
 }
 
-/// Other local minima of the reprojection error on the solution's inliers: refinements started from
-/// the solution rotated about its inliers' centroid by 5, 12 and 25 deg, both ways, about the east,
-/// north and viewing-perpendicular axes (the tilt/position trade-off of a near-planar scene, and the
-/// planar pose ambiguity). Minima whose centre lies within 0.5 m of the solution's are the solution.
-pub(crate) fn other_minima(
+/// The truncated quadratic cost of a pose over all matches, sum of min(r^2, tau^2) (the negative
+/// log-likelihood of an inlier/outlier mixture: a match off by more than tau costs the same however
+/// far off it is), and the inliers (residual at most tau).
+pub(crate) fn robust_cost(
     cam: &Camera,
-    k: &Mat,
     p: &Vector6<f64>,
     pts3: &[Vector3<f64>],
     pts2: &[[f64; 2]],
+    tau: f64,
+) -> (f64, Vec<usize>) {
+    let all: Vec<usize> = (0..pts3.len()).collect();
+    let r = residuals(cam, p, pts3, pts2, &all);
+    let t2 = tau * tau;
+    let mut cost = 0.0;
+    let mut inl = Vec::new();
+    for i in all {
+        let e = r[2 * i].powi(2) + r[2 * i + 1].powi(2);
+        if e.is_finite() && e <= t2 {
+            cost += e;
+            inl.push(i);
+        } else {
+            cost += t2;
+        }
+    }
+    (cost, inl)
+}
+
+fn refine_on(
+    k: &Mat,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
     idx: &[usize],
-) -> Result<Vec<Minimum>, Error> {
+    p: &Vector6<f64>,
+) -> Result<Option<Vector6<f64>>, Error> {
     let obj: Vector<Point3f> = idx
         .iter()
         .map(|&i| Point3f::new(pts3[i].x as f32, pts3[i].y as f32, pts3[i].z as f32))
@@ -457,6 +484,23 @@ pub(crate) fn other_minima(
         .iter()
         .map(|&i| Point2f::new(pts2[i][0] as f32, pts2[i][1] as f32))
         .collect();
+    refine_lm(k, &obj, &img, p)
+}
+
+/// Other local minima of the robust cost: refinements started from the solution rotated about its
+/// inliers' centroid by 5, 12 and 25 deg, both ways, about the east, north and across-view axes
+/// (the tilt/position trade-off of a near-planar scene, the planar pose ambiguity, a set of matches
+/// that a tilted pose explains as well), each refined on the solution's inliers, then on the inliers
+/// it has itself. Minima whose centre lies within 0.5 m of the solution's are the solution.
+pub(crate) fn other_minima(
+    cam: &Camera,
+    k: &Mat,
+    p: &Vector6<f64>,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    idx: &[usize],
+    tau: f64,
+) -> Result<Vec<Minimum>, Error> {
     let n = idx.len().max(1) as f64;
     let pivot: Vector3<f64> = idx.iter().map(|&i| pts3[i]).sum::<Vector3<f64>>() / n;
     let c0 = centre_of(p);
@@ -470,22 +514,91 @@ pub(crate) fn other_minima(
     for axis in axes {
         for deg in [5.0f64, 12.0, 25.0, -5.0, -12.0, -25.0] {
             let start = rotated_about(p, &pivot, axis, deg.to_radians());
-            let Some(q) = refine_lm(k, &obj, &img, &start)? else {
+            let Some(q) = refine_on(k, pts3, pts2, idx, &start)? else {
                 continue;
             };
+            let (mut cost, mut inl) = robust_cost(cam, &q, pts3, pts2, tau);
+            let mut q = q;
+            if inl.len() >= 6 {
+                if let Some(q2) = refine_on(k, pts3, pts2, &inl, &q)? {
+                    let (c2, i2) = robust_cost(cam, &q2, pts3, pts2, tau);
+                    if c2 < cost && i2.len() >= 6 {
+                        (q, cost, inl) = (q2, c2, i2);
+                    }
+                }
+            }
             let c = centre_of(&q);
-            if (c - c0).norm() < 0.5 || out.iter().any(|m| (centre_of(&m.p) - c).norm() < 0.5) {
+            if inl.len() < 6
+                || !cost.is_finite()
+                || (c - c0).norm() < 0.5
+                || out.iter().any(|m| (centre_of(&m.p) - c).norm() < 0.5)
+            {
                 continue;
             }
-            let r = residuals(cam, &q, pts3, pts2, idx);
-            let ssr: f64 = r.iter().map(|v| v * v).sum();
-            // A minimum that puts points behind the camera is no explanation of the image.
-            if ssr.is_finite() {
-                out.push(Minimum { p: q, ssr });
-            }
+            out.push(Minimum {
+                p: q,
+                cost,
+                inliers: inl,
+            });
         }
     }
     Ok(out)
+}
+
+/// Covariance of the camera centre from errors confined to image regions that the pose absorbs
+/// (unmodelled relief on one side of the image, a local ortho distortion): the inliers are split at
+/// their median column, then at their median row, each half is solved on its own (refinement from
+/// the solution), and the halves' disagreement beyond what their own covariances explain is taken
+/// as the bias of the whole: d d^T (1 - 1 / m^2) / 4 where m^2 = d^T (C_a + C_b)^-1 d > 1 (a region
+/// bias moves its half by d and the whole by about d / 2). Splits with fewer than 12 inliers a side
+/// are skipped.
+pub(crate) fn split_cov(
+    cam: &Camera,
+    k: &Mat,
+    p: &Vector6<f64>,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    idx: &[usize],
+    s2: f64,
+) -> Result<Matrix3<f64>, Error> {
+    let mut total = Matrix3::zeros();
+    for axis in 0..2 {
+        let mut by: Vec<usize> = idx.to_vec();
+        by.sort_by(|&a, &b| pts2[a][axis].total_cmp(&pts2[b][axis]));
+        let (a, b) = by.split_at(by.len() / 2);
+        if a.len() < 12 || b.len() < 12 {
+            continue;
+        }
+        let mut halves = Vec::with_capacity(2);
+        for half in [a, b] {
+            let obj: Vector<Point3f> = half
+                .iter()
+                .map(|&i| Point3f::new(pts3[i].x as f32, pts3[i].y as f32, pts3[i].z as f32))
+                .collect();
+            let img: Vector<Point2f> = half
+                .iter()
+                .map(|&i| Point2f::new(pts2[i][0] as f32, pts2[i][1] as f32))
+                .collect();
+            let Some(q) = refine_lm(k, &obj, &img, p)? else {
+                break;
+            };
+            let Some(l) = Linearisation::at(cam, &q, pts3, pts2, half) else {
+                break;
+            };
+            halves.push((centre_of(&q), l.centre_cov(s2)));
+        }
+        if let [(ca, pa), (cb, pb)] = halves[..] {
+            let d = ca - cb;
+            let Some(inv) = (pa + pb).try_inverse() else {
+                continue;
+            };
+            let m2 = (d.transpose() * inv * d)[(0, 0)];
+            if m2.is_finite() && m2 > 1.0 {
+                total += d * d.transpose() * ((1.0 - 1.0 / m2) / 4.0);
+            }
+        }
+    }
+    Ok(total / 2.0)
 }
 
 /// Weights of the solution (index 0) and the other minima as hypotheses: exp(-chi^2 / 2) with chi^2
