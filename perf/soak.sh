@@ -17,7 +17,7 @@ FAULTS=${3:-120}
 SEED=${4:-7}
 cargo build --release --workspace
 mkdir -p "$WORK/bin"
-for b in geoloc geoloc-capture geoloc-encode geoloc-retrieve geoloc-match geoloc-pnp geoloc-sink geoloc-mavlink soak; do
+for b in geoloc geoloc-capture geoloc-global-encode geoloc-retrieve geoloc-local-match geoloc-pnp geoloc-sink geoloc-mavlink soak; do
   cp "target/release/$b" "$WORK/bin/"
 done
 exec "$WORK/bin/soak" --bin-dir "$WORK/bin" --work "$WORK" --minutes "$MINUTES" --faults "$FAULTS" --seed "$SEED"

@@ -12,8 +12,8 @@ use std::sync::OnceLock;
 
 use geoloc_core::db::Database;
 use geoloc_core::localize::{CandidateMatcher, LocalizerConfig};
-use geoloc_ipc_types::{FeaturesMeta, MatchesMeta, MAX_CANDIDATES};
-use geoloc_services::stages::{parse_candidates, parse_features, parse_matches};
+use geoloc_ipc_types::{CandidatesMeta, FeaturesMeta, MatchesMeta, MAX_CANDIDATES};
+use geoloc_services::payload::{parse_candidates, parse_features, parse_matches};
 use geoloc_tests::*;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed, TestRunner};
@@ -313,8 +313,8 @@ fn fuzz_database_reader() {
     .unwrap_or_else(|e| panic!("database: {e}"));
 }
 
-/// A features header: mostly in the database's layout, sometimes anything.
-fn features_meta(db: &Database) -> impl Strategy<Value = FeaturesMeta> {
+/// A features header and a candidates header: mostly in the database's layout, sometimes anything.
+fn features_meta(db: &Database) -> impl Strategy<Value = (FeaturesMeta, CandidatesMeta)> {
     let f = &db.manifest.features;
     let dim = f.desc_dim as u32;
     let gdim = f.global_dim as u32;
@@ -328,18 +328,21 @@ fn features_meta(db: &Database) -> impl Strategy<Value = FeaturesMeta> {
         proptest::array::uniform8(prop_oneof![0..views.max(1), any::<u32>()]),
     )
         .prop_map(|(dim, binary, global_dim, n, k, c)| {
-            let mut m = FeaturesMeta {
+            let m = FeaturesMeta {
                 n,
                 dim,
                 binary,
                 global_dim,
+                ..Default::default()
+            };
+            let mut cm = CandidatesMeta {
                 n_candidates: k,
                 ..Default::default()
             };
-            for (i, v) in m.candidates.iter_mut().enumerate() {
+            for (i, v) in cm.candidates.iter_mut().enumerate() {
                 *v = c[i % c.len()];
             }
-            m
+            (m, cm)
         })
 }
 
@@ -365,11 +368,11 @@ fn fuzz_stage_messages() {
     let cfg = LocalizerConfig::default();
     let matcher = std::cell::RefCell::new(CandidateMatcher::new(&db, &cfg).expect("matcher"));
     let mut r = runner(300, 17);
-    let strategy = features_meta(&db).prop_flat_map(|m| {
+    let strategy = features_meta(&db).prop_flat_map(|(m, cm)| {
         let len = m.payload_len().unwrap_or(0).min(1 << 20);
-        (Just(m), payload(len))
+        (Just(m), Just(cm), payload(len))
     });
-    r.run(&strategy, |(m, p)| {
+    r.run(&strategy, |(m, cm, p)| {
         let parsed = parse_features(&m, &p, &db);
         if let Some((kp, desc, g)) = &parsed {
             assert_eq!(kp.len(), m.n as usize);
@@ -377,7 +380,7 @@ fn fuzz_stage_messages() {
             assert_eq!(g.len(), db.manifest.features.global_dim);
             assert!(kp.iter().flatten().chain(g.iter()).all(|x| x.is_finite()));
         }
-        let views = parse_candidates(&m, db.len());
+        let views = parse_candidates(&cm, db.len());
         if let Some(v) = &views {
             assert!(v.iter().all(|&c| c < db.len()));
         }
@@ -581,7 +584,7 @@ fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
     let names = ServiceNames::new(&inst);
     let cap = MAX_KEYPOINTS * (8 + 512) + 8192;
     let feats: Out<FeaturesMeta> = Out::open(&node, &names.features, &attrs, cap).expect("pub");
-    let cands: Out<FeaturesMeta> = Out::open(&node, &names.candidates, &attrs, cap).expect("pub");
+    let cands: Out<CandidatesMeta> = Out::open(&node, &names.candidates, &attrs, 8).expect("pub");
     let matches: Out<MatchesMeta> = Out::open(&node, &names.matches, &attrs, 1 << 16).expect("pub");
     let mut rng = fastrand::Rng::with_seed(21);
     let f = &db.manifest.features;
@@ -606,12 +609,16 @@ fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
             } else {
                 rng.u32(0..9000)
             },
-            n_candidates: rng.u32(0..12),
             ..Default::default()
         };
         fm.header.sequence = 1_000_000 + sent as u64;
         fm.header.image_index = rng.u32(0..20);
-        for c in fm.candidates.iter_mut() {
+        let mut cm = CandidatesMeta {
+            header: fm.header,
+            n_candidates: rng.u32(0..12),
+            ..Default::default()
+        };
+        for c in cm.candidates.iter_mut() {
             *c = rng.u32(0..(db.len() as u32 + 5));
         }
         let len = fm.payload_len().unwrap_or(64).min(cap) + if rng.bool() { 0 } else { 4 };
@@ -625,7 +632,7 @@ fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
         payload.truncate(len / 4);
         let bytes = bytemuck::cast_slice::<f32, u8>(&payload);
         feats.send(fm, bytes).expect("send");
-        cands.send(fm, bytes).expect("send");
+        cands.send(cm, &[]).expect("send");
         let mut mm = MatchesMeta {
             n_candidates: rng.u32(0..10),
             ..Default::default()

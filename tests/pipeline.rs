@@ -109,8 +109,9 @@ fn pipeline_gives_the_same_poses_as_one_process() {
     let err = same_poses_as_one_process("same", "", &[]);
     // Zero copy: every stage reports the payload bytes it copied per frame, and none copies any.
     let copied = |stage: &str| -> Option<u64> {
+        let marker = format!("{stage}: copied ");
         err.lines()
-            .find(|l| l.starts_with(&format!("{stage}: copied ")))
+            .find_map(|l| l.find(&marker).map(|i| &l[i..]))
             .and_then(|l| l.split_whitespace().nth(2))
             .and_then(|n| n.parse().ok())
     };
@@ -138,7 +139,10 @@ fn early_exit_and_keypoint_budget_in_the_pipeline_give_the_same_poses() {
     );
     let line = err
         .lines()
-        .find(|l| l.starts_with("local-match: early exit at 10 inliers: matched "))
+        .find_map(|l| {
+            l.find("local-match: early exit at 10 inliers: matched ")
+                .map(|i| &l[i..])
+        })
         .unwrap_or_else(|| panic!("no early-exit report:\n{err}"));
     let n: Vec<usize> = line
         .split_whitespace()
@@ -258,13 +262,13 @@ fn replicas_share_the_frames_and_one_restarts_alone() {
     std::fs::write(&cfg, text).expect("write config");
     let child = start_launch(&cfg);
     let t0 = Instant::now();
-    while (poses_so_far(&s.dir) < 3 || pid_of_replica("geoloc-match", &cfg, 1).is_none())
+    while (poses_so_far(&s.dir) < 3 || pid_of_replica("geoloc-local-match", &cfg, 1).is_none())
         && t0.elapsed() < Duration::from_secs(60)
     {
         std::thread::sleep(Duration::from_millis(20));
     }
-    let pid = pid_of_replica("geoloc-match", &cfg, 1).expect("local-match#1 is running");
-    assert!(pid_of_replica("geoloc-match", &cfg, 0).is_some_and(|p| p != pid));
+    let pid = pid_of_replica("geoloc-local-match", &cfg, 1).expect("local-match#1 is running");
+    assert!(pid_of_replica("geoloc-local-match", &cfg, 0).is_some_and(|p| p != pid));
     nix::sys::signal::kill(
         nix::unistd::Pid::from_raw(pid),
         nix::sys::signal::Signal::SIGKILL,
@@ -323,9 +327,9 @@ fn killing_each_stage_mid_flight_recovers_without_mixing_frames() {
     let s = setup(12);
     let tr = truth(&s.dir);
     for (k, (stage, binary)) in [
-        ("global-encode", "geoloc-encode"),
+        ("global-encode", "geoloc-global-encode"),
         ("retrieve", "geoloc-retrieve"),
-        ("local-match", "geoloc-match"),
+        ("local-match", "geoloc-local-match"),
         ("pnp", "geoloc-pnp"),
         ("sink", "geoloc-sink"),
         ("capture", "geoloc-capture"),
@@ -428,9 +432,9 @@ fn stages_stopped_and_continued_carry_on() {
     let launcher = nix::unistd::Pid::from_raw(child.id() as i32);
     for bin in [
         "geoloc-capture",
-        "geoloc-encode",
+        "geoloc-global-encode",
         "geoloc-retrieve",
-        "geoloc-match",
+        "geoloc-local-match",
         "geoloc-pnp",
         "geoloc-sink",
         "launcher",
@@ -656,7 +660,7 @@ fn a_stage_of_another_database_or_build_refuses_to_connect() {
             geoloc_services::ipc::Out::open(&node, &names.frames, &other, 320 * 240 * 3)
                 .expect("publisher");
         let cfg = pipeline_config(&s.dir, &inst, "", "");
-        let bin = geoloc_bin().with_file_name("geoloc-encode");
+        let bin = geoloc_bin().with_file_name("geoloc-global-encode");
         let o = Command::new(&bin)
             .args(["--config", cfg.to_str().expect("utf8")])
             .output()

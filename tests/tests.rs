@@ -12,6 +12,7 @@ mod mavlink;
 mod models;
 mod pipeline;
 mod retrieval;
+mod runtime;
 mod security;
 mod slurm;
 mod soak;

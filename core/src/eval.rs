@@ -133,7 +133,9 @@ fn erf(x: f64) -> f64 {
 }
 
 /// Per accepted fix with truth: (horizontal error, sigma_h, vertical error, sigma_v).
-fn claimed_errors(rows: &[Row]) -> Vec<(f64, f64, f64, f64)> {
+type Claimed = (f64, f64, f64, f64);
+
+fn claimed_errors(rows: &[Row]) -> Vec<Claimed> {
     rows.iter()
         .filter(|r| r.status == "ok")
         .filter_map(|r| {
@@ -153,8 +155,7 @@ pub fn calibration(rows: &[Row]) -> Option<Calibration> {
         return None;
     }
     let n = e.len() as f64;
-    let share =
-        |f: &dyn Fn(&(f64, f64, f64, f64)) -> bool| e.iter().filter(|x| f(x)).count() as f64 / n;
+    let share = |f: &dyn Fn(&Claimed) -> bool| e.iter().filter(|x| f(x)).count() as f64 / n;
     let ratio = |a: f64, s: f64| if s > 0.0 { a / s } else { f64::INFINITY };
     let within_sigma_h = [1.0, 2.0, 3.0].map(|k| share(&|x| x.0 <= k * x.1));
     let within_sigma_v = [1.0, 2.0, 3.0].map(|k| share(&|x| x.2 <= k * x.3));

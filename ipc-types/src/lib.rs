@@ -184,12 +184,12 @@ pub struct FrameMeta {
     pub height: u32,
 }
 
-/// global-encode -> retrieve -> local-match: query features. Payload: `n` keypoints (2 x f32), then
+/// global-encode -> retrieve and local-match: query features. Payload: `n` keypoints (2 x f32), then
 /// `n` descriptors (`desc_bytes` each: f32 x dim, or packed bits), then the global descriptor
-/// (f32 x `global_dim`). Retrieve adds its candidate list and forwards the same layout.
+/// (f32 x `global_dim`).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("geoloc.FeaturesMeta.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("geoloc.FeaturesMeta.v2")]
 pub struct FeaturesMeta {
     pub header: FrameHeader,
     pub n: u32,
@@ -197,20 +197,25 @@ pub struct FeaturesMeta {
     pub dim: u32,
     pub binary: u32,
     pub global_dim: u32,
+}
+
+/// retrieve -> local-match: the frame's candidate views (no payload: local-match holds the frame's
+/// features from the features service in place until these arrive).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("geoloc.CandidatesMeta.v1")]
+pub struct CandidatesMeta {
+    pub header: FrameHeader,
     pub n_candidates: u32,
     /// True when the candidates came from the tracking prior's neighbourhood.
     pub from_prior: u32,
     pub candidates: [u32; MAX_CANDIDATES],
 }
 
-impl Default for FeaturesMeta {
+impl Default for CandidatesMeta {
     fn default() -> Self {
         Self {
             header: FrameHeader::default(),
-            n: 0,
-            dim: 0,
-            binary: 0,
-            global_dim: 0,
             n_candidates: 0,
             from_prior: 0,
             candidates: [0; MAX_CANDIDATES],

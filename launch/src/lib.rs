@@ -30,9 +30,9 @@ pub enum LaunchError {
 pub fn stage_binary(s: Stage) -> &'static str {
     match s {
         Stage::Capture => "geoloc-capture",
-        Stage::GlobalEncode => "geoloc-encode",
+        Stage::GlobalEncode => "geoloc-global-encode",
         Stage::Retrieve => "geoloc-retrieve",
-        Stage::LocalMatch => "geoloc-match",
+        Stage::LocalMatch => "geoloc-local-match",
         Stage::Pnp => "geoloc-pnp",
         Stage::Sink => "geoloc-sink",
         Stage::Mavlink => "geoloc-mavlink",

@@ -69,9 +69,9 @@ const BACKOFF_MS: f64 = 100.0;
 
 const STAGES: &[&str] = &[
     "geoloc-capture",
-    "geoloc-encode",
+    "geoloc-global-encode",
     "geoloc-retrieve",
-    "geoloc-match",
+    "geoloc-local-match",
     "geoloc-pnp",
     "geoloc-sink",
 ];
@@ -328,7 +328,17 @@ fn children(parent: i32) -> Vec<(i32, String)> {
         let state = rest.first().copied().unwrap_or("");
         let ppid: i32 = rest.get(1).and_then(|p| p.parse().ok()).unwrap_or(0);
         if ppid == parent && comm.starts_with("geoloc-") && state != "Z" {
-            v.push((pid, comm));
+            // comm is cut at 15 characters (geoloc-global-e): the name is argv[0]'s file name.
+            let name = std::fs::read(format!("/proc/{pid}/cmdline"))
+                .ok()
+                .and_then(|c| {
+                    let argv0 = c.split(|&b| b == 0).next()?.to_vec();
+                    let s = String::from_utf8_lossy(&argv0).to_string();
+                    Some(s.rsplit('/').next().unwrap_or(&s).to_string())
+                })
+                .filter(|n| n.starts_with("geoloc-"))
+                .unwrap_or(comm);
+            v.push((pid, name));
         }
     }
     v

@@ -308,6 +308,12 @@ pub struct MavlinkSection {
     /// than this is refused (0 = no check; needs ATTITUDE from the autopilot).
     #[serde(default = "default_attitude_check")]
     pub attitude_check_deg: f64,
+    /// 1-sigma (deg, per axis) of the camera's gravity direction from the autopilot's ATTITUDE and
+    /// the mount: the pnp stage solves with it as the attitude prior (it decides between poses the
+    /// matches explain about equally well, and refuses a solve more than 3.72 sigma off); 0 = the
+    /// solve ignores the autopilot's attitude.
+    #[serde(default = "default_attitude_prior")]
+    pub attitude_prior_sigma_deg: f64,
     /// A fix whose altitude departs from the barometric altitude by more than this, after the
     /// baro's offset (learned from accepted fixes) is removed, is refused (0 = no check).
     #[serde(default = "default_baro_check")]
@@ -358,6 +364,9 @@ fn default_uere() -> f64 {
 }
 fn default_cam_pitch() -> f64 {
     90.0
+}
+fn default_attitude_prior() -> f64 {
+    2.0
 }
 fn default_attitude_check() -> f64 {
     15.0
@@ -435,6 +444,7 @@ impl MavlinkSection {
         }
         for (k, v) in [
             ("attitude_check_deg", self.attitude_check_deg),
+            ("attitude_prior_sigma_deg", self.attitude_prior_sigma_deg),
             ("baro_check_m", self.baro_check_m),
             ("fix_sigma_floor_m", self.fix_sigma_floor_m),
             ("map_sigma_m", self.map_sigma_m.unwrap_or(0.0)),

@@ -1,15 +1,18 @@
 //! The onboard pipeline stages as separate processes over iceoryx2 shared memory: capture,
 //! global-encode, retrieve, local-match, pnp and sink, and the optional mavlink bridge to the flight
-//! controller. Each binary in `src/bin` is a thin `main` over
-//! [`stage_main`]; the processing itself is `geoloc_core::localize`'s.
+//! controller. Each binary in `src/bin` (`geoloc-<stage>`) is a thin `main` over [`stage_main`];
+//! [`runtime`] owns every stage's loop, [`stages`] holds one file per stage, and the processing
+//! itself is `geoloc_core::localize`'s.
 
 pub mod config;
 pub mod ipc;
-pub mod mavlink;
+pub mod payload;
 pub mod profile;
-pub mod sink;
+pub mod runtime;
 pub mod source;
 pub mod stages;
+
+pub use stages::mavlink;
 
 use std::process::ExitCode;
 
@@ -86,10 +89,15 @@ fn replica_of_this_process(stage: Stage, replicas: usize) -> Result<usize, Strin
 /// The `main` of a stage binary: `geoloc-<stage> --config PIPELINE.toml`.
 /// Exit codes: 0 after a termination request, 2 bad config or database, 1 runtime failure.
 pub fn stage_main(stage: Stage) -> ExitCode {
+    // Every line carries the stage (and replica) as fields: RUST_LOG=info,geoloc_services=debug
+    // or a filter on the target narrows it. The end-of-run reports (copies per frame, early exits)
+    // are at info.
     let filter =
-        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    use std::io::IsTerminal;
     tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr)
         .init();
     if let Err(e) = die_with_launcher() {
@@ -138,7 +146,7 @@ pub fn stage_main(stage: Stage) -> ExitCode {
         eprintln!("{}: error: {e}", stage.name());
         return ExitCode::from(2);
     }
-    let ctx = match stages::Ctx::open(cfg, stage, replica) {
+    let ctx = match runtime::Ctx::open(cfg, stage, replica) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("{}: error: {e}", stage.name());
@@ -152,12 +160,12 @@ pub fn stage_main(stage: Stage) -> ExitCode {
             // A model, database or config that cannot be used will not work after a restart either.
             // So is a service whose attributes (database, camera, descriptors) differ from ours.
             let service_mismatch =
-                matches!(&e, stages::StageError::Ipc(i) if i.what.starts_with("service "));
+                matches!(&e, runtime::StageError::Ipc(i) if i.what.starts_with("service "));
             let refused = service_mismatch
                 || matches!(
                     e,
-                    stages::StageError::Config(_)
-                        | stages::StageError::Core(
+                    runtime::StageError::Config(_)
+                        | runtime::StageError::Core(
                             geoloc_core::Error::Model { .. }
                                 | geoloc_core::Error::Config(_)
                                 | geoloc_core::Error::Database { .. }

@@ -7,7 +7,7 @@ use std::path::Path;
 use geoloc_ipc_types::{FrameHeader, PoseMsg, Stage, STAGES};
 use serde::Serialize;
 
-use crate::stages::StageError;
+use crate::runtime::StageError;
 
 /// Writes one row per frame: sequence, image index, capture time, error, then start/end per stage (ns).
 pub fn write_timings<'a>(

@@ -11,7 +11,7 @@ use opencv::prelude::*;
 use opencv::videoio::{VideoCapture, CAP_ANY, CAP_PROP_FRAME_COUNT, CAP_V4L2};
 
 use crate::config::PipelineConfig;
-use crate::stages::StageError;
+use crate::runtime::StageError;
 
 /// An open source of frames.
 pub enum Source {

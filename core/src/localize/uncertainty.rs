@@ -362,7 +362,8 @@ pub(crate) fn map_cov(
         / m.dsm_resolution_m.max(1e-3).powi(2))
     .max(1.0);
     let slope = z * std::f64::consts::SQRT_2 / cells.sqrt();
-    let modes: [Box<dyn Fn(&Vector3<f64>) -> Vector3<f64>>; 5] = [
+    type Mode = Box<dyn Fn(&Vector3<f64>) -> Vector3<f64>>;
+    let modes: [Mode; 5] = [
         Box::new(move |_| Vector3::new(h, 0.0, 0.0)),
         Box::new(move |_| Vector3::new(0.0, h, 0.0)),
         Box::new(move |_| Vector3::new(0.0, 0.0, z)),
@@ -371,14 +372,16 @@ pub(crate) fn map_cov(
     ];
     let mut cov = Matrix3::zeros();
     let mut moved = pts3.to_vec();
+    // The sensitivity is taken at 1 % of each mode (linear), then scaled to the mode's sigma.
+    const SCALE: f64 = 0.01;
     for mode in &modes {
         for &i in idx {
-            moved[i] = pts3[i] + mode(&pts3[i]);
+            moved[i] = pts3[i] + mode(&pts3[i]) * SCALE;
         }
         let r1 = residuals(cam, p, &moved, pts2, idx);
         let dr: Vec<f64> = r1.iter().zip(&lin.base).map(|(a, b)| a - b).collect();
         if dr.iter().all(|v| v.is_finite()) {
-            let dc = lin.centre_shift(&dr);
+            let dc = lin.centre_shift(&dr) / SCALE;
             cov += dc * dc.transpose();
         }
     }
@@ -650,7 +653,11 @@ mod tests {
             .enumerate()
             .flat_map(|(i, p)| {
                 let c = ((p[0] / 160.0) as usize + 4 * (p[1] / 120.0) as usize) as f64;
-                let off = if (c as usize) % 2 == 0 { 2.0 } else { -2.0 };
+                let off = if (c as usize).is_multiple_of(2) {
+                    2.0
+                } else {
+                    -2.0
+                };
                 [indep[2 * i] + off, indep[2 * i + 1] - off]
             })
             .collect();

@@ -1,4 +1,4 @@
-//! The `match` stage process: a thin main over [`geoloc_services::stage_main`].
+//! The `local-match` stage process: a thin main over [`geoloc_services::stage_main`].
 fn main() -> std::process::ExitCode {
     geoloc_services::stage_main(geoloc_ipc_types::Stage::LocalMatch)
 }

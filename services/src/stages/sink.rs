@@ -1,4 +1,4 @@
-//! The sink stage: collects the poses, writes `poses.csv` (the localization issue's format),
+//! Stage "sink": collects the poses, writes `poses.csv` (the localization issue's format),
 //! `timings.csv` (every frame's per-stage stamps) and, on shutdown, `summary.json`, the plots and a
 //! Chrome/Perfetto `trace.json`. Frames that never arrived are written as `dropped`.
 
@@ -12,9 +12,9 @@ use geoloc_core::localize::{Fix, StageTimes};
 use geoloc_core::queryset::QuerySet;
 use geoloc_ipc_types::{reject_reason, ErrorCode, PoseMsg, ServiceNames, Stage};
 
-use crate::ipc::{event_service, now_ns, pose_service, IpcError};
+use crate::ipc::{event_service, now_ns, IpcError};
 use crate::profile::write_timings;
-use crate::stages::{Ctx, StageError};
+use crate::runtime::{Ctx, PoseIn, StageError};
 
 fn ms(h: &geoloc_ipc_types::FrameHeader, s: Stage) -> f64 {
     h.stage_ns(s).map(|n| n as f64 / 1e6).unwrap_or(0.0)
@@ -176,15 +176,16 @@ impl Appender {
         match r {
             Ok(()) => {
                 if self.failing {
-                    eprintln!("sink: {} writable again", self.path.display());
+                    tracing::warn!(stage = "sink", "{} writable again", self.path.display());
                     self.failing = false;
                 }
                 true
             }
             Err(e) => {
                 if !self.failing {
-                    eprintln!(
-                        "sink: warning: {}: {e} (fixes are still published; records are lost until it is writable)",
+                    tracing::warn!(
+                        stage = "sink",
+                        "{}: {e} (fixes are still published; records are lost until it is writable)",
                         self.path.display()
                     );
                     self.failing = true;
@@ -298,13 +299,7 @@ impl Reorder {
 /// Runs the sink until shutdown, then writes the final outputs.
 pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
     let qs = crate::source::source_set(&ctx.cfg)?;
-    let sub = pose_service(&ctx.node, &ctx.names.poses, &ctx.attrs)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| IpcError {
-            what: "pose subscriber".into(),
-            msg: format!("{e:?}"),
-        })?;
+    let sub = PoseIn::open(&ctx.node, &ctx.names.poses, &ctx.attrs)?;
     let listener = event_service(&ctx.node, &ServiceNames::event_of(&ctx.names.poses))?
         .listener_builder()
         .create()
@@ -338,11 +333,7 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
             break;
         }
         ctx.beat()?;
-        while let Some(p) = sub.receive().map_err(|e| IpcError {
-            what: "receive pose".into(),
-            msg: format!("{e:?}"),
-        })? {
-            let mut m = *p;
+        while let Some(mut m) = sub.receive()? {
             m.header.stage_start_ns[Stage::Sink as usize] = now_ns();
             m.header.stage_end_ns[Stage::Sink as usize] = now_ns();
             if let std::collections::btree_map::Entry::Vacant(v) = got.entry(m.header.sequence) {
@@ -361,14 +352,16 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
         fixes.send(m)?;
     }
     if order.late > 0 {
-        eprintln!(
-            "sink: {} fixes arrived after a later one had been published (published late)",
+        tracing::warn!(
+            stage = "sink",
+            "{} fixes arrived after a later one had been published (published late)",
             order.late
         );
     }
     if records.lost > 0 {
-        eprintln!(
-            "sink: {} poses could not be recorded on disk (they were published)",
+        tracing::warn!(
+            stage = "sink",
+            "{} poses could not be recorded on disk (they were published)",
             records.lost
         );
     }

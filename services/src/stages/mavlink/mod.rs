@@ -1,0 +1,374 @@
+//! Stage "mavlink": the bridge to an ArduPilot or PX4 flight controller. It follows the sink's
+//! `fixes`, checks each fix against the autopilot's attitude and barometric altitude, fuses it in
+//! the filter between fixes (`geoloc_core::filter`) at its capture time, and sends the filtered
+//! state at a fixed rate as GPS_INPUT, VISION_POSITION_ESTIMATE, ODOMETRY or
+//! GLOBAL_VISION_POSITION_ESTIMATE (rust-mavlink, MAVLink 2), with HEARTBEAT at 1 Hz. It reads
+//! ATTITUDE, ALTITUDE, GLOBAL_POSITION_INT and SYSTEM_TIME from the autopilot and republishes them
+//! on the `autopilot` service. The link is (re)connected by its own thread: a dropped or hostile
+//! link never stops or blocks the stage.
+//!
+//! Outputs in the pipeline's `out` folder: `filtered.csv` (every fix with the filter's decision and
+//! its state at the fix's capture time; every outgoing message with its state and the newest frame
+//! in it), `mavlink.csv` (per frame: capture, fix arrival and first message that carries it, for
+//! `geoloc profile`) and, on shutdown, `mavlink_summary.json` (counters; raw and filtered errors
+//! against the source's truth when it has one).
+//!
+//! Files: `messages.rs` (what is sent), `link.rs` (the connection and its thread), `trace.rs`
+//! (what is recorded); this file is the stage's loop.
+
+mod link;
+mod messages;
+mod trace;
+
+use std::collections::VecDeque;
+use std::io::Write;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use geoloc_core::filter::{FilterConfig, FixFilter, Measurement};
+use geoloc_core::geodesy::EnuFrame;
+use geoloc_ipc_types::{AutopilotMsg, PoseMsg, ServiceNames};
+use mavlink::dialects::common::MavMessage;
+use mavlink::MavHeader;
+
+use crate::ipc::{event_service, now_ns, FixedOut, IpcError};
+use crate::runtime::{Ctx, FixedIn, StageError};
+
+use link::*;
+use messages::*;
+pub use messages::{
+    body_attitude, camera_tilt_roll, camera_to_body, fix_axis, fused_message, gps_week_ms,
+    origin_message, predicted_axis, MessageContext, ATTITUDE_MAX_AGE_NS,
+};
+pub use trace::FILTERED_HEADER;
+use trace::*;
+
+/// Most frames waiting for their first message (more only while the link is down).
+const PENDING: usize = 64;
+
+/// Counters of the checks before the filter.
+#[derive(Debug, Default, Clone, Copy, serde::Serialize)]
+pub(super) struct CheckStats {
+    pub(super) fixes: u64,
+    pub(super) not_ok: u64,
+    pub(super) attitude_refused: u64,
+    pub(super) attitude_checked: u64,
+    pub(super) baro_refused: u64,
+    pub(super) baro_checked: u64,
+}
+
+pub(super) fn median(v: &VecDeque<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    let mut s: Vec<f64> = v.iter().copied().collect();
+    s.sort_by(f64::total_cmp);
+    Some(s[s.len() / 2])
+}
+
+pub(super) fn io(e: impl std::fmt::Display) -> StageError {
+    StageError::Io(e.to_string())
+}
+
+/// Runs the bridge until shutdown.
+pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
+    let Some(mcfg) = ctx.cfg.mavlink.clone() else {
+        return Err(StageError::Config(
+            "the mavlink stage needs a [mavlink] section".into(),
+        ));
+    };
+    let frame = EnuFrame::new(ctx.db.manifest.origin);
+    let fcfg = FilterConfig {
+        accel_sigma_mps2: mcfg.accel_sigma_mps2,
+        vertical_accel_sigma_mps2: mcfg.vertical_accel_sigma_mps2,
+        gate_chi2: mcfg.gate_chi2,
+        max_accel_mps2: mcfg.max_accel_mps2,
+        history_s: mcfg.history_s,
+        fix_sigma_floor_m: mcfg.fix_sigma_floor_m,
+        // The fixes' covariance already holds the map's errors (core's error model); this is only
+        // an integrator's extra term.
+        map_sigma_m: mcfg.map_sigma_m.unwrap_or(0.0),
+        ..FilterConfig::default()
+    };
+    let mut filter = FixFilter::new(fcfg);
+    let mount = camera_to_body(mcfg.camera_pitch_deg, mcfg.camera_yaw_deg);
+    let fixes: FixedIn<PoseMsg> = FixedIn::open(&ctx.node, &ctx.names.fixes, &ctx.attrs)?;
+    let wake = event_service(&ctx.node, &ServiceNames::event_of(&ctx.names.fixes))?
+        .listener_builder()
+        .create()
+        .map_err(|e| IpcError {
+            what: "fixes listener".into(),
+            msg: format!("{e:?}"),
+        })?;
+    let autopilot_out: FixedOut<AutopilotMsg> =
+        FixedOut::open(&ctx.node, &ctx.names.autopilot, &ctx.attrs)?;
+    let out = ctx.out_dir();
+    std::fs::create_dir_all(&out).map_err(io)?;
+    // Appended to after a restart (the launcher removes it for a fresh run).
+    let filtered_path = out.join("filtered.csv");
+    let fresh = !filtered_path.exists();
+    let mut filtered = std::io::BufWriter::new(
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&filtered_path)
+            .map_err(io)?,
+    );
+    if fresh {
+        writeln!(filtered, "{FILTERED_HEADER}").map_err(io)?;
+    }
+
+    let (outbox, outbox_rx) = std::sync::mpsc::sync_channel(OUTBOX);
+    let link = Arc::new(Link {
+        conn: Mutex::new(None),
+        shared: Mutex::new(Shared::default()),
+        stop: AtomicBool::new(false),
+        outbox,
+        sent: AtomicU64::new(0),
+        send_errors: AtomicU64::new(0),
+        not_sent: AtomicU64::new(0),
+    });
+    let header = MavHeader {
+        system_id: u32::from(mcfg.system_id),
+        component_id: mcfg.component_id,
+        sequence: 0,
+    };
+    let link_thread = {
+        let (l, ep) = (link.clone(), mcfg.endpoint.clone());
+        std::thread::Builder::new()
+            .name("mavlink-link".into())
+            .spawn(move || run_link(l, ep, header, outbox_rx))
+            .map_err(io)?
+    };
+    // Our monotonic clock -> UNIX time (system clock, replaced by the autopilot's SYSTEM_TIME).
+    let sys_offset_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i128)
+        .unwrap_or(0)
+        - now_ns() as i128;
+    let period = Duration::from_secs_f64(1.0 / mcfg.rate_hz);
+    let mut next_out = Instant::now();
+    let mut next_beat = Instant::now();
+    let mut next_origin = Instant::now();
+    let local_mode = mcfg.output != "gps_input";
+    let mut attitude: Option<(f64, f64, f64)> = None;
+    let mut baro_offsets: VecDeque<f64> = VecDeque::new();
+    let mut checks = CheckStats::default();
+    // Bounded state only: the frames waiting for their first message, the newest frames' image
+    // indices, running sums for the evaluation and the output statistics.
+    let mut pending: VecDeque<Trace> = VecDeque::new();
+    let mut recent: VecDeque<(u64, u32)> = VecDeque::new();
+    let mut traces = TraceFile::open(&out.join("mavlink.csv"))?;
+    let mut eval = Evaluation::new(crate::source::source_set(&ctx.cfg).ok());
+    let mut outputs = OutputStats::default();
+    loop {
+        if crate::ipc::stop_requested(&ctx.node, Duration::ZERO) {
+            break;
+        }
+        // (A zero timeout would block: wait at least 1 ms.)
+        let wait = next_out
+            .saturating_duration_since(Instant::now())
+            .max(Duration::from_millis(1));
+        // A wait cut short by a signal (EINTR) is a spurious wake-up; the loop's top ends on a
+        // termination request.
+        let _ = wake.timed_wait(|_| {}, wait);
+        ctx.beat()?;
+        let (ap, unix_offset_ns, boot_offset) = {
+            let s = link.shared.lock().map_err(|_| io("link state poisoned"))?;
+            let mut m = s.msg;
+            m.link_up = u32::from(s.last_heartbeat.is_some_and(|t| t.elapsed() < LINK_TIMEOUT));
+            let unix = (m.time_unix_us > 0)
+                .then(|| m.time_unix_us as i128 * 1000 - m.system_time_ns as i128);
+            let boot = (m.system_time_ns > 0)
+                .then(|| m.time_boot_ms as i128 * 1_000_000 - m.system_time_ns as i128);
+            (m, unix.unwrap_or(sys_offset_ns), boot)
+        };
+        while let Some(p) = fixes.receive()? {
+            let received = now_ns();
+            checks.fixes += 1;
+            let h = p.header;
+            if p.ok != 1 {
+                checks.not_ok += 1;
+                continue;
+            }
+            let mut refused: Option<&str> = None;
+            // Attitude check against the autopilot's attitude nearest the capture time.
+            if mcfg.attitude_check_deg > 0.0 {
+                let near = link.shared.lock().ok().and_then(|s| {
+                    s.attitudes
+                        .iter()
+                        .min_by_key(|a| a.0.abs_diff(h.capture_ns))
+                        .copied()
+                });
+                if let Some((_, r, pi, y)) =
+                    near.filter(|a| a.0.abs_diff(h.capture_ns) <= ATTITUDE_MAX_AGE_NS)
+                {
+                    checks.attitude_checked += 1;
+                    let angle = predicted_axis(r, pi, y, &mount)
+                        .angle(&fix_axis(p.quaternion))
+                        .to_degrees();
+                    if angle > mcfg.attitude_check_deg {
+                        checks.attitude_refused += 1;
+                        refused = Some("attitude_mismatch");
+                    }
+                }
+            }
+            // Barometric check: the fix's altitude minus the baro's, against the usual offset.
+            let baro_fresh =
+                ap.altitude_ns > 0 && h.capture_ns.abs_diff(ap.altitude_ns) < 1_000_000_000;
+            let offset = p.alt_m - ap.altitude_amsl_m;
+            if refused.is_none() && mcfg.baro_check_m > 0.0 && baro_fresh {
+                if let Some(med) = median(&baro_offsets).filter(|_| baro_offsets.len() >= 3) {
+                    checks.baro_checked += 1;
+                    if (offset - med).abs() > mcfg.baro_check_m {
+                        checks.baro_refused += 1;
+                        refused = Some("baro_mismatch");
+                    }
+                }
+            }
+            let m = Measurement {
+                t_ns: h.capture_ns,
+                sequence: h.sequence,
+                position: p.enu,
+                sigma_h_m: p.sigma_h_m,
+                sigma_v_m: p.sigma_v_m,
+            };
+            let fused = match refused {
+                None => Some(filter.fuse(m)),
+                Some(_) => None,
+            };
+            let accepted = fused.is_some_and(|o| o.is_accepted());
+            let (outcome, d2) = match fused {
+                Some(o) => (o.name(), o.d2().unwrap_or(f64::NAN)),
+                None => (refused.unwrap_or("refused"), f64::NAN),
+            };
+            if accepted && baro_fresh {
+                if baro_offsets.len() >= BARO_OFFSETS {
+                    baro_offsets.pop_front();
+                }
+                baro_offsets.push_back(offset);
+            }
+            if accepted {
+                let b = body_attitude(p.quaternion, &mount);
+                attitude = Some(b);
+                if pending.len() >= PENDING {
+                    if let Some(old) = pending.pop_front() {
+                        traces.write(&old)?; // never carried (no link)
+                    }
+                }
+                pending.push_back(Trace {
+                    sequence: h.sequence,
+                    image_index: h.image_index,
+                    capture_ns: h.capture_ns,
+                    received_ns: received,
+                    first_out_ns: 0,
+                });
+                if recent.len() >= PENDING {
+                    recent.pop_front();
+                }
+                recent.push_back((h.sequence, h.image_index));
+            }
+            let st = filter.state_at(h.capture_ns);
+            if let Some(s) = &st {
+                eval.add(&frame, h.image_index, p.enu, s, accepted);
+            }
+            write_row(
+                &mut filtered,
+                &frame,
+                "fix",
+                h.sequence,
+                h.image_index,
+                h.capture_ns,
+                outcome,
+                d2,
+                Some((p.enu, p.sigma_h_m)),
+                st.as_ref(),
+                0,
+            )?;
+        }
+        let now = Instant::now();
+        if now >= next_beat {
+            link.send(heartbeat());
+            next_beat = now + Duration::from_secs(1);
+        }
+        if now < next_out {
+            continue;
+        }
+        next_out += period;
+        if next_out < now {
+            next_out = now + period; // fell behind (a stall): no burst of catch-up messages
+        }
+        let t = now_ns();
+        let unix_us = ((t as i128 + unix_offset_ns) / 1000).max(0) as u64;
+        let local_us = boot_offset
+            .map(|b| ((t as i128 + b) / 1000).max(0) as u64)
+            .unwrap_or(t / 1000);
+        if local_mode && now >= next_origin && filter.is_initialised() {
+            link.send(origin_message(
+                mcfg.target_system,
+                ctx.db.manifest.origin,
+                unix_us,
+            ));
+            next_origin = now + Duration::from_secs_f64(mcfg.origin_interval_s);
+        }
+        let mut snapshot = ap;
+        snapshot.stamp_ns = t;
+        autopilot_out.send(snapshot)?;
+        let Some(s) = filter.predict(t) else {
+            continue;
+        };
+        let mctx = MessageContext {
+            unix_us,
+            local_us,
+            attitude,
+            resets: (filter.stats.resets % 256) as u8,
+        };
+        let Some(msg) = fused_message(&mcfg, &frame, &s, &mctx) else {
+            continue;
+        };
+        let msg_time = match &msg {
+            MavMessage::GPS_INPUT(g) => g.time_usec,
+            _ => local_us,
+        };
+        if link.send(msg) {
+            for mut tr in pending.drain(..) {
+                tr.first_out_ns = t;
+                traces.write(&tr)?;
+            }
+            outputs.add(t);
+        }
+        write_row(
+            &mut filtered,
+            &frame,
+            "out",
+            s.last_sequence,
+            recent
+                .iter()
+                .find(|r| r.0 == s.last_sequence)
+                .map(|r| r.1)
+                .unwrap_or(0),
+            t,
+            "sent",
+            f64::NAN,
+            None,
+            Some(&s),
+            msg_time,
+        )?;
+    }
+    link.stop.store(true, Ordering::Relaxed);
+    filtered.flush().map_err(io)?;
+    for tr in pending.drain(..) {
+        traces.write(&tr)?;
+    }
+    traces.flush()?;
+    let summary = summarize(&filter, &checks, &link, &eval, &outputs);
+    std::fs::write(
+        out.join("mavlink_summary.json"),
+        serde_json::to_string_pretty(&summary).map_err(io)?,
+    )
+    .map_err(io)?;
+    // The link thread may be blocked in a connect or accept; it ends with the process.
+    drop(link_thread);
+    Ok(())
+}
