@@ -215,7 +215,7 @@ fn query_set_with_bad_images_gets_per_image_statuses() {
     assert_eq!(
         lines.next(),
         Some(
-            "image,status,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg,inliers,candidate,latency_ms"
+            "image,status,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg,inliers,candidate,latency_ms,sigma_h_m,sigma_v_m"
         )
     );
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
@@ -247,7 +247,7 @@ fn query_set_with_bad_images_gets_per_image_statuses() {
         status("d_dangling.png")
     );
     for r in &rows {
-        assert_eq!(r.len(), 11, "{r:?}");
+        assert_eq!(r.len(), 13, "{r:?}");
     }
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary"))

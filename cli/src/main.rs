@@ -166,8 +166,11 @@ enum Cmd {
     /// truth.csv summary.json, plus trajectory.png and altitude.png.
     ///
     /// A query set is a folder with camera.toml (width, height, fx, fy, cx, cy, optional k1 k2 p1 p2
-    /// k3), images/ (PNG or JPEG) and optionally truth.csv
-    /// (image,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg).
+    /// k3), images/ (PNG or JPEG), optionally truth.csv
+    /// (image,lat,lon,alt_m,heading_deg,tilt_deg,roll_deg) and optionally attitude.csv
+    /// (image,tilt_deg,roll_deg,sigma_deg: the camera's gravity direction from the IMU). poses.csv
+    /// carries each fix's 1-sigma sigma_h_m and sigma_v_m; with truth, summary.json reports how honest
+    /// they were (calibration) and reliability.png draws it.
     #[command(allow_negative_numbers = true)]
     Localize {
         #[arg(long)]

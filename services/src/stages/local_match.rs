@@ -34,6 +34,9 @@ impl LocalMatch {
     /// released unread), at most [`FEATURES_HELD`]: the oldest held goes first (a frame retrieve
     /// dropped or never sent, or a stray message, so never a frame still to come).
     fn hold(&mut self, ctx: &Env) -> Result<(), StageError> {
+        // The last frame's features are sent by now: release them first (the subscriber may
+        // borrow at most FEATURES_HELD + 1 samples at once).
+        self.current = None;
         while let Some(f) =
             self.features
                 .subscriber
