@@ -6,7 +6,8 @@
 #! ENCODE_REPLICAS=N, MODE=fast|realtime (realtime: capture at RATE_HZ, default 2), GEOLOC=path,
 #! QUERY_KEYPOINTS=N (keypoints per frame, both runs; default the database's), VIEW_KEYPOINTS=N
 #! (stored keypoints per view given to the matcher, both runs; default all), EARLY_ACCEPT=N (early
-#! exit at N inliers, both runs).
+#! exit at N inliers, both runs), KEEP=DIR (keep the pipeline's poses.csv and the single process's as
+#! DIR/pipeline-poses.csv and DIR/single-poses.csv, e.g. to compare two builds' poses).
 #! Prints frames/s of both, how close the pipeline comes to its slowest stage's own rate, and the
 #! capture-to-pose latency against the single process's per-frame latency.
 set -euo pipefail
@@ -72,4 +73,7 @@ print(f"pipeline throughput {thr:.2f} frames/s = {thr * single / 1000:.2f}x the 
 if e2e:
     print(f"capture-to-pose p50 {float(e2e.group(1)):.0f} ms = {float(e2e.group(1)) / single:.2f}x the single process's {single:.0f} ms per frame")
 PY
+if [ -n "${KEEP:-}" ]; then
+  mkdir -p "$KEEP" && cp "$work/pipe/poses.csv" "$KEEP/pipeline-poses.csv" && cp "$work/single/poses.csv" "$KEEP/single-poses.csv"
+fi
 rm -rf "$work"

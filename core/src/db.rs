@@ -129,7 +129,7 @@ pub struct Manifest {
     /// What the map may be wrong by (rasters' resolutions, declared co-registration and height
     /// error), for the fixes' error model; `None` in databases built before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub map_error: Option<crate::localize::MapError>,
+    pub map_error: Option<MapError>,
     /// A small picture of the map for plots (`overview.png`), with its ENU extent.
     #[serde(default)]
     pub overview: Option<OverviewInfo>,
@@ -148,6 +148,87 @@ pub struct Manifest {
     /// SHA-256 of the manifest serialised without this field.
     #[serde(default)]
     pub checksum: String,
+}
+
+/// What the map itself may be wrong by, as the database's builder knew it (stored in the manifest).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MapError {
+    /// Ground resolution of the orthophoto the views were rendered from (m).
+    pub ortho_resolution_m: f64,
+    /// Cell size of the surface model (m).
+    pub dsm_resolution_m: f64,
+    /// 1-sigma horizontal co-registration error per axis of the ortho against the surface model and
+    /// the world (m): declared in the area config (`[map] coregistration_sigma_m`), else
+    /// [`MapError::default_coregistration`].
+    pub coregistration_m: f64,
+    /// 1-sigma height error of the surface model (m): declared (`[map] dsm_sigma_m`), else the
+    /// surface model's cell size.
+    pub dsm_vertical_m: f64,
+    /// Whether either sigma above was declared by the integrator (true) or both defaulted.
+    #[serde(default)]
+    pub declared: bool,
+    /// What the integrator declared (the sigmas above are recomputed from these and the rasters'
+    /// resolutions when a database is opened, so the defaults follow the current rule).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub declared_coregistration_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub declared_dsm_sigma_m: Option<f64>,
+}
+
+impl MapError {
+    /// The map error of rasters of these resolutions with optional declared sigmas. Undeclared:
+    /// - co-registration per axis: twice the ortho's ground sample distance (the horizontal RMSE
+    ///   that orthoimagery accuracy classes such as ASPRS 2014's state as a multiple of the pixel,
+    ///   2 px for a standard product) and the surface model's quantisation (an edge is placed only
+    ///   within its cell: cell / sqrt(12)), in quadrature;
+    /// - the surface model's height error: its cell size (a height model holds no relief finer than
+    ///   its cells, and its vertical accuracy is rarely better than that).
+    ///
+    /// Both are conventions about the rasters, true of any site; an integrator who knows the map's
+    /// accuracy (check points, the producer's report) declares it.
+    pub fn new(ortho_m: f64, dsm_m: f64, coreg: Option<f64>, dsm_sigma: Option<f64>) -> Self {
+        Self {
+            ortho_resolution_m: ortho_m,
+            dsm_resolution_m: dsm_m,
+            coregistration_m: coreg.unwrap_or_else(|| Self::default_coregistration(ortho_m, dsm_m)),
+            dsm_vertical_m: dsm_sigma.unwrap_or(dsm_m),
+            declared: coreg.is_some() || dsm_sigma.is_some(),
+            declared_coregistration_m: coreg,
+            declared_dsm_sigma_m: dsm_sigma,
+        }
+    }
+
+    /// The undeclared co-registration (m, per axis): 2 ortho pixels and the surface model's
+    /// quantisation in quadrature.
+    pub fn default_coregistration(ortho_m: f64, dsm_m: f64) -> f64 {
+        ((2.0 * ortho_m).powi(2) + dsm_m * dsm_m / 12.0).sqrt()
+    }
+
+    /// The database's map error; databases built before it was stored fall back to their ortho's
+    /// resolution for both rasters (1 m when not even that is known).
+    pub fn of(manifest: &Manifest) -> Self {
+        match manifest.map_error {
+            Some(m) => Self::new(
+                m.ortho_resolution_m,
+                m.dsm_resolution_m,
+                m.declared_coregistration_m,
+                m.declared_dsm_sigma_m,
+            ),
+            None => {
+                let r = manifest
+                    .map_resolution_m
+                    .filter(|r| *r > 0.0)
+                    .unwrap_or(1.0);
+                Self::new(r, r, None, None)
+            }
+        }
+    }
+
+    /// Per-axis horizontal sigma of the whole map's placement (m).
+    pub fn horizontal_m(&self) -> f64 {
+        self.coregistration_m
+    }
 }
 
 /// Database hygiene: a view is a retrieval candidate only if it sees enough map and has enough

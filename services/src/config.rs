@@ -1,5 +1,6 @@
 //! The pipeline config (`PIPELINE.toml`), shared by the stages and the launcher. Unknown keys are
-//! errors; relative paths are relative to the config file; every default is here.
+//! errors; relative paths are relative to the config file; every default is here. (Over 500 lines:
+//! each section's keys, defaults, validation and tests are kept together in one place.)
 
 use std::path::{Path, PathBuf};
 

@@ -1,5 +1,7 @@
 //! iceoryx2 plumbing shared by every stage and the launcher: the node, services with their QoS and
-//! connect-time attributes, publishers that notify, subscribers that wait on events.
+//! connect-time attributes, publishers that notify, subscribers that wait on events. (Just over 500
+//! lines: the service QoS, the clean-up of dead nodes and the leftover report share iceoryx2's
+//! configuration and belong together.)
 
 use std::time::Duration;
 

@@ -15,12 +15,13 @@ mod pnp;
 mod retrieve;
 pub mod uncertainty;
 
+pub use crate::db::MapError;
 pub use capture::*;
 pub use global_encode::*;
 pub use local_match::*;
 pub use pnp::*;
 pub use retrieve::*;
-pub use uncertainty::{AttitudePrior, ErrorTerms, MapError, MapErrorOverride};
+pub use uncertainty::{AttitudePrior, ErrorTerms, MapErrorOverride};
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

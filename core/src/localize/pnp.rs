@@ -9,13 +9,13 @@ use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
 
 use crate::camera::{Camera, Pose};
-use crate::db::Database;
+use crate::db::{Database, MapError};
 use crate::geodesy::EnuFrame;
 use crate::Error;
 
 use super::uncertainty::{
     centre_of, design_effect, hypothesis_weights, map_cov, other_minima, residuals, robust_cost,
-    rot_from_rvec, sigma_h, split_cov, AttitudePrior, ErrorTerms, Linearisation, MapError, Minimum,
+    rot_from_rvec, sigma_h, split_cov, AttitudePrior, ErrorTerms, Linearisation, Minimum,
 };
 use super::{
     k_mat, Acceptance, CandidateResult, Correspondences, Fix, LocalizerConfig, StageTimes,
