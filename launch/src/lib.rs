@@ -149,7 +149,9 @@ pub fn launch(
     geoloc_core::db::Database::open(&cfg.resolve(&cfg.pipeline.db))
         .map_err(|e| LaunchError::Config(e.to_string()))?;
     geoloc_services::source::source_set(&cfg).map_err(|e| LaunchError::Config(e.to_string()))?;
-    if cfg.pipeline.source_kind == "video" && !cfg.resolve(&cfg.pipeline.source).is_file() {
+    if cfg.pipeline.source_kind == geoloc_services::config::SourceKind::Video
+        && !cfg.resolve(&cfg.pipeline.source).is_file()
+    {
         return Err(LaunchError::Config(format!(
             "video {} does not exist",
             cfg.resolve(&cfg.pipeline.source).display()

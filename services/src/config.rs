@@ -29,8 +29,8 @@ pub struct PipelineSection {
     /// or a V4L2 device (`/dev/video0` or an index), per `source_kind`.
     pub source: PathBuf,
     /// `dir` (default), `video` or `v4l2`.
-    #[serde(default = "default_source_kind")]
-    pub source_kind: String,
+    #[serde(default)]
+    pub source_kind: SourceKind,
     /// Calibration (a camera.toml) for `video` and `v4l2` sources.
     pub camera: Option<PathBuf>,
     /// Stop after this many frames.
@@ -41,8 +41,8 @@ pub struct PipelineSection {
     pub repeat: bool,
     /// `fast`: as fast as the pipeline goes, at most `max_in_flight` frames in the pipeline, none
     /// dropped; `realtime`: frames at `rate_hz`, a stage that falls behind drops the oldest.
-    #[serde(default = "default_mode")]
-    pub mode: String,
+    #[serde(default)]
+    pub mode: Mode,
     #[serde(default = "default_rate")]
     pub rate_hz: f64,
     #[serde(default = "default_in_flight")]
@@ -91,8 +91,8 @@ pub struct PipelineSection {
     #[serde(default = "default_reorder_ms")]
     pub reorder_ms: u64,
     /// Wake-ups: `event` (block on iceoryx2 events) or `poll` (busy polling, lowest latency).
-    #[serde(default = "default_wakeup")]
-    pub wakeup: String,
+    #[serde(default)]
+    pub wakeup: Wakeup,
 }
 
 fn default_acceptance() -> String {
@@ -111,11 +111,45 @@ fn default_rerank() -> usize {
     geoloc_core::localize::LocalizerConfig::default().rerank_pool
 }
 
-fn default_source_kind() -> String {
-    "dir".into()
+/// Where the frames come from: a folder of images (`dir`), a video file (`video`) or a V4L2
+/// device (`v4l2`). A closed choice: anything else is refused when the config is read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SourceKind {
+    #[default]
+    Dir,
+    Video,
+    V4l2,
 }
-fn default_mode() -> String {
-    "fast".into()
+
+impl SourceKind {
+    /// The config's spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Dir => "dir",
+            Self::Video => "video",
+            Self::V4l2 => "v4l2",
+        }
+    }
+}
+
+/// How frames flow: `fast` (as fast as the pipeline goes, at most `max_in_flight` frames in the
+/// pipeline, none dropped) or `realtime` (frames at `rate_hz`, the newest wins).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    #[default]
+    Fast,
+    Realtime,
+}
+
+/// How a stage waits for input: `event` (blocks on iceoryx2 events) or `poll` (busy polling).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Wakeup {
+    #[default]
+    Event,
+    Poll,
 }
 fn default_rate() -> f64 {
     2.0
@@ -131,9 +165,6 @@ fn default_instance() -> String {
 }
 fn default_top_n() -> usize {
     3
-}
-fn default_wakeup() -> String {
-    "event".into()
 }
 
 /// When the launcher restarts a stage.
@@ -476,18 +507,6 @@ impl PipelineConfig {
         let mut c: PipelineConfig = toml::from_str(text).map_err(|e| e.to_string())?;
         c.base_dir = base.to_path_buf();
         let p = &c.pipeline;
-        if p.mode != "fast" && p.mode != "realtime" {
-            return Err(format!(
-                "[pipeline] mode must be fast or realtime, not '{}'",
-                p.mode
-            ));
-        }
-        if !matches!(p.source_kind.as_str(), "dir" | "video" | "v4l2") {
-            return Err(format!(
-                "[pipeline] source_kind must be dir, video or v4l2, not '{}'",
-                p.source_kind
-            ));
-        }
         if p.acceptance != "geometric" && p.acceptance != "published" {
             return Err(format!(
                 "[pipeline] acceptance must be geometric or published, not '{}'",
@@ -500,19 +519,13 @@ impl PipelineConfig {
                 p.retrieval
             ));
         }
-        if p.wakeup != "event" && p.wakeup != "poll" {
-            return Err(format!(
-                "[pipeline] wakeup must be event or poll, not '{}'",
-                p.wakeup
-            ));
-        }
         if !(p.rate_hz > 0.0 && p.rate_hz <= 1000.0) {
             return Err("[pipeline] rate_hz must be in (0, 1000]".into());
         }
-        if p.repeat && p.source_kind != "dir" {
+        if p.repeat && p.source_kind != SourceKind::Dir {
             return Err(format!(
                 "[pipeline] repeat = true needs source_kind = \"dir\" (a {} source cannot be replayed)",
-                p.source_kind
+                p.source_kind.name()
             ));
         }
         if p.max_in_flight == 0 || p.max_in_flight > geoloc_ipc_types::BUFFER {

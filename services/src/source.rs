@@ -10,7 +10,7 @@ use opencv::core::Mat;
 use opencv::prelude::*;
 use opencv::videoio::{VideoCapture, CAP_ANY, CAP_PROP_FRAME_COUNT, CAP_V4L2};
 
-use crate::config::PipelineConfig;
+use crate::config::{PipelineConfig, SourceKind};
 use crate::runtime::StageError;
 
 /// An open source of frames.
@@ -26,12 +26,13 @@ pub enum Source {
 /// The camera calibration of the configured source.
 pub fn source_camera(cfg: &PipelineConfig) -> Result<QueryCamera, StageError> {
     let p = &cfg.pipeline;
-    let path = match (p.source_kind.as_str(), &p.camera) {
-        ("dir", None) => cfg.resolve(&p.source).join("camera.toml"),
+    let path = match (p.source_kind, &p.camera) {
+        (SourceKind::Dir, None) => cfg.resolve(&p.source).join("camera.toml"),
         (_, Some(c)) => cfg.resolve(c),
         (kind, None) => {
             return Err(StageError::Config(format!(
-                "[pipeline] source_kind = \"{kind}\" needs `camera` (a camera.toml)"
+                "[pipeline] source_kind = \"{}\" needs `camera` (a camera.toml)",
+                kind.name()
             )))
         }
     };
@@ -45,7 +46,7 @@ pub fn source_camera(cfg: &PipelineConfig) -> Result<QueryCamera, StageError> {
 /// The query set of the source: the folder itself, or (streams) a set with no images and no truth
 /// whose frames are named `frame_NNNNNN` by the sink.
 pub fn source_set(cfg: &PipelineConfig) -> Result<QuerySet, StageError> {
-    if cfg.pipeline.source_kind == "dir" {
+    if cfg.pipeline.source_kind == SourceKind::Dir {
         let mut qs = QuerySet::open(&cfg.resolve(&cfg.pipeline.source))?;
         if let Some(m) = cfg.pipeline.max_frames {
             qs.images.truncate(m);
@@ -70,10 +71,10 @@ impl Source {
     /// Opens the configured source.
     pub fn open(cfg: &PipelineConfig) -> Result<Self, StageError> {
         let p = &cfg.pipeline;
-        match p.source_kind.as_str() {
-            "dir" => Ok(Source::Dir(source_set(cfg)?)),
+        match p.source_kind {
+            SourceKind::Dir => Ok(Source::Dir(source_set(cfg)?)),
             kind => {
-                let cap = if kind == "v4l2" {
+                let cap = if kind == SourceKind::V4l2 {
                     let dev = p.source.to_string_lossy().to_string();
                     match dev.parse::<i32>() {
                         Ok(i) => VideoCapture::new(i, CAP_V4L2),
@@ -88,11 +89,12 @@ impl Source {
                 .map_err(geoloc_core::Error::from)?;
                 if !cap.is_opened().map_err(geoloc_core::Error::from)? {
                     return Err(StageError::Config(format!(
-                        "cannot open the {kind} source {}",
+                        "cannot open the {} source {}",
+                        kind.name(),
                         p.source.display()
                     )));
                 }
-                let total = if kind == "video" {
+                let total = if kind == SourceKind::Video {
                     cap.get(CAP_PROP_FRAME_COUNT)
                         .ok()
                         .filter(|n| *n > 0.0)

@@ -116,7 +116,7 @@ impl Env {
 
     /// Real-time mode (latest frame wins) rather than fast mode (every frame, flow-controlled).
     pub fn realtime(&self) -> bool {
-        self.cfg.pipeline.mode == "realtime"
+        self.cfg.pipeline.mode == crate::config::Mode::Realtime
     }
 
     /// The pipeline's output folder.
@@ -179,7 +179,7 @@ impl Ctx {
                 what: "heartbeat notifier".into(),
                 msg: format!("{e:?}"),
             })?;
-        let poll = env.cfg.pipeline.wakeup == "poll";
+        let poll = env.cfg.pipeline.wakeup == crate::config::Wakeup::Poll;
         Ok(Self {
             env,
             node,
