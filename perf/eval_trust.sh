@@ -7,26 +7,7 @@
 # Prints one table row per run (correct <= 5 m, 5-10 m, false accepts > 10 m, rejected, RMSE, latency).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-W="${1:-/tmp/geoloc-eval}"
-SHARED="$(cd "${2:-../shared}" && pwd)"
-G="$PWD/target/release/geoloc"
-M="--models-dir $SHARED/models"
-mkdir -p "$W"
-[ -x "$G" ] || { echo "build first: cargo build --release" >&2; exit 2; }
-
-build() { # config db
-  [ -d "$2" ] || (cd perf/areas && "$G" build-db --config "$1" --out "$2" | tail -2)
-}
-build caliterra.toml "$W/cal.db"
-build caliterra-hard.toml "$W/calh.db"
-build autzen-10m.toml "$W/autzen10.db"
-build autzen-low.toml "$W/autzenlow.db"
-[ -d "$W/autzen-low-flight" ] || (cd perf/areas && "$G" simulate-flight --config autzen-low.toml --altitude 40 \
-  --altitude-swing 0.55 --tilt-min 33 --tilt-max 60 --frames 40 --seed 3 --out "$W/autzen-low-flight")
-[ -d "$W/outside-flight" ] || (cd perf/areas && "$G" simulate-flight --config autzen-outside.toml --off-nominal \
-  --frames 30 --seed 11 --out "$W/outside-flight")
-[ -d "$W/autzen-off" ] || (cd perf/areas && "$G" simulate-flight --config autzen-10m.toml --off-nominal \
-  --frames 48 --seed 7 --out "$W/autzen-off")
+. perf/eval_sets.sh "$@"
 
 run() { # name db queries args...
   local name=$1 db=$2 q=$3; shift 3
@@ -40,7 +21,6 @@ print(f"| {sys.argv[2]} | `{sys.argv[3] or 'default'}` | {s['correct_accepts']} 
       f"{s['retrieval']['recall_at'].get('3', 0)*100:.0f} % | {s['mean_latency_ms']:.0f} ms |")
 EOF
 }
-CQ="$SHARED/data/caliterra/queries"
 echo "| set | options | <= 5 m | 5-10 m | false > 10 m | rejected | frames | RMSE 3D | retrieval@3 | latency |"
 echo "|---|---|---|---|---|---|---|---|---|---|"
 for set in "caliterra:$W/cal.db:$CQ" "caliterra-hard:$W/calh.db:$CQ" \

@@ -7,32 +7,11 @@
 # databases and flights of perf/eval_trust.sh are built on the first run, plus an oblique Autzen flight)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-W="${1:-/tmp/geoloc-eval}"
-SHARED="$(cd "${2:-../shared}" && pwd)"
-G="$PWD/target/release/geoloc"
-M="--models-dir $SHARED/models"
-mkdir -p "$W"
-[ -x "$G" ] || { echo "build first: cargo build --release -p geoloc" >&2; exit 2; }
-
-build() { # config db
-  [ -d "$2" ] || (cd perf/areas && "$G" build-db --config "$1" --out "$2" | tail -2)
-}
-fly() { # config out args...
-  local c=$1 o=$2; shift 2
-  [ -d "$o" ] || (cd perf/areas && "$G" simulate-flight --config "$c" --out "$o" "$@" >/dev/null)
-}
-build caliterra.toml "$W/cal.db"
-build caliterra-hard.toml "$W/calh.db"
-build autzen-10m.toml "$W/autzen10.db"
-build autzen-low.toml "$W/autzenlow.db"
-fly autzen-10m.toml "$W/autzen-off" --off-nominal --frames 48 --seed 7
-fly autzen-outside.toml "$W/outside-flight" --off-nominal --frames 30 --seed 11
-fly autzen-low.toml "$W/autzen-low-flight" --altitude 40 --altitude-swing 0.55 --tilt-min 33 --tilt-max 60 --frames 40 --seed 3
+. perf/eval_sets.sh "$@"
 fly autzen-10m.toml "$W/autzen-oblique" --altitude 70 --altitude-swing 0.3 --tilt-min 40 --tilt-max 55 --frames 40 --seed 21
 
 # The real photos' attitude prior: their truth tilt and roll plus 1 deg of Gaussian noise (what an IMU
 # and a calibrated mount report), seeded.
-CQ="$SHARED/data/caliterra/queries"
 python3 - "$CQ/truth.csv" "$W/caliterra-attitude.csv" <<'EOF'
 import csv, random, sys
 random.seed(1)

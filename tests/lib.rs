@@ -221,3 +221,26 @@ pub fn run_ok(args: &[&str]) -> String {
 pub fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
 }
+
+/// Localizes a query set and returns summary.json.
+pub fn localize_summary(
+    db: &Path,
+    queries: &Path,
+    out: &Path,
+    extra: &[&str],
+) -> serde_json::Value {
+    let mut args = vec![
+        "localize",
+        "--db",
+        s(db),
+        "--queries",
+        s(queries),
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    let stdout = run_ok(&args);
+    eprintln!("{stdout}");
+    serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary"))
+        .expect("json")
+}

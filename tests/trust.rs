@@ -84,24 +84,6 @@ fn views_that_see_no_map_are_left_out_of_retrieval() {
     assert_eq!(v["excluded_views"].as_u64(), Some(excluded.len() as u64));
 }
 
-/// Localizes a query set and returns summary.json.
-fn localize_summary(db: &Path, queries: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
-    let mut args = vec![
-        "localize",
-        "--db",
-        s(db),
-        "--queries",
-        s(queries),
-        "--out",
-        s(out),
-    ];
-    args.extend_from_slice(extra);
-    let stdout = run_ok(&args);
-    eprintln!("{stdout}");
-    serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary"))
-        .expect("json")
-}
-
 fn count(v: &serde_json::Value, k: &str) -> u64 {
     v[k].as_u64()
         .unwrap_or_else(|| panic!("summary lacks {k}: {v}"))

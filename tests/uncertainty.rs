@@ -66,22 +66,11 @@ fn errors_and_sigmas(db: &Path, out: &Path, queries: &Path) -> Vec<(f64, f64, f6
         .collect()
 }
 
+/// `localize_summary` at top-3 with `extra`.
 fn localize(db: &Path, queries: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
-    let mut args = vec![
-        "localize",
-        "--db",
-        s(db),
-        "--queries",
-        s(queries),
-        "--out",
-        s(out),
-        "--top-n",
-        "3",
-    ];
+    let mut args = vec!["--top-n", "3"];
     args.extend_from_slice(extra);
-    eprintln!("{}", run_ok(&args));
-    serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary"))
-        .expect("json")
+    localize_summary(db, queries, out, &args)
 }
 
 /// The ortho moved 3 m east against its surface model (a co-registration error), declared by the

@@ -965,30 +965,25 @@ fn plot_reliability(c: &Calibration, path: &Path) -> Result<(), Error> {
         Point::new(10, 22),
         black,
     )?;
-    put(
-        &mut m,
-        &format!(
-            "horizontal (blue): within 1/2/3 sigma {:.0}/{:.0}/{:.0}%, max {:.1} sigma",
-            c.within_sigma_h[0] * 100.0,
-            c.within_sigma_h[1] * 100.0,
-            c.within_sigma_h[2] * 100.0,
-            c.max_ratio_h
-        ),
-        Point::new(10, 40),
-        curves[0].0,
-    )?;
-    put(
-        &mut m,
-        &format!(
-            "vertical (orange): within 1/2/3 sigma {:.0}/{:.0}/{:.0}%, max {:.1} sigma",
-            c.within_sigma_v[0] * 100.0,
-            c.within_sigma_v[1] * 100.0,
-            c.within_sigma_v[2] * 100.0,
-            c.max_ratio_v
-        ),
-        Point::new(10, 56),
-        curves[1].0,
-    )?;
+    for (k, (name, within, max)) in [
+        ("horizontal (blue)", c.within_sigma_h, c.max_ratio_h),
+        ("vertical (orange)", c.within_sigma_v, c.max_ratio_v),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        put(
+            &mut m,
+            &format!(
+                "{name}: within 1/2/3 sigma {:.0}/{:.0}/{:.0}%, max {max:.1} sigma",
+                within[0] * 100.0,
+                within[1] * 100.0,
+                within[2] * 100.0
+            ),
+            Point::new(10, 40 + 16 * k as i32),
+            curves[k].0,
+        )?;
+    }
     put(
         &mut m,
         "claimed probability",

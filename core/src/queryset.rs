@@ -163,33 +163,13 @@ impl QuerySet {
 
 /// Reads `attitude.csv`.
 pub fn read_attitude(path: &Path) -> Result<BTreeMap<String, AttitudePrior>, Error> {
-    let text = std::fs::read_to_string(path).map_err(|e| qerr(path, e))?;
-    let mut lines = text.lines();
-    let header = lines.next().unwrap_or("").trim();
-    if header != ATTITUDE_HEADER {
-        return Err(qerr(
-            path,
-            format!("header must be '{ATTITUDE_HEADER}', found '{header}'"),
-        ));
-    }
     let mut out = BTreeMap::new();
-    for (n, line) in lines.enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let f: Vec<&str> = line.split(',').collect();
-        if f.len() != 4 {
-            return Err(qerr(path, format!("line {}: expected 4 fields", n + 2)));
-        }
-        let num = |s: &str| {
-            opt(s)
-                .and_then(|v| v.ok_or_else(|| "empty".to_string()))
-                .map_err(|e| qerr(path, format!("line {}: {e}", n + 2)))
-        };
+    for (line, f) in read_rows(path, ATTITUDE_HEADER)? {
+        let num = |s: &str| required(path, line, s);
         let a = AttitudePrior {
-            tilt_deg: num(f[1])?,
-            roll_deg: num(f[2])?,
-            sigma_deg: num(f[3])?,
+            tilt_deg: num(&f[1])?,
+            roll_deg: num(&f[2])?,
+            sigma_deg: num(&f[3])?,
         };
         if !(a.tilt_deg.abs() <= 90.0
             && a.roll_deg.abs() <= 180.0
@@ -199,8 +179,7 @@ pub fn read_attitude(path: &Path) -> Result<BTreeMap<String, AttitudePrior>, Err
             return Err(qerr(
                 path,
                 format!(
-                    "line {}: tilt must be in [-90, 90], roll in [-180, 180] and sigma in (0, 90] degrees",
-                    n + 2
+                    "line {line}: tilt must be in [-90, 90], roll in [-180, 180] and sigma in (0, 90] degrees"
                 ),
             ));
         }
@@ -278,39 +257,56 @@ fn opt(s: &str) -> Result<Option<f64>, String> {
     }
 }
 
-/// Reads `truth.csv`.
-pub fn read_truth(path: &Path) -> Result<BTreeMap<String, Truth>, Error> {
+/// The rows of a comma-separated file whose first line is `header`: (line number, fields), blank
+/// lines skipped; every row has as many fields as the header.
+fn read_rows(path: &Path, header: &str) -> Result<Vec<(usize, Vec<String>)>, Error> {
     let text = std::fs::read_to_string(path).map_err(|e| qerr(path, e))?;
     let mut lines = text.lines();
-    let header = lines.next().unwrap_or("").trim();
-    if header != TRUTH_HEADER {
+    let found = lines.next().unwrap_or("").trim();
+    if found != header {
         return Err(qerr(
             path,
-            format!("header must be '{TRUTH_HEADER}', found '{header}'"),
+            format!("header must be '{header}', found '{found}'"),
         ));
     }
-    let mut out = BTreeMap::new();
-    for (n, line) in lines.enumerate() {
-        if line.trim().is_empty() {
+    let fields = header.split(',').count();
+    let mut out = Vec::new();
+    for (n, l) in lines.enumerate() {
+        if l.trim().is_empty() {
             continue;
         }
-        let f: Vec<&str> = line.split(',').collect();
-        if f.len() != 7 {
-            return Err(qerr(path, format!("line {}: expected 7 fields", n + 2)));
+        let f: Vec<String> = l.split(',').map(String::from).collect();
+        if f.len() != fields {
+            return Err(qerr(
+                path,
+                format!("line {}: expected {fields} fields", n + 2),
+            ));
         }
-        let num = |s: &str| {
-            opt(s)
-                .and_then(|v| v.ok_or_else(|| "empty".to_string()))
-                .map_err(|e| qerr(path, format!("line {}: {e}", n + 2)))
-        };
-        let o = |s: &str| opt(s).map_err(|e| qerr(path, format!("line {}: {e}", n + 2)));
+        out.push((n + 2, f));
+    }
+    Ok(out)
+}
+
+/// A number that must be there, with the file and line in the error.
+fn required(path: &Path, line: usize, s: &str) -> Result<f64, Error> {
+    opt(s)
+        .and_then(|v| v.ok_or_else(|| "empty".to_string()))
+        .map_err(|e| qerr(path, format!("line {line}: {e}")))
+}
+
+/// Reads `truth.csv`.
+pub fn read_truth(path: &Path) -> Result<BTreeMap<String, Truth>, Error> {
+    let mut out = BTreeMap::new();
+    for (line, f) in read_rows(path, TRUTH_HEADER)? {
+        let num = |s: &str| required(path, line, s);
+        let o = |s: &str| opt(s).map_err(|e| qerr(path, format!("line {line}: {e}")));
         let t = Truth {
-            lat: num(f[1])?,
-            lon: num(f[2])?,
-            alt_m: num(f[3])?,
-            heading_deg: o(f[4])?,
-            tilt_deg: o(f[5])?,
-            roll_deg: o(f[6])?,
+            lat: num(&f[1])?,
+            lon: num(&f[2])?,
+            alt_m: num(&f[3])?,
+            heading_deg: o(&f[4])?,
+            tilt_deg: o(&f[5])?,
+            roll_deg: o(&f[6])?,
         };
         let angles = [t.heading_deg, t.tilt_deg, t.roll_deg];
         let valid = t.lat.is_finite()
@@ -323,8 +319,7 @@ pub fn read_truth(path: &Path) -> Result<BTreeMap<String, Truth>, Error> {
             return Err(qerr(
                 path,
                 format!(
-                    "line {}: lat must be in [-90, 90], lon in [-360, 360], and every value finite",
-                    n + 2
+                    "line {line}: lat must be in [-90, 90], lon in [-360, 360], and every value finite"
                 ),
             ));
         }

@@ -391,6 +391,24 @@ pub(crate) fn robust_cost(
     (cost, inl)
 }
 
+/// The correspondences `idx` as OpenCV's object and image points.
+fn cv_points(
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    idx: &[usize],
+) -> (Vector<Point3f>, Vector<Point2f>) {
+    let obj = idx
+        .iter()
+        .map(|&i| Point3f::new(pts3[i].x as f32, pts3[i].y as f32, pts3[i].z as f32))
+        .collect();
+    let img = idx
+        .iter()
+        .map(|&i| Point2f::new(pts2[i][0] as f32, pts2[i][1] as f32))
+        .collect();
+    (obj, img)
+}
+
+/// Levenberg-Marquardt refinement of `p` on the correspondences `idx`.
 fn refine_on(
     k: &Mat,
     pts3: &[Vector3<f64>],
@@ -398,14 +416,7 @@ fn refine_on(
     idx: &[usize],
     p: &Vector6<f64>,
 ) -> Result<Option<Vector6<f64>>, Error> {
-    let obj: Vector<Point3f> = idx
-        .iter()
-        .map(|&i| Point3f::new(pts3[i].x as f32, pts3[i].y as f32, pts3[i].z as f32))
-        .collect();
-    let img: Vector<Point2f> = idx
-        .iter()
-        .map(|&i| Point2f::new(pts2[i][0] as f32, pts2[i][1] as f32))
-        .collect();
+    let (obj, img) = cv_points(pts3, pts2, idx);
     refine_lm(k, &obj, &img, p)
 }
 
@@ -432,11 +443,13 @@ pub(crate) fn other_minima(
     if side.norm() > 0.1 {
         axes.push(side);
     }
+    // The solution's inliers as OpenCV points, once for every start.
+    let (obj, img) = cv_points(pts3, pts2, idx);
     let mut out: Vec<Minimum> = Vec::new();
     for axis in axes {
         for deg in [5.0f64, 12.0, 25.0, -5.0, -12.0, -25.0] {
             let start = rotated_about(p, &pivot, axis, deg.to_radians());
-            let Some(q) = refine_on(k, pts3, pts2, idx, &start)? else {
+            let Some(q) = refine_lm(k, &obj, &img, &start)? else {
                 continue;
             };
             let (mut cost, mut inl) = robust_cost(cam, &q, pts3, pts2, tau);
@@ -493,15 +506,7 @@ pub(crate) fn split_cov(
         }
         let mut halves = Vec::with_capacity(2);
         for half in [a, b] {
-            let obj: Vector<Point3f> = half
-                .iter()
-                .map(|&i| Point3f::new(pts3[i].x as f32, pts3[i].y as f32, pts3[i].z as f32))
-                .collect();
-            let img: Vector<Point2f> = half
-                .iter()
-                .map(|&i| Point2f::new(pts2[i][0] as f32, pts2[i][1] as f32))
-                .collect();
-            let Some(q) = refine_lm(k, &obj, &img, p)? else {
+            let Some(q) = refine_on(k, pts3, pts2, half, p)? else {
                 break;
             };
             let Some(l) = Linearisation::at(cam, &q, pts3, pts2, half) else {

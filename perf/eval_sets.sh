@@ -1,0 +1,25 @@
+#! The evaluation sets of perf/eval_trust.sh and perf/eval_uncertainty.sh, sourced by both: builds the
+#! Caliterra (easy and hard) and Autzen (10 m, low) databases and the simulated flights into $W once.
+# Sets W (work dir), SHARED, G (the release geoloc), M (models option); usage: . perf/eval_sets.sh [WORK_DIR] [SHARED_DIR]
+W="${1:-/tmp/geoloc-eval}"
+SHARED="$(cd "${2:-../shared}" && pwd)"
+G="$PWD/target/release/geoloc"
+M="--models-dir $SHARED/models"
+mkdir -p "$W"
+[ -x "$G" ] || { echo "build first: cargo build --release -p geoloc" >&2; exit 2; }
+
+build() { # config db
+  [ -d "$2" ] || (cd perf/areas && "$G" build-db --config "$1" --out "$2" | tail -2)
+}
+fly() { # config out args...
+  local c=$1 o=$2; shift 2
+  [ -d "$o" ] || (cd perf/areas && "$G" simulate-flight --config "$c" --out "$o" "$@" >/dev/null)
+}
+build caliterra.toml "$W/cal.db"
+build caliterra-hard.toml "$W/calh.db"
+build autzen-10m.toml "$W/autzen10.db"
+build autzen-low.toml "$W/autzenlow.db"
+fly autzen-low.toml "$W/autzen-low-flight" --altitude 40 --altitude-swing 0.55 --tilt-min 33 --tilt-max 60 --frames 40 --seed 3
+fly autzen-outside.toml "$W/outside-flight" --off-nominal --frames 30 --seed 11
+fly autzen-10m.toml "$W/autzen-off" --off-nominal --frames 48 --seed 7
+CQ="$SHARED/data/caliterra/queries"
