@@ -117,19 +117,9 @@ fn normal_half_width(p: f64) -> f64 {
     0.5 * (lo + hi)
 }
 
-/// The error function (Abramowitz and Stegun 7.1.26, |error| < 1.5e-7).
+/// The error function.
 fn erf(x: f64) -> f64 {
-    let t = 1.0 / (1.0 + 0.3275911 * x.abs());
-    let y = 1.0
-        - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t
-            + 0.254829592)
-            * t
-            * (-x * x).exp();
-    if x >= 0.0 {
-        y
-    } else {
-        -y
-    }
+    libm::erf(x)
 }
 
 /// Per accepted fix with truth: (horizontal error, sigma_h, vertical error, sigma_v).
