@@ -68,6 +68,7 @@ $extra
 [stages.sink]
 [stages.mavlink]
 [mavlink]
+autopilot = "ardupilot"
 endpoint = "udpout:127.0.0.1:$port"
 output = "gps_input"
 EOF

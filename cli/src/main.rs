@@ -1185,7 +1185,7 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) 
             let ep = serde_json::to_string(ep)?; // a quoted string TOML also reads
             cfg.push_str(&format!(
                 // The flight is simulated: whatever attitude or baro a peer sends is not its own.
-                "[stages.mavlink]\n\n[mavlink]\nendpoint = {ep}\noutput = \"gps_input\"\nattitude_check_deg = 0.0\nbaro_check_m = 0.0\n"
+                "[stages.mavlink]\n\n[mavlink]\nendpoint = {ep}\nautopilot = \"ardupilot\"\noutput = \"gps_input\"\nattitude_check_deg = 0.0\nbaro_check_m = 0.0\n"
             ));
         }
         let p = out.join("pipeline.toml");

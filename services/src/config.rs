@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
+pub use crate::stages::mavlink::profile::{Autopilot, Output};
 use geoloc_ipc_types::Stage;
 use serde::{Deserialize, Serialize};
 
@@ -305,11 +306,15 @@ pub struct MavlinkSection {
     /// `serial:/dev/ttyTHS0:921600`, `udpout:HOST:PORT`, `udpin:ADDR:PORT`, `tcpout:HOST:PORT` or
     /// `tcpin:ADDR:PORT` (rust-mavlink's address syntax).
     pub endpoint: String,
+    /// The flight controller's firmware, `ardupilot`, `px4` or `generic` (required): each sends
+    /// exactly the frames, fields and rates that autopilot's source accepts, and an output it would
+    /// drop is refused (`stages/mavlink/profile.rs` names the rules and their sources).
+    pub autopilot: Option<Autopilot>,
     /// What the autopilot receives: `gps_input` (ArduPilot, GPS1_TYPE = 14), `vision_position`
     /// (VISION_POSITION_ESTIMATE, ArduPilot or PX4 external navigation), `odometry` (ODOMETRY, PX4
-    /// or ArduPilot) or `global_vision` (GLOBAL_VISION_POSITION_ESTIMATE).
+    /// or ArduPilot) or `global_vision` (GLOBAL_VISION_POSITION_ESTIMATE, ArduPilot).
     #[serde(default = "default_output")]
-    pub output: String,
+    pub output: Output,
     /// Our MAVLink system id (the vehicle's, normally 1) and component id (197 = visual-inertial
     /// odometry).
     #[serde(default = "default_system")]
@@ -376,8 +381,8 @@ pub struct MavlinkSection {
     pub origin_interval_s: f64,
 }
 
-fn default_output() -> String {
-    "gps_input".into()
+fn default_output() -> Output {
+    Output::GpsInput
 }
 fn default_system() -> u8 {
     1
@@ -428,11 +433,12 @@ fn default_origin_interval() -> f64 {
     10.0
 }
 
-/// The output message kinds of `[mavlink] output`.
-pub const MAVLINK_OUTPUTS: [&str; 4] =
-    ["gps_input", "vision_position", "odometry", "global_vision"];
-
 impl MavlinkSection {
+    /// The autopilot (always set once the config is validated).
+    pub fn autopilot(&self) -> Autopilot {
+        self.autopilot.unwrap_or(Autopilot::Generic)
+    }
+
     fn validate(&self) -> Result<(), String> {
         let kinds = [
             "serial:",
@@ -447,13 +453,6 @@ impl MavlinkSection {
                 "[mavlink] endpoint '{}' must start with one of {}",
                 self.endpoint,
                 kinds.join(" ")
-            ));
-        }
-        if !MAVLINK_OUTPUTS.contains(&self.output.as_str()) {
-            return Err(format!(
-                "[mavlink] output must be one of {}, not '{}'",
-                MAVLINK_OUTPUTS.join(", "),
-                self.output
             ));
         }
         if !(5.0..=50.0).contains(&self.rate_hz) {
@@ -488,6 +487,14 @@ impl MavlinkSection {
         if !(0.0..=90.0).contains(&self.camera_pitch_deg) {
             return Err("[mavlink] camera_pitch_deg must be in 0..=90".into());
         }
+        let Some(autopilot) = self.autopilot else {
+            return Err(
+                "[mavlink] autopilot is required: \"ardupilot\", \"px4\" or \"generic\" (the frames, \
+                 fields and rates each accepts differ; see launch/README.md)"
+                    .into(),
+            );
+        };
+        autopilot.check(self.output, self.rate_hz)?;
         Ok(())
     }
 }
@@ -692,18 +699,28 @@ mod tests {
     fn mavlink_section_defaults_aliases_and_errors() {
         let c = PipelineConfig::from_str(BASE, Path::new("/tmp")).expect("no bridge");
         assert!(c.mavlink.is_none());
-        let m = with("endpoint = \"udp:127.0.0.1:14550\"")
+        let m = with("endpoint = \"udp:127.0.0.1:14550\"\nautopilot = \"ardupilot\"")
             .expect("defaults")
             .mavlink
             .expect("section");
         assert_eq!(m.endpoint, "udpout:127.0.0.1:14550");
-        assert_eq!(m.output, "gps_input");
+        assert_eq!(m.output, Output::GpsInput);
+        assert_eq!(m.autopilot(), Autopilot::Ardupilot);
         assert_eq!((m.system_id, m.component_id, m.rate_hz), (1, 197, 10.0));
         for (bad, why) in [
             ("endpoint = \"/dev/ttyTHS0\"", "must start with"),
+            ("endpoint = \"tcp:h:1\"", "autopilot is required"),
             (
-                "endpoint = \"serial:/dev/ttyTHS0:921600\"\noutput = \"gps\"",
-                "output must be",
+                "endpoint = \"tcp:h:1\"\nautopilot = \"px4\"\noutput = \"gps_input\"",
+                "mavlink_receiver.cpp",
+            ),
+            (
+                "endpoint = \"tcp:h:1\"\nautopilot = \"inav\"",
+                "unknown variant",
+            ),
+            (
+                "endpoint = \"serial:/dev/ttyTHS0:921600\"\nautopilot = \"ardupilot\"\noutput = \"gps\"",
+                "unknown variant",
             ),
             ("endpoint = \"tcp:h:1\"\nrate_hz = 2.0", "rate_hz"),
             ("endpoint = \"tcp:h:1\"\ngate_chi2 = -1.0", "gate_chi2"),

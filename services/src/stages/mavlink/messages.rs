@@ -10,6 +10,8 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::config::MavlinkSection;
 
+use super::profile::Output;
+
 /// Seconds from the UNIX epoch to the GPS epoch (1980-01-06).
 pub(super) const GPS_EPOCH_UNIX_S: u64 = 315_964_800;
 /// GPS - UTC leap seconds (unchanged since 2017-01-01; none announced since).
@@ -115,23 +117,40 @@ pub struct MessageContext {
     pub resets: u8,
 }
 
-/// The fused message of `output` for a state (None: nothing to claim in this mode).
+/// Largest DOP sent: ArduPilot stores `hdop`/`vdop` x100 in 16 bits (`AP_GPS_MAV::handle_msg`).
+pub(super) const MAX_DOP: f64 = 99.99;
+
+/// The fused message of `output` for a state, as `cfg.autopilot` reads it (None: nothing to claim
+/// in this mode, or nothing this autopilot would use).
 pub fn fused_message(
     cfg: &MavlinkSection,
     frame: &EnuFrame,
     s: &State,
     ctx: &MessageContext,
 ) -> Option<MavMessage> {
-    let good = s.sigma_h_m() <= cfg.max_sigma_h_m;
+    let autopilot = cfg.autopilot();
+    let finite = s.sigma_h_m().is_finite() && s.sigma_v_m().is_finite();
+    let good = finite && s.sigma_h_m() <= cfg.max_sigma_h_m;
     let g = frame.to_geodetic(s.position());
     let [e, n, u] = s.position();
     let [ve, vn, vu] = s.velocity();
     let p_ned = enu_ned() * s.p.fixed_view::<3, 3>(0, 0) * enu_ned();
+    if cfg.output.is_local() && autopilot.needs_attitude() && ctx.attitude.is_none() {
+        return None;
+    }
     let (roll, pitch, yaw) = ctx.attitude.unwrap_or((f64::NAN, f64::NAN, f64::NAN));
     let att_var = ATTITUDE_SIGMA_RAD * ATTITUDE_SIGMA_RAD;
-    match cfg.output.as_str() {
-        "gps_input" => {
+    match cfg.output {
+        Output::GpsInput => {
             let (week, week_ms) = gps_week_ms(ctx.unix_us);
+            let dop = |sigma: f64| {
+                if sigma.is_finite() {
+                    (sigma / cfg.uere_m).clamp(0.0, MAX_DOP) as f32
+                } else {
+                    MAX_DOP as f32
+                }
+            };
+            let or_max = |v: f64| if v.is_finite() { v as f32 } else { 9999.0 };
             Some(MavMessage::GPS_INPUT(mav::GPS_INPUT_DATA {
                 time_usec: ctx.unix_us,
                 gps_id: 0,
@@ -146,20 +165,21 @@ pub fn fused_message(
                 lat: (g.lat_deg * 1e7).round() as i32,
                 lon: (g.lon_deg * 1e7).round() as i32,
                 alt: g.alt_m as f32,
-                hdop: (s.sigma_h_m() / cfg.uere_m) as f32,
-                vdop: (s.sigma_v_m() / cfg.uere_m) as f32,
+                hdop: dop(s.sigma_h_m()),
+                vdop: dop(s.sigma_v_m()),
                 vn: vn as f32,
                 ve: ve as f32,
                 vd: -vu as f32,
-                speed_accuracy: s.sigma_speed_mps() as f32,
-                horiz_accuracy: s.sigma_h_m() as f32,
-                vert_accuracy: s.sigma_v_m() as f32,
+                speed_accuracy: or_max(s.sigma_speed_mps()),
+                horiz_accuracy: or_max(s.sigma_h_m()),
+                vert_accuracy: or_max(s.sigma_v_m()),
                 satellites_visible: if good { 10 } else { 0 },
+                // 0 = no heading (AP_GPS_MAV::handle_msg).
                 yaw: 0,
             }))
         }
         // The same fields in two messages: local NED about the database origin.
-        "vision_position" | "global_vision" if good => {
+        Output::VisionPosition | Output::GlobalVision if good => {
             macro_rules! local_vision {
                 ($variant:ident, $data:ident) => {
                     MavMessage::$variant(mav::$data {
@@ -175,7 +195,7 @@ pub fn fused_message(
                     })
                 };
             }
-            Some(if cfg.output == "vision_position" {
+            Some(if cfg.output == Output::VisionPosition {
                 local_vision!(VISION_POSITION_ESTIMATE, VISION_POSITION_ESTIMATE_DATA)
             } else {
                 local_vision!(
@@ -184,16 +204,28 @@ pub fn fused_message(
                 )
             })
         }
-        "odometry" if good => {
-            let q = ctx
+        Output::Odometry if good => {
+            let frames = autopilot.odometry_frames();
+            let body = ctx
                 .attitude
-                .map(|(r, p, y)| {
-                    let q = UnitQuaternion::from_euler_angles(r, p, y);
-                    [q.w as f32, q.i as f32, q.j as f32, q.k as f32]
-                })
+                .map(|(r, p, y)| UnitQuaternion::from_euler_angles(r, p, y));
+            let q = body
+                .map(|q| [q.w as f32, q.i as f32, q.j as f32, q.k as f32])
                 .unwrap_or([f32::NAN, 0.0, 0.0, 0.0]);
-            let v_ned = enu_ned() * s.p.fixed_view::<3, 3>(3, 3) * enu_ned();
-            let mut vel_cov = covariance21(&v_ned, f64::NAN);
+            let v_ned = Vector3::new(vn, ve, -vu);
+            let p_v_ned = enu_ned() * s.p.fixed_view::<3, 3>(3, 3) * enu_ned();
+            // ArduPilot rotates the velocity by the quaternion (body FRD -> NED): send it in the
+            // body frame, its covariance with it.
+            let (v, p_v) = match (frames.body_velocity, body) {
+                (true, Some(q)) => {
+                    let r = q.to_rotation_matrix();
+                    let rt = r.matrix().transpose();
+                    (rt * v_ned, rt * p_v_ned * r.matrix())
+                }
+                (true, None) => return None,
+                (false, _) => (v_ned, p_v_ned),
+            };
+            let mut vel_cov = covariance21(&p_v, f64::NAN);
             // Angular rates are not estimated: NaN on their variances.
             for k in [15, 18, 20] {
                 vel_cov[k] = f32::NAN;
@@ -204,19 +236,20 @@ pub fn fused_message(
                 y: e as f32,
                 z: -u as f32,
                 q,
-                vx: vn as f32,
-                vy: ve as f32,
-                vz: -vu as f32,
+                vx: v.x as f32,
+                vy: v.y as f32,
+                vz: v.z as f32,
                 rollspeed: f32::NAN,
                 pitchspeed: f32::NAN,
                 yawspeed: f32::NAN,
                 pose_covariance: covariance21(&p_ned, att_var),
                 velocity_covariance: vel_cov,
-                frame_id: mav::MavFrame::MAV_FRAME_LOCAL_NED,
-                child_frame_id: mav::MavFrame::MAV_FRAME_LOCAL_NED,
+                frame_id: frames.frame_id,
+                child_frame_id: frames.child_frame_id,
                 reset_counter: ctx.resets,
                 estimator_type: mav::MavEstimatorType::MAV_ESTIMATOR_TYPE_VISION,
-                quality: (100.0 * (1.0 - s.sigma_h_m() / cfg.max_sigma_h_m)).clamp(0.0, 100.0)
+                // 1..=100 (0 is "unknown", -1 "failed"; PX4 compares it with EKF2_EV_QMIN).
+                quality: (100.0 * (1.0 - s.sigma_h_m() / cfg.max_sigma_h_m)).clamp(1.0, 100.0)
                     as i8,
             }))
         }
@@ -236,13 +269,14 @@ pub fn origin_message(target_system: u8, origin: Geodetic, unix_us: u64) -> MavM
     })
 }
 
-pub(super) fn heartbeat() -> MavMessage {
+/// HEARTBEAT with the localiser's health as `system_status` (`health.rs`).
+pub(super) fn heartbeat(system_status: mav::MavState) -> MavMessage {
     MavMessage::HEARTBEAT(mav::HEARTBEAT_DATA {
         custom_mode: 0,
         mavtype: mav::MavType::MAV_TYPE_ONBOARD_CONTROLLER,
         autopilot: mav::MavAutopilot::MAV_AUTOPILOT_INVALID,
         base_mode: mav::MavModeFlag::empty(),
-        system_status: mav::MavState::MAV_STATE_ACTIVE,
+        system_status,
         mavlink_version: 3,
     })
 }

@@ -13,11 +13,14 @@
 //! `geoloc profile`) and, on shutdown, `mavlink_summary.json` (counters; raw and filtered errors
 //! against the source's truth when it has one).
 //!
-//! Files: `messages.rs` (what is sent), `link.rs` (the connection and its thread), `trace.rs`
-//! (what is recorded); this file is the stage's loop.
+//! Files: `profile.rs` (what each autopilot accepts, from its source), `health.rs` (HEARTBEAT's
+//! status and STATUSTEXT), `messages.rs` (what is sent), `link.rs` (the connection and its thread), `trace.rs` (what is recorded); this file is
+//! the stage's loop.
 
+mod health;
 mod link;
 mod messages;
+pub mod profile;
 mod trace;
 
 use std::collections::VecDeque;
@@ -151,7 +154,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut next_out = Instant::now();
     let mut next_beat = Instant::now();
     let mut next_origin = Instant::now();
-    let local_mode = mcfg.output != "gps_input";
+    let local_mode = mcfg.output.is_local();
     let mut attitude: Option<(f64, f64, f64)> = None;
     let mut baro_offsets: VecDeque<f64> = VecDeque::new();
     let mut checks = CheckStats::default();
@@ -162,6 +165,16 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut traces = TraceFile::open(&out.join("mavlink.csv"))?;
     let mut eval = Evaluation::new(crate::source::source_set(&ctx.cfg).ok());
     let mut outputs = OutputStats::default();
+    let mut health = health::Health::new(
+        Instant::now(),
+        &format!(
+            "{} {} {} Hz, db {}",
+            mcfg.autopilot().name(),
+            mcfg.output.name(),
+            mcfg.rate_hz,
+            ctx.db.manifest.db_id
+        ),
+    );
     loop {
         if crate::ipc::stop_requested(&ctx.node, Duration::ZERO) {
             break;
@@ -190,6 +203,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             let h = p.header;
             if p.ok != 1 {
                 checks.not_ok += 1;
+                health.on_pose(Instant::now(), false);
                 continue;
             }
             let mut refused: Option<&str> = None;
@@ -234,11 +248,21 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 sigma_h_m: p.sigma_h_m,
                 sigma_v_m: p.sigma_v_m,
             };
+            let resets_before = filter.stats.resets;
+            let predicted = filter.state_at(h.capture_ns).map(|s| s.position());
             let fused = match refused {
                 None => Some(filter.fuse(m)),
                 Some(_) => None,
             };
+            if filter.stats.resets > resets_before {
+                let jump = predicted.map_or(0.0, |q| {
+                    let d = [p.enu[0] - q[0], p.enu[1] - q[1], p.enu[2] - q[2]];
+                    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+                });
+                health.on_relocalised(jump);
+            }
             let accepted = fused.is_some_and(|o| o.is_accepted());
+            health.on_pose(Instant::now(), accepted);
             let (outcome, d2) = match fused {
                 Some(o) => (o.name(), o.d2().unwrap_or(f64::NAN)),
                 None => (refused.unwrap_or("refused"), f64::NAN),
@@ -288,10 +312,12 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             )?;
         }
         let now = Instant::now();
+        health.tick(now);
         if now >= next_beat {
-            link.send(heartbeat());
+            link.send(heartbeat(health.system_status()));
             next_beat = now + Duration::from_secs(1);
         }
+        health.next_text(now, |m| link.send(m));
         if now < next_out {
             continue;
         }
@@ -362,7 +388,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         traces.write(&tr)?;
     }
     traces.flush()?;
-    let summary = summarize(&filter, &checks, &link, &eval, &outputs);
+    let summary = summarize(&filter, &checks, &link, &eval, &outputs, &health);
     std::fs::write(
         out.join("mavlink_summary.json"),
         serde_json::to_string_pretty(&summary).map_err(io)?,

@@ -250,6 +250,12 @@ pub(super) struct Summary {
     /// Mean of (horizontal error / claimed 1-sigma horizontal) of the filtered state at the
     /// fixes' capture times (0.89 for an honest Gaussian claim).
     pub(super) filtered_error_over_sigma: Option<f64>,
+    /// The localiser's condition at shutdown (`health.rs`) and what it said.
+    pub(super) health: super::health::Condition,
+    pub(super) statustexts_sent: u64,
+    pub(super) statustexts_dropped: u64,
+    pub(super) fix_losses: u64,
+    pub(super) relocalisations: u64,
     /// RMS horizontal error / RMS claimed 1-sigma (radial) of the filtered state at the fixes'
     /// capture times: 1 when the claimed accuracy is honest, < 1 when it is conservative.
     pub(super) accuracy_ratio: Option<f64>,
@@ -261,6 +267,7 @@ pub(super) fn summarize(
     link: &Link,
     eval: &Evaluation,
     outputs: &OutputStats,
+    health: &super::health::Health,
 ) -> Summary {
     let (shared_msgs, bad, connects, errors, last) = link
         .shared
@@ -313,5 +320,10 @@ pub(super) fn summarize(
             .zip(eval.rms(eval.sigma_sq))
             .map(|(e, s)| e / s),
         filtered_error_over_sigma: (eval.n > 0).then(|| eval.ratio_sum / eval.n as f64),
+        health: health.condition(),
+        statustexts_sent: health.texts_sent,
+        statustexts_dropped: health.texts_dropped,
+        fix_losses: health.losses,
+        relocalisations: health.relocalisations,
     }
 }
