@@ -95,6 +95,12 @@ fn peer(endpoint: &str, out: &Path, seconds: f64, extra: &[&str]) -> Child {
 fn bridge_config(dir: &Path, name: &str, mavlink: &str) -> (PathBuf, String) {
     let instance = format!("m{}_{name}", std::process::id());
     let fx = fixture();
+    // The peer speaks as ArduPilot unless the test says otherwise.
+    let mavlink = if mavlink.contains("autopilot") {
+        mavlink.to_string()
+    } else {
+        format!("autopilot = \"ardupilot\"\n{mavlink}")
+    };
     let text = format!(
         "[pipeline]\ndb = \"{}\"\nsource = \"{}\"\nout = \"out\"\ninstance = \"{instance}\"\n\n\
          [stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n\n\
@@ -250,20 +256,23 @@ fn gps_week_ms(unix_us: u64) -> (u64, u64) {
 /// autopilot states received on iceoryx2.
 struct KindRun {
     _tmp: tempfile::TempDir,
+    /// The peer's judgement as the autopilot (`--profile`): drops, violations, intervals.
+    report: Value,
     msgs: Vec<Value>,
     rows: Vec<HashMap<String, String>>,
     sum: Value,
     aps: Vec<AutopilotMsg>,
 }
 
-/// Runs the bridge with one output kind against a pymavlink peer for a few seconds of fixes.
-fn run_kind(output: &str) -> KindRun {
+/// Runs the bridge for `autopilot` with one output kind against a pymavlink peer that judges the
+/// messages as `judge` would (the same autopilot, unless a test shows what another would drop).
+fn run_kind(autopilot: &str, output: &str, judge: &str) -> KindRun {
     let tmp = tempfile::tempdir().expect("tmp");
     let port = free_port();
     let (cfg, instance) = bridge_config(
         tmp.path(),
-        output,
-        &format!("endpoint = \"udpout:127.0.0.1:{port}\"\noutput = \"{output}\"\nattitude_check_deg = 0.0\n"),
+        &format!("{autopilot}_{output}"),
+        &format!("endpoint = \"udpout:127.0.0.1:{port}\"\nautopilot = \"{autopilot}\"\noutput = \"{output}\"\nattitude_check_deg = 0.0\n"),
     );
     let jsonl = tmp.path().join("peer.jsonl");
     let p = peer(
@@ -277,6 +286,8 @@ fn run_kind(output: &str) -> KindRun {
             "123.5",
             "--unix-us",
             "1704067200000000",
+            "--profile",
+            judge,
         ],
     );
     let bridge = start_bridge(&cfg);
@@ -310,7 +321,9 @@ fn run_kind(output: &str) -> KindRun {
         String::from_utf8_lossy(&o.stderr)
     );
     let out = tmp.path().join("out");
+    let report: Value = serde_json::from_slice(&o.stdout).expect("peer report");
     KindRun {
+        report,
         msgs: messages(&jsonl),
         rows: filtered(&out),
         sum: summary(&out),
@@ -354,13 +367,15 @@ fn common_checks(msgs: &[Value], sum: &Value, aps: &[AutopilotMsg]) {
 #[test]
 fn gps_input_is_decoded_field_by_field_by_pymavlink() {
     let KindRun {
+        report,
         msgs,
         rows,
         sum,
         aps,
         ..
-    } = run_kind("gps_input");
+    } = run_kind("ardupilot", "gps_input", "ardupilot");
     common_checks(&msgs, &sum, &aps);
+    autopilot_takes_everything(&report, &sum);
     let by_time = out_rows_by_time(&rows);
     let gps = of_type(&msgs, "GPS_INPUT");
     assert!(gps.len() >= 30, "GPS_INPUT at 10 Hz: {}", gps.len());
@@ -500,33 +515,181 @@ fn local_frame_checks(msgs: &[Value], rows: &[HashMap<String, String>], kind: &s
     assert_eq!(first["target_system"], 1);
 }
 
+/// The peer, judging as the autopilot, dropped nothing and saw every estimator rule kept, except
+/// for the silences the bridge chose (nothing claimed while its filter was unsure, as after the
+/// 50 m fix): each of those may stretch one interval past the estimator's limit.
+fn autopilot_takes_everything(report: &Value, sum: &Value) {
+    assert_eq!(report["drops"], serde_json::json!({}), "{report}");
+    let violations: u64 = report["violations"]
+        .as_object()
+        .map(|m| m.values().filter_map(Value::as_u64).sum())
+        .unwrap_or(0);
+    let silences = sum["withheld_stretches"]
+        .as_u64()
+        .expect("withheld_stretches");
+    assert!(silences <= 1, "one unsure stretch in this flight: {sum}");
+    assert!(violations <= silences, "{report} {sum}");
+    // Intervals measured by the peer from the messages' own time fields.
+    let iv = &report["intervals"];
+    if report["profile"] == "ardupilot" {
+        if let Some(min) = iv["ext_nav"]["min_ms"].as_f64() {
+            assert!(min >= 20.0, "extNavIntervalMin_ms: {min} ms");
+        }
+    }
+    if report["profile"] == "px4" {
+        let max = iv["ext_vision"]["max_ms"].as_f64().expect("px4 intervals");
+        assert!(max < 200.0 || silences > 0, "EV_MAX_INTERVAL: {max} ms");
+    }
+}
+
 #[test]
 fn vision_odometry_and_global_vision_are_decoded_by_pymavlink() {
-    for (output, kind, usec) in [
-        ("vision_position", "VISION_POSITION_ESTIMATE", "usec"),
-        ("odometry", "ODOMETRY", "time_usec"),
-        ("global_vision", "GLOBAL_VISION_POSITION_ESTIMATE", "usec"),
+    for (autopilot, output, kind, usec) in [
+        (
+            "ardupilot",
+            "vision_position",
+            "VISION_POSITION_ESTIMATE",
+            "usec",
+        ),
+        ("ardupilot", "odometry", "ODOMETRY", "time_usec"),
+        (
+            "ardupilot",
+            "global_vision",
+            "GLOBAL_VISION_POSITION_ESTIMATE",
+            "usec",
+        ),
+        ("px4", "odometry", "ODOMETRY", "time_usec"),
+        ("px4", "vision_position", "VISION_POSITION_ESTIMATE", "usec"),
     ] {
         let KindRun {
+            report,
             msgs,
             rows,
             sum,
             aps,
             ..
-        } = run_kind(output);
+        } = run_kind(autopilot, output, autopilot);
         common_checks(&msgs, &sum, &aps);
+        autopilot_takes_everything(&report, &sum);
         local_frame_checks(&msgs, &rows, kind, usec);
         if kind == "ODOMETRY" {
             let m = of_type(&msgs, kind);
             let last = m.last().expect("odometry");
-            assert_eq!(last["frame_id"], 1, "MAV_FRAME_LOCAL_NED");
             assert_eq!(last["estimator_type"], 2, "MAV_ESTIMATOR_TYPE_VISION");
-            assert!(
-                (last["vy"].as_f64().unwrap_or(0.0) - 8.0).abs() < 1.5,
-                "{last}"
-            );
+            let v = |k: &str| last[k].as_f64().unwrap_or(f64::NAN);
+            if autopilot == "ardupilot" {
+                // LOCAL_FRD / BODY_FRD, the velocity (8 m/s east) in the body frame (yaw 1 rad).
+                assert_eq!(last["frame_id"], 20, "MAV_FRAME_LOCAL_FRD");
+                assert_eq!(last["child_frame_id"], 12, "MAV_FRAME_BODY_FRD");
+                assert!((v("vx") - 8.0 * 1f64.sin()).abs() < 1.5, "{last}");
+                assert!((v("vy") - 8.0 * 1f64.cos()).abs() < 1.5, "{last}");
+            } else {
+                assert_eq!(last["frame_id"], 1, "MAV_FRAME_LOCAL_NED");
+                assert_eq!(last["child_frame_id"], 1, "MAV_FRAME_LOCAL_NED");
+                assert!((v("vy") - 8.0).abs() < 1.5, "{last}");
+            }
         }
     }
+}
+
+#[test]
+fn the_old_bridge_odometry_is_what_ardupilot_drops() {
+    // The bridge before the profiles sent ODOMETRY in LOCAL_NED / LOCAL_NED (what `generic` still
+    // sends): judged as ArduPilot, every one of them is dropped by handle_odometry.
+    let KindRun { report, msgs, .. } = run_kind("generic", "odometry", "ardupilot");
+    let n = of_type(&msgs, "ODOMETRY").len() as u64;
+    assert!(n >= 30, "{n}");
+    let dropped = report["drops"]
+        ["ODOMETRY: frame_id/child_frame_id not LOCAL_FRD/BODY_FRD (handle_odometry)"]
+        .as_u64();
+    assert_eq!(dropped, Some(n), "{report}");
+}
+
+#[test]
+fn a_config_the_autopilot_would_ignore_is_refused_with_exit_2() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    for (name, mavlink, why) in [
+        (
+            "px4gps",
+            "endpoint = \"udpout:127.0.0.1:9\"\nautopilot = \"px4\"\noutput = \"gps_input\"\n",
+            "mavlink_receiver.cpp",
+        ),
+        (
+            "apfast",
+            "endpoint = \"udpout:127.0.0.1:9\"\nautopilot = \"ardupilot\"\noutput = \"odometry\"\nrate_hz = 50.0\n",
+            "extNavIntervalMin_ms",
+        ),
+        (
+            "px4slow",
+            "endpoint = \"udpout:127.0.0.1:9\"\nautopilot = \"px4\"\noutput = \"odometry\"\nrate_hz = 5.0\n",
+            "EV_MAX_INTERVAL",
+        ),
+    ] {
+        let dir = tmp.path().join(name);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let (cfg, _) = bridge_config(&dir, name, mavlink);
+        let o = Command::new(bridge_bin())
+            .arg("--config")
+            .arg(&cfg)
+            .output()
+            .expect("run geoloc-mavlink");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{name}: {err}");
+        assert!(err.contains(why), "{name}: {err}");
+    }
+}
+
+#[test]
+fn the_autopilot_sees_fixes_lost_and_regained() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let port = free_port();
+    let (cfg, instance) = bridge_config(
+        tmp.path(),
+        "health",
+        &format!("endpoint = \"udpout:127.0.0.1:{port}\"\nattitude_check_deg = 0.0\n"),
+    );
+    let jsonl = tmp.path().join("peer.jsonl");
+    let p = peer(&format!("udpin:127.0.0.1:{port}"), &jsonl, 13.0, &[]);
+    let bridge = start_bridge(&cfg);
+    let mut src = FixSource::new(&instance);
+    std::thread::sleep(Duration::from_millis(1500));
+    let start = Instant::now();
+    fly(&mut src, 2.5, start, 0.0);
+    // The camera pipeline goes silent for 5 s, then fixes flow again.
+    std::thread::sleep(Duration::from_secs(5));
+    fly(&mut src, 11.0, start, 0.0);
+    let _ = p.wait_with_output();
+    let (ok, log) = stop(bridge);
+    assert!(ok, "{log}");
+    let msgs = messages(&jsonl);
+    // HEARTBEAT system_status as the autopilot received it, in order, repeats folded.
+    let mut states: Vec<i64> = Vec::new();
+    for h in of_type(&msgs, "HEARTBEAT") {
+        let s = h["system_status"].as_i64().unwrap_or(-1);
+        if states.last() != Some(&s) {
+            states.push(s);
+        }
+    }
+    // STANDBY (3) before the first fix, ACTIVE (4), CRITICAL (5) while silent, ACTIVE again.
+    assert_eq!(states, [3, 4, 5, 4], "{states:?}");
+    let texts: Vec<String> = of_type(&msgs, "STATUSTEXT")
+        .iter()
+        .map(|m| m["text"].as_str().unwrap_or("").to_string())
+        .collect();
+    for want in [
+        "geoloc: started",
+        "geoloc: first fix",
+        "geoloc: no frames for 3 s",
+        "geoloc: fixes back",
+    ] {
+        assert!(
+            texts.iter().any(|t| t.starts_with(want)),
+            "{want}: {texts:?}"
+        );
+    }
+    let sum = summary(&tmp.path().join("out"));
+    assert_eq!(sum["fix_losses"], 1, "{sum}");
+    assert_eq!(sum["health"], "active", "{sum}");
 }
 
 #[test]
@@ -689,8 +852,8 @@ fn a_hostile_byte_stream_never_crashes_or_blocks_the_bridge() {
     let start = Instant::now();
     fly(&mut src, 6.5, start, 0.0);
     let o = p.wait_with_output().expect("peer");
-    let sent: Value = serde_json::from_slice(&o.stdout).expect("peer counts");
-    assert!(sent["junk"].as_u64() > Some(100), "{sent}");
+    let report: Value = serde_json::from_slice(&o.stdout).expect("peer counts");
+    assert!(report["sent"]["junk"].as_u64() > Some(100), "{report}");
     let (ok, log) = stop(bridge);
     assert!(ok, "the bridge must survive and stop cleanly:\n{log}");
     let msgs = messages(&jsonl);
@@ -713,7 +876,7 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
     let text = format!(
         "[pipeline]\ndb = \"{}\"\nsource = \"{}\"\nout = \"out\"\ninstance = \"{instance}\"\nmode = \"realtime\"\nrate_hz = 4.0\ntracking = true\n\n\
          [stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n[stages.mavlink]\n\n\
-         [mavlink]\nendpoint = \"udpout:127.0.0.1:{port}\"\n",
+         [mavlink]\nautopilot = \"ardupilot\"\nendpoint = \"udpout:127.0.0.1:{port}\"\n",
         fx.dir.join("db").display(),
         fx.dir.join("flight").display()
     );

@@ -7,6 +7,12 @@ time `_t`, the sender's system/component ids `_sys`/`_comp` and the wire protoco
 heard from the bridge it streams HEARTBEAT (1 Hz, as an ArduPilot autopilot), ATTITUDE (20 Hz),
 ALTITUDE (10 Hz) and SYSTEM_TIME (2 Hz) back, and with --hostile interleaves random bytes, truncated
 frames and frames with a wrong CRC.
+
+With --profile ardupilot|px4|generic it also judges every message as that autopilot's source would
+(the rules and where they were read: services/src/stages/mavlink/profile.rs): each message it would
+drop is counted under its reason in `drops`, each estimator rule broken (an interval too short or
+too long) in `violations`, and the intervals between messages of each kind are measured here, from
+the message's own time field and from the receive times. Printed on stdout at the end, one JSON line.
 """
 import argparse
 import json
@@ -30,6 +36,159 @@ def clean(v):
     return v
 
 
+# MAV_FRAME and MAV_ESTIMATOR_TYPE values (common.xml).
+LOCAL_NED, LOCAL_ENU, LOCAL_FRD, LOCAL_FLU = 1, 4, 20, 21
+BODY_NED, BODY_OFFSET_NED, BODY_FRD = 8, 9, 12
+PX4_POSE_FRAMES = {LOCAL_NED, LOCAL_ENU, LOCAL_FRD, LOCAL_FLU}
+PX4_VEL_FRAMES = PX4_POSE_FRAMES | {BODY_NED, BODY_OFFSET_NED, BODY_FRD}
+PX4_ESTIMATORS = {0, 1, 2, 3, 6}  # UNKNOWN, NAIVE, VISION, VIO, MOCAP
+EXT_NAV = ("VISION_POSITION_ESTIMATE", "GLOBAL_VISION_POSITION_ESTIMATE", "ODOMETRY")
+
+
+def finite(*xs):
+    return all(isinstance(x, (int, float)) and math.isfinite(x) for x in xs)
+
+
+class Judge:
+    """What one autopilot would drop, and the estimator's interval rules."""
+
+    def __init__(self, profile):
+        self.profile = profile
+        self.drops = {}
+        self.violations = {}
+        self.last_time = {}   # message type -> its own time field (us) of the previous one
+        self.last_rx = {}     # message type -> receive time (s) of the previous one
+        self.intervals = {}   # message type -> {"n", "min_ms", "max_ms", "max_rx_gap_ms"}
+
+    def drop(self, why):
+        self.drops[why] = self.drops.get(why, 0) + 1
+
+    def violate(self, why):
+        self.violations[why] = self.violations.get(why, 0) + 1
+
+    def interval(self, t, own_us, rx):
+        st = self.intervals.setdefault(t, {"n": 0, "min_ms": None, "max_ms": None, "max_rx_gap_ms": 0.0})
+        st["n"] += 1
+        d = None
+        if t in self.last_time and own_us is not None:
+            d = (own_us - self.last_time[t]) / 1000.0
+            st["min_ms"] = d if st["min_ms"] is None else min(st["min_ms"], d)
+            st["max_ms"] = d if st["max_ms"] is None else max(st["max_ms"], d)
+        if t in self.last_rx:
+            st["max_rx_gap_ms"] = max(st["max_rx_gap_ms"], (rx - self.last_rx[t]) * 1000.0)
+        if own_us is not None:
+            self.last_time[t] = own_us
+        self.last_rx[t] = rx
+        return d
+
+    def judge(self, msg, rx):
+        t = msg.get_type()
+        if self.profile is None or t in ("HEARTBEAT", "STATUSTEXT", "BAD_DATA"):
+            return
+        if msg.get_msgbuf()[0] != 0xFD:
+            self.drop(f"{t}: MAVLink 1 frame")
+        if self.profile == "ardupilot":
+            self.ardupilot(msg, t, rx)
+        elif self.profile == "px4":
+            self.px4(msg, t, rx)
+        else:
+            self.generic(msg, t, rx)
+
+    def covariance_err(self, c):
+        # GCS_Common.cpp: posErr/angErr from the diagonal unless c[0] is NaN.
+        if not finite(c[0]):
+            return 0.0, 0.0
+        pe, ae = c[0] + c[6] + c[11], c[15] + c[18] + c[20]
+        return (math.sqrt(pe) if finite(pe) and pe >= 0 else float("nan"),
+                math.sqrt(ae) if finite(ae) and ae >= 0 else float("nan"))
+
+    def ardupilot(self, m, t, rx):
+        if t == "ODOMETRY":
+            if m.frame_id != LOCAL_FRD or m.child_frame_id != BODY_FRD:
+                return self.drop("ODOMETRY: frame_id/child_frame_id not LOCAL_FRD/BODY_FRD (handle_odometry)")
+            if not finite(*m.q) or abs(sum(x * x for x in m.q) - 1.0) > 1e-3:
+                self.drop("ODOMETRY: quaternion not a finite unit (velocity rotated by it)")
+            if not finite(m.vx, m.vy, m.vz):
+                self.drop("ODOMETRY: NaN velocity (handle_vision_speed_estimate)")
+            self.ext_nav(t, (m.x, m.y, m.z), m.pose_covariance, m.time_usec, rx)
+        elif t in ("VISION_POSITION_ESTIMATE", "GLOBAL_VISION_POSITION_ESTIMATE"):
+            if not finite(m.roll, m.pitch, m.yaw):
+                self.drop(f"{t}: NaN attitude (NaN quaternion into AP_VisualOdom)")
+            self.ext_nav(t, (m.x, m.y, m.z), m.covariance, m.usec, rx)
+        elif t == "GPS_INPUT":
+            self.interval(t, m.time_usec, rx)
+            if m.fix_type >= 3 and m.time_week == 0:
+                self.drop("GPS_INPUT: 3D fix with time_week 0 (AP_GPS_MAV timestamp)")
+            for k in ("hdop", "vdop"):
+                v = getattr(m, k)
+                if not finite(v) or v * 100 > 65535 or v < 0:
+                    self.drop(f"GPS_INPUT: {k} {v} does not fit AP_GPS's x100 16-bit field")
+            for k in ("horiz_accuracy", "vert_accuracy", "speed_accuracy", "vn", "ve", "vd", "alt"):
+                if not finite(getattr(m, k)):
+                    self.drop(f"GPS_INPUT: NaN {k} (read unless ignore_flags say otherwise)")
+            if m.fix_type >= 3 and not (-900000000 <= m.lat <= 900000000 and -1800000000 <= m.lon <= 1800000000):
+                self.drop("GPS_INPUT: latitude/longitude out of range")
+            gap = self.intervals[t]["max_rx_gap_ms"]
+            if gap > 245.0:
+                self.violate("GPS_INPUT: gap over GPS_MAX_DELTA_MS (245 ms, AP_GPS.h)")
+                self.intervals[t]["max_rx_gap_ms"] = 0.0  # count each gap once
+        elif t == "SET_GPS_GLOBAL_ORIGIN":
+            if not (-900000000 <= m.latitude <= 900000000 and -1800000000 <= m.longitude <= 1800000000):
+                self.drop("SET_GPS_GLOBAL_ORIGIN: lat/lon out of range (silently dropped)")
+
+    def ext_nav(self, t, pos, cov, own_us, rx):
+        pos_err, ang_err = self.covariance_err(cov)
+        if not finite(*pos) or not finite(pos_err):
+            return self.drop(f"{t}: NaN position or posErr (writeExtNavData)")
+        if not finite(ang_err):
+            self.drop(f"{t}: NaN angErr, yaw not fused (writeExtNavData)")
+        d = self.interval("ext_nav", own_us, rx)
+        if d is not None and d < 20.0:
+            self.drop(f"{t}: less than 20 ms after the previous sample (extNavIntervalMin_ms)")
+
+    def px4(self, m, t, rx):
+        if t in ("GPS_INPUT", "GLOBAL_VISION_POSITION_ESTIMATE"):
+            return self.drop(f"{t}: no handler in PX4's mavlink_receiver.cpp")
+        if t == "ODOMETRY":
+            if m.estimator_type not in PX4_ESTIMATORS:
+                return self.drop("ODOMETRY: estimator_type not accepted (handle_message_odometry)")
+            if m.frame_id not in PX4_POSE_FRAMES or not finite(m.x, m.y, m.z):
+                self.drop("ODOMETRY: pose unused (frame_id unknown or not finite)")
+            if m.child_frame_id not in PX4_VEL_FRAMES or not finite(m.vx, m.vy, m.vz):
+                self.drop("ODOMETRY: velocity unused (child_frame_id unknown or not finite)")
+            if m.estimator_type == 1:
+                self.drop("ODOMETRY: NAIVE estimator, covariances discarded")
+            if not finite(m.pose_covariance[0], m.pose_covariance[6], m.pose_covariance[11]):
+                self.drop("ODOMETRY: NaN position variance")
+            self.ev_interval(t, m.time_usec, rx)
+        elif t == "VISION_POSITION_ESTIMATE":
+            if not finite(m.x, m.y, m.z):
+                self.drop("VISION_POSITION_ESTIMATE: pose not finite")
+            self.ev_interval(t, m.usec, rx)
+
+    def ev_interval(self, t, own_us, rx):
+        d = self.interval("ext_vision", own_us, rx)
+        if d is not None and d >= 200.0:
+            self.violate(f"{t}: samples {d:.0f} ms apart, EV_MAX_INTERVAL is 200 ms (ev_control.cpp)")
+
+    def generic(self, m, t, rx):
+        # The message definitions: a position is never NaN; ODOMETRY's frames are MAV_FRAMEs.
+        if t == "ODOMETRY":
+            if not finite(m.x, m.y, m.z):
+                self.drop("ODOMETRY: NaN position")
+            if m.frame_id not in PX4_POSE_FRAMES or m.child_frame_id not in PX4_VEL_FRAMES:
+                self.drop("ODOMETRY: frame_id/child_frame_id not a local or body frame")
+        elif t in ("VISION_POSITION_ESTIMATE", "GLOBAL_VISION_POSITION_ESTIMATE"):
+            if not finite(m.x, m.y, m.z):
+                self.drop(f"{t}: NaN position")
+        elif t == "GPS_INPUT":
+            if not finite(m.horiz_accuracy, m.hdop):
+                self.drop("GPS_INPUT: NaN accuracy")
+        for k in ("time_usec", "usec"):
+            if hasattr(m, k):
+                self.interval(t, getattr(m, k), rx)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--endpoint", required=True)
@@ -41,6 +200,8 @@ def main():
     ap.add_argument("--unix-us", type=int, default=0, help="SYSTEM_TIME.time_unix_usec at start (0: now)")
     ap.add_argument("--hostile", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="send nothing (a silent autopilot)")
+    ap.add_argument("--profile", choices=["ardupilot", "px4", "generic"], default=None,
+                    help="judge every message as this autopilot's source would")
     a = ap.parse_args()
     roll, pitch, yaw = (float(x) for x in a.attitude.split(","))
     m = mavutil.mavlink_connection(a.endpoint, baud=a.baud, source_system=1, source_component=1,
@@ -50,6 +211,7 @@ def main():
     t0 = time.time()
     unix0 = a.unix_us or int(t0 * 1e6)
     heard = False
+    judge = Judge(a.profile)
     nxt = {"hb": 0.0, "att": 0.0, "alt": 0.0, "time": 0.0, "junk": 0.0}
     sent = {"hb": 0, "att": 0, "alt": 0, "time": 0, "junk": 0}
     with open(a.out, "w") as out:
@@ -59,6 +221,7 @@ def main():
                 heard = True
                 d = {k: clean(v) for k, v in msg.to_dict().items()}
                 d["_t"] = time.time()
+                judge.judge(msg, d["_t"])
                 d["_sys"] = msg.get_srcSystem()
                 d["_comp"] = msg.get_srcComponent()
                 d["_v2"] = msg.get_msgbuf()[0] == 0xFD
@@ -104,7 +267,9 @@ def main():
                     sent["junk"] += 1
             except OSError:
                 pass  # the bridge went away; keep listening
-    sys.stdout.write(json.dumps(sent) + "\n")
+    sys.stdout.write(json.dumps({"sent": sent, "profile": a.profile, "drops": judge.drops,
+                                 "violations": judge.violations,
+                                 "intervals": judge.intervals}) + "\n")
 
 
 if __name__ == "__main__":

@@ -156,6 +156,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut next_origin = Instant::now();
     let local_mode = mcfg.output.is_local();
     let mut attitude: Option<(f64, f64, f64)> = None;
+    let mut local_base: Option<Option<i128>> = None;
     let mut baro_offsets: VecDeque<f64> = VecDeque::new();
     let mut checks = CheckStats::default();
     // Bounded state only: the frames waiting for their first message, the newest frames' image
@@ -317,7 +318,10 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             link.send(heartbeat(health.system_status()));
             next_beat = now + Duration::from_secs(1);
         }
-        health.next_text(now, |m| link.send(m));
+        // Texts wait until the autopilot is heard (a datagram sent before it listens is lost).
+        if ap.link_up == 1 {
+            health.next_text(now, |m| link.send(m));
+        }
         if now < next_out {
             continue;
         }
@@ -327,7 +331,11 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         }
         let t = now_ns();
         let unix_us = ((t as i128 + unix_offset_ns) / 1000).max(0) as u64;
-        let local_us = boot_offset
+        // The local-frame messages' time base is latched at the first message: the autopilot's
+        // boot time if its SYSTEM_TIME has arrived, else our monotonic clock, and kept (a time
+        // field that jumps reads as a sample out of order or far in the future).
+        let local_us = local_base
+            .get_or_insert(boot_offset)
             .map(|b| ((t as i128 + b) / 1000).max(0) as u64)
             .unwrap_or(t / 1000);
         if local_mode && now >= next_origin && filter.is_initialised() {
@@ -351,6 +359,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             resets: (filter.stats.resets % 256) as u8,
         };
         let Some(msg) = fused_message(&mcfg, &frame, &s, &mctx) else {
+            outputs.withhold();
             continue;
         };
         let msg_time = match &msg {

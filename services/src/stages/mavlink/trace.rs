@@ -195,10 +195,25 @@ pub(super) struct OutputStats {
     pub(super) first_ns: u64,
     pub(super) last_ns: u64,
     pub(super) max_gap_ms: f64,
+    /// Ticks at which nothing was claimed (the filter's uncertainty above `max_sigma_h_m`, e.g.
+    /// while a conflicting fix is unresolved), and how many stretches of them.
+    pub(super) withheld_ticks: u64,
+    pub(super) withheld_stretches: u64,
+    withholding: bool,
 }
 
 impl OutputStats {
+    /// A tick with nothing to claim.
+    pub(super) fn withhold(&mut self) {
+        self.withheld_ticks += 1;
+        if !self.withholding {
+            self.withheld_stretches += 1;
+            self.withholding = true;
+        }
+    }
+
     pub(super) fn add(&mut self, t: u64) {
+        self.withholding = false;
         if self.count == 0 {
             self.first_ns = t;
         } else {
@@ -250,6 +265,9 @@ pub(super) struct Summary {
     /// Mean of (horizontal error / claimed 1-sigma horizontal) of the filtered state at the
     /// fixes' capture times (0.89 for an honest Gaussian claim).
     pub(super) filtered_error_over_sigma: Option<f64>,
+    /// Output ticks with nothing claimed, and their stretches (`OutputStats`).
+    pub(super) withheld_ticks: u64,
+    pub(super) withheld_stretches: u64,
     /// The localiser's condition at shutdown (`health.rs`) and what it said.
     pub(super) health: super::health::Condition,
     pub(super) statustexts_sent: u64,
@@ -320,6 +338,8 @@ pub(super) fn summarize(
             .zip(eval.rms(eval.sigma_sq))
             .map(|(e, s)| e / s),
         filtered_error_over_sigma: (eval.n > 0).then(|| eval.ratio_sum / eval.n as f64),
+        withheld_ticks: outputs.withheld_ticks,
+        withheld_stretches: outputs.withheld_stretches,
         health: health.condition(),
         statustexts_sent: health.texts_sent,
         statustexts_dropped: health.texts_dropped,
