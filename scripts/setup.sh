@@ -54,6 +54,15 @@ if ! .venv/bin/python -c "import pymavlink, serial, importlib.metadata as m, sys
   .venv/bin/pip install -q "pymavlink==$PYMAVLINK_VERSION" "pyserial==3.5"
 fi
 
+# pynmea2 and pyubx2: independent NMEA 0183 and u-blox UBX decoders, the flight-controller side of
+# the GPS emulation's tests (tests/gnss_peer.py).
+PYNMEA2_VERSION="${GEOLOC_PYNMEA2_VERSION:-1.19.0}"
+PYUBX2_VERSION="${GEOLOC_PYUBX2_VERSION:-1.4.0}"
+if ! .venv/bin/python -c "import pynmea2, pyubx2, importlib.metadata as m, sys; sys.exit(0 if m.version('pynmea2') == '$PYNMEA2_VERSION' and m.version('pyubx2') == '$PYUBX2_VERSION' else 1)" 2>/dev/null; then
+  echo "setup: installing pynmea2==$PYNMEA2_VERSION and pyubx2==$PYUBX2_VERSION into .venv"
+  .venv/bin/pip install -q "pynmea2==$PYNMEA2_VERSION" "pyubx2==$PYUBX2_VERSION"
+fi
+
 # The Kubernetes API models (official Python client) and PyYAML: deploy/k8s/validate.py checks the
 # build's Job manifests against them without a cluster.
 K8S_CLIENT_VERSION="${GEOLOC_K8S_CLIENT_VERSION:-31.0.0}"

@@ -988,3 +988,201 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
     let text = String::from_utf8_lossy(&prof.stdout);
     assert!(text.contains("capture->mavlink message"), "{text}");
 }
+
+/// Runs the bridge as a GPS receiver (`output` nmea or ubx) on one end of a pty pair, the decoder
+/// (`tests/gnss_peer.py`: pynmea2, pyubx2) on the other; returns the decoded lines, the decoder's
+/// counts and filtered.csv.
+fn run_gnss(output: &str) -> (Vec<Value>, Value, Vec<HashMap<String, String>>, Value) {
+    let _ = fixture(); // built before the decoder's clock starts
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (fc, br) = (tmp.path().join("fc"), tmp.path().join("gps"));
+    let mut socat = Command::new("socat")
+        .arg(format!("pty,raw,echo=0,link={}", fc.display()))
+        .arg(format!("pty,raw,echo=0,link={}", br.display()))
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("socat (run ./scripts/setup.sh)");
+    let t = Instant::now();
+    while !(fc.exists() && br.exists()) && t.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let jsonl = tmp.path().join("gnss.jsonl");
+    let decoder = Command::new(python())
+        .arg(repo_root().join("tests/gnss_peer.py"))
+        .arg("--device")
+        .arg(&fc)
+        .args(["--baud", "115200", "--seconds", "7", "--out"])
+        .arg(&jsonl)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("gnss decoder");
+    std::thread::sleep(Duration::from_millis(800)); // the decoder opens its end first
+    let (cfg, instance) = bridge_config(
+        tmp.path(),
+        output,
+        &format!(
+            "autopilot = \"generic\"\nendpoint = \"serial:{}:115200\"\noutput = \"{output}\"\nrate_hz = 5.0\nattitude_check_deg = 0.0\n",
+            br.display()
+        ),
+    );
+    let bridge = start_bridge(&cfg);
+    let mut src = FixSource::new(&instance);
+    // No fix for the first 1.5 s, then a straight track.
+    std::thread::sleep(Duration::from_millis(1500));
+    fly(&mut src, 4.0, Instant::now(), 0.0);
+    let o = decoder.wait_with_output().expect("decoder");
+    let (ok, log) = stop(bridge);
+    let _ = socat.kill();
+    let _ = socat.wait();
+    assert!(ok, "{log}");
+    assert!(
+        o.status.success(),
+        "decoder: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let counts: Value = serde_json::from_slice(&o.stdout).expect("decoder counts");
+    let out = tmp.path().join("out");
+    (messages(&jsonl), counts, filtered(&out), summary(&out))
+}
+
+/// filtered.csv's output rows by their message time in 10 ms (the NMEA time's resolution).
+fn out_rows_by_centisecond(
+    rows: &[HashMap<String, String>],
+) -> HashMap<u64, &HashMap<String, String>> {
+    rows.iter()
+        .filter(|r| r["kind"] == "out")
+        .filter_map(|r| Some((r["message_time_us"].parse::<u64>().ok()? / 10_000, r)))
+        .collect()
+}
+
+#[test]
+fn nmea_gps_emulation_is_decoded_by_pynmea2_and_traced_to_filtered_csv() {
+    let (lines, counts, rows, sum) = run_gnss("nmea");
+    assert_eq!(counts["errors"], 0, "{counts}");
+    let by_cs = out_rows_by_centisecond(&rows);
+    let of = |k: &str| -> Vec<&Value> { lines.iter().filter(|l| l["kind"] == k).collect() };
+    let gga = of("GGA");
+    assert!(gga.len() >= 20, "GGA at 5 Hz: {} {counts} {sum}", gga.len());
+    // Honest "no fix" before the first fix: quality 0, no position.
+    let first = gga.first().expect("gga");
+    assert_eq!(first["gps_qual"], 0, "{first}");
+    assert!(first["latitude"].as_f64().unwrap_or(0.0) == 0.0, "{first}");
+    assert!(of("RMC").iter().any(|r| r["status"] == "V"));
+    // Every sentence with a fix traced to the output row of the same time.
+    let unix_cs = |raw: &str| -> Option<u64> {
+        // hhmmss.ss of today (UTC) against the rows' times: match on the time of day.
+        let f: Vec<&str> = raw.split(',').collect();
+        let t = f.get(1)?;
+        let (h, m, s): (u64, u64, f64) = (
+            t[0..2].parse().ok()?,
+            t[2..4].parse().ok()?,
+            t[4..].parse().ok()?,
+        );
+        Some(h * 360_000 + m * 6_000 + (s * 100.0).round() as u64)
+    };
+    let day_cs = 86_400 * 100;
+    let rows_by_tod: HashMap<u64, &HashMap<String, String>> =
+        by_cs.iter().map(|(k, v)| (k % day_cs, *v)).collect();
+    let mut matched = 0;
+    for g in gga.iter().filter(|g| g["gps_qual"] == 1) {
+        let Some(r) = unix_cs(g["raw"].as_str().unwrap_or("")).and_then(|c| rows_by_tod.get(&c))
+        else {
+            continue;
+        };
+        matched += 1;
+        let close = |x: &Value, v: f64, tol: f64, what: &str| {
+            // pynmea2 gives some fields as numbers, others as the sentence's text.
+            let x = x
+                .as_f64()
+                .or_else(|| x.as_str().and_then(|s| s.parse().ok()))
+                .unwrap_or(f64::NAN);
+            assert!((x - v).abs() <= tol, "{what}: {x} vs {v} ({g})");
+        };
+        close(&g["latitude"], num(r, "lat"), 2e-7, "lat");
+        close(&g["longitude"], num(r, "lon"), 2e-7, "lon");
+        close(&g["altitude"], num(r, "alt"), 0.01, "alt");
+        close(&g["horizontal_dil"], num(r, "sigma_h") / 3.0, 0.006, "hdop");
+        assert_eq!(g["num_sats"], "10");
+    }
+    assert!(matched >= 15, "GGA traced to filtered.csv: {matched}");
+    // GST carries the covariance: the two axes' sigmas make sigma_h.
+    let mut gst_matched = 0;
+    for s in of("GST") {
+        let Some(r) = unix_cs(s["raw"].as_str().unwrap_or("")).and_then(|c| rows_by_tod.get(&c))
+        else {
+            continue;
+        };
+        gst_matched += 1;
+        let (a, b) = (
+            s["std_dev_latitude"].as_f64().unwrap_or(f64::NAN),
+            s["std_dev_longitude"].as_f64().unwrap_or(f64::NAN),
+        );
+        assert!((a.hypot(b) - num(r, "sigma_h")).abs() < 0.02, "{s} {r:?}");
+        assert!((s["std_dev_altitude"].as_f64().unwrap_or(0.0) - num(r, "sigma_v")).abs() < 0.01);
+    }
+    assert!(gst_matched >= 15, "{gst_matched}");
+    // RMC and VTG: 8 m/s east by the end.
+    let last_rmc = of("RMC")
+        .into_iter()
+        .rev()
+        .find(|r| r["status"] == "A")
+        .expect("rmc fix");
+    let kn = last_rmc["spd_over_grnd"].as_f64().unwrap_or(0.0);
+    assert!((kn - 8.0 * 1.943_84).abs() < 3.0, "{last_rmc}");
+    let crs = last_rmc["true_course"].as_f64().unwrap_or(0.0);
+    assert!((crs - 90.0).abs() < 10.0, "{last_rmc}");
+    let gsa = of("GSA");
+    assert!(
+        gsa.iter().any(|s| s["mode_fix_type"] == "3")
+            && gsa.iter().any(|s| s["mode_fix_type"] == "1")
+    );
+    assert!(!of("VTG").is_empty());
+    assert!(sum["gnss_bytes_written"].as_u64() > Some(5000), "{sum}");
+}
+
+#[test]
+fn ubx_gps_emulation_is_decoded_by_pyubx2_and_traced_to_filtered_csv() {
+    let (lines, counts, rows, sum) = run_gnss("ubx");
+    assert_eq!(counts["errors"], 0, "{counts}");
+    let pvt: Vec<&Value> = lines
+        .iter()
+        .filter(|l| l["kind"] == "UBX-NAV-PVT")
+        .collect();
+    assert!(pvt.len() >= 20, "NAV-PVT at 5 Hz: {}", pvt.len());
+    assert_eq!(pvt[0]["fixType"], 0, "no fix before the first: {}", pvt[0]);
+    assert_eq!(pvt[0]["gnssFixOk"], 0);
+    // Matched on iTOW (GPS time of week, ms) against the rows' message times.
+    let by_itow: HashMap<u64, &HashMap<String, String>> = rows
+        .iter()
+        .filter(|r| r["kind"] == "out")
+        .filter_map(|r| {
+            let us = r["message_time_us"].parse::<u64>().ok()?;
+            Some((gps_week_ms(us).1, r))
+        })
+        .collect();
+    let mut matched = 0;
+    for p in pvt.iter().filter(|p| p["fixType"] == 3) {
+        let Some(r) = p["iTOW"].as_u64().and_then(|t| by_itow.get(&t)) else {
+            continue;
+        };
+        matched += 1;
+        assert_eq!(p["gnssFixOk"], 1);
+        assert_eq!(p["numSV"], 10);
+        let close = |k: &str, v: f64, tol: f64| {
+            let x = p[k].as_f64().unwrap_or(f64::NAN);
+            assert!((x - v).abs() <= tol, "{k}: {x} vs {v} ({p})");
+        };
+        // pyubx2 scales lat/lon to degrees and reports the rest in the message's units.
+        close("lat", num(r, "lat"), 2e-7);
+        close("lon", num(r, "lon"), 2e-7);
+        close("hMSL", num(r, "alt") * 1000.0, 1.0);
+        close("hAcc", num(r, "sigma_h") * 1000.0, 1.0);
+        close("vAcc", num(r, "sigma_v") * 1000.0, 1.0);
+        close("velN", num(r, "vn") * 1000.0, 1.0);
+        close("velE", num(r, "ve") * 1000.0, 1.0);
+        close("velD", -num(r, "vu") * 1000.0, 1.0);
+    }
+    assert!(matched >= 15, "NAV-PVT traced to filtered.csv: {matched}");
+    assert!(sum["gnss_bytes_written"].as_u64() > Some(2000), "{sum}");
+}

@@ -495,6 +495,30 @@ impl MavlinkSection {
             );
         };
         autopilot.check(self.output, self.rate_hz)?;
+        if self.output.is_gnss() {
+            let baud = self
+                .endpoint
+                .strip_prefix("serial:")
+                .and_then(|r| r.rsplit_once(':'))
+                .and_then(|(_, b)| b.parse::<f64>().ok())
+                .ok_or_else(|| {
+                    format!(
+                        "[mavlink] output = \"{}\" (GPS emulation) needs endpoint = \"serial:PATH:BAUD\", not '{}'",
+                        self.output.name(),
+                        self.endpoint
+                    )
+                })?;
+            // 10 bits a byte (8N1), at most 80 % of the line.
+            let need = self.output.bytes_per_fix() as f64 * self.rate_hz * 10.0;
+            if need > 0.8 * baud {
+                return Err(format!(
+                    "[mavlink] {} at rate_hz = {} needs about {need:.0} baud; the port runs at {baud}: \
+                     raise the baud rate (and the flight controller's) or lower rate_hz",
+                    self.output.name(),
+                    self.rate_hz
+                ));
+            }
+        }
         Ok(())
     }
 }

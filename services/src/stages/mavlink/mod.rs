@@ -14,9 +14,10 @@
 //! against the source's truth when it has one).
 //!
 //! Files: `profile.rs` (what each autopilot accepts, from its source), `health.rs` (HEARTBEAT's
-//! status and STATUSTEXT), `messages.rs` (what is sent), `link.rs` (the connection and its thread), `trace.rs` (what is recorded); this file is
+//! status and STATUSTEXT), `gnss.rs` (GPS emulation: NMEA and UBX on a serial port), `messages.rs` (what is sent), `link.rs` (the connection and its thread), `trace.rs` (what is recorded); this file is
 //! the stage's loop.
 
+mod gnss;
 mod health;
 mod link;
 mod messages;
@@ -44,6 +45,7 @@ pub use messages::{
     body_attitude, camera_tilt_roll, camera_to_body, fix_axis, fused_message, gps_week_ms,
     origin_message, predicted_axis, MessageContext, ATTITUDE_MAX_AGE_NS,
 };
+use profile::Output;
 pub use trace::FILTERED_HEADER;
 use trace::*;
 
@@ -137,12 +139,23 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         component_id: mcfg.component_id,
         sequence: 0,
     };
-    let link_thread = {
-        let (l, ep) = (link.clone(), mcfg.endpoint.clone());
-        std::thread::Builder::new()
-            .name("mavlink-link".into())
-            .spawn(move || run_link(l, ep, header, outbox_rx))
-            .map_err(io)?
+    // GPS emulation speaks no MAVLink: its port replaces the link (which then sends nothing).
+    let gnss_port = if mcfg.output.is_gnss() {
+        Some(gnss::GnssPort::open(&mcfg.endpoint).map_err(StageError::Config)?)
+    } else {
+        None
+    };
+    let link_thread = match gnss_port {
+        Some(_) => None,
+        None => {
+            let (l, ep) = (link.clone(), mcfg.endpoint.clone());
+            Some(
+                std::thread::Builder::new()
+                    .name("mavlink-link".into())
+                    .spawn(move || run_link(l, ep, header, outbox_rx))
+                    .map_err(io)?,
+            )
+        }
     };
     // Our monotonic clock -> UNIX time (system clock, replaced by the autopilot's SYSTEM_TIME).
     let sys_offset_ns = std::time::SystemTime::now()
@@ -349,6 +362,45 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         let mut snapshot = ap;
         snapshot.stamp_ns = t;
         autopilot_out.send(snapshot)?;
+        if let Some(port) = &gnss_port {
+            let st = filter.predict(t);
+            let fix = gnss::GnssFix::of_state(
+                st.as_ref(),
+                &frame,
+                mcfg.max_sigma_h_m,
+                mcfg.uere_m,
+                unix_us,
+            );
+            let bytes = match mcfg.output {
+                Output::Ubx => gnss::ubx_nav_pvt(&fix),
+                _ => gnss::nmea_sentences(&fix).into_bytes(),
+            };
+            if port.send(bytes) {
+                for mut tr in pending.drain(..) {
+                    tr.first_out_ns = t;
+                    traces.write(&tr)?;
+                }
+                outputs.add(t);
+            }
+            if let Some(s) = &st {
+                let seq = s.last_sequence;
+                let index = recent.iter().find(|r| r.0 == seq).map_or(0, |r| r.1);
+                write_row(
+                    &mut filtered,
+                    &frame,
+                    "out",
+                    seq,
+                    index,
+                    t,
+                    "sent",
+                    f64::NAN,
+                    None,
+                    Some(s),
+                    unix_us,
+                )?;
+            }
+            continue;
+        }
         let Some(s) = filter.predict(t) else {
             continue;
         };
@@ -397,7 +449,11 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         traces.write(&tr)?;
     }
     traces.flush()?;
-    let summary = summarize(&filter, &checks, &link, &eval, &outputs, &health);
+    let mut summary = summarize(&filter, &checks, &link, &eval, &outputs, &health);
+    if let Some(port) = &gnss_port {
+        summary.gnss_bytes_written = Some(port.written.load(Ordering::Relaxed));
+        summary.gnss_not_sent = Some(port.not_sent.load(Ordering::Relaxed));
+    }
     std::fs::write(
         out.join("mavlink_summary.json"),
         serde_json::to_string_pretty(&summary).map_err(io)?,
@@ -405,5 +461,6 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     .map_err(io)?;
     // The link thread may be blocked in a connect or accept; it ends with the process.
     drop(link_thread);
+    drop(gnss_port);
     Ok(())
 }

@@ -59,13 +59,34 @@ pub enum Output {
     Odometry,
     /// GLOBAL_VISION_POSITION_ESTIMATE: the same fields as VISION_POSITION_ESTIMATE.
     GlobalVision,
+    /// GPS emulation, NMEA 0183 (GGA, GSA, GST, RMC, VTG) on a serial port: no MAVLink at all.
+    Nmea,
+    /// GPS emulation, u-blox UBX NAV-PVT on a serial port: no MAVLink at all.
+    Ubx,
 }
 
 impl Output {
     /// True for the messages in a local frame about the database origin (SET_GPS_GLOBAL_ORIGIN is
     /// sent with them).
     pub fn is_local(self) -> bool {
-        self != Output::GpsInput
+        matches!(
+            self,
+            Output::VisionPosition | Output::Odometry | Output::GlobalVision
+        )
+    }
+
+    /// True for the GPS emulations (a serial port that speaks as a GNSS receiver).
+    pub fn is_gnss(self) -> bool {
+        matches!(self, Output::Nmea | Output::Ubx)
+    }
+
+    /// Bytes per output tick (GPS emulation: the sentences of one fix, at most).
+    pub fn bytes_per_fix(self) -> usize {
+        match self {
+            Output::Nmea => 5 * 82, // NMEA's longest sentence is 82 characters
+            Output::Ubx => 100,
+            _ => 0,
+        }
     }
 
     /// The config's name of the output.
@@ -75,6 +96,8 @@ impl Output {
             Output::VisionPosition => "vision_position",
             Output::Odometry => "odometry",
             Output::GlobalVision => "global_vision",
+            Output::Nmea => "nmea",
+            Output::Ubx => "ubx",
         }
     }
 }

@@ -265,6 +265,9 @@ pub(super) struct Summary {
     /// Mean of (horizontal error / claimed 1-sigma horizontal) of the filtered state at the
     /// fixes' capture times (0.89 for an honest Gaussian claim).
     pub(super) filtered_error_over_sigma: Option<f64>,
+    /// GPS emulation: bytes the port took, and ticks dropped because it was behind.
+    pub(super) gnss_bytes_written: Option<u64>,
+    pub(super) gnss_not_sent: Option<u64>,
     /// Output ticks with nothing claimed, and their stretches (`OutputStats`).
     pub(super) withheld_ticks: u64,
     pub(super) withheld_stretches: u64,
@@ -338,6 +341,8 @@ pub(super) fn summarize(
             .zip(eval.rms(eval.sigma_sq))
             .map(|(e, s)| e / s),
         filtered_error_over_sigma: (eval.n > 0).then(|| eval.ratio_sum / eval.n as f64),
+        gnss_bytes_written: None,
+        gnss_not_sent: None,
         withheld_ticks: outputs.withheld_ticks,
         withheld_stretches: outputs.withheld_stretches,
         health: health.condition(),
