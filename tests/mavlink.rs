@@ -1186,3 +1186,107 @@ fn ubx_gps_emulation_is_decoded_by_pyubx2_and_traced_to_filtered_csv() {
     assert!(matched >= 15, "NAV-PVT traced to filtered.csv: {matched}");
     assert!(sum["gnss_bytes_written"].as_u64() > Some(2000), "{sum}");
 }
+
+#[test]
+fn the_gnss_alarm_fires_on_a_dragged_track_stays_silent_on_a_true_one_and_sees_jamming() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let port = free_port();
+    let (cfg, instance) = bridge_config(
+        tmp.path(),
+        "spoof",
+        &format!("endpoint = \"udpout:127.0.0.1:{port}\"\nattitude_check_deg = 0.0\n"),
+    );
+    let frame = EnuFrame::new(
+        Database::open(&fixture().dir.join("db"))
+            .expect("db")
+            .manifest
+            .origin,
+    );
+    // The receiver's track, in wall-clock time from 3 s ahead: the truth (8 m/s east) with
+    // 0.7 m of noise for 6 s, then dragged east at 4 m/s for 7 s, then no fix (jammed) for 3 s.
+    let unix_now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("clock")
+        .as_secs_f64();
+    let t0 = unix_now + 3.0;
+    let mut csv = String::from("unix_s,lat,lon,alt,fix_type,h_acc_m\n");
+    let mut rng = 0x2545_f491_4f6c_dd1du64;
+    let mut noise = || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng % 2001) as f64 / 1000.0 - 1.0
+    };
+    for k in 0..80 {
+        let tau = k as f64 * 0.2;
+        let drag = if tau >= 6.0 { 4.0 * (tau - 6.0) } else { 0.0 };
+        let g = frame.to_geodetic([8.0 * tau + drag + 0.7 * noise(), 3.0 + 0.7 * noise(), 80.0]);
+        let fix = if tau >= 13.0 { 0 } else { 3 };
+        csv += &format!(
+            "{:.3},{:.9},{:.9},{:.3},{fix},1.5\n",
+            t0 + tau,
+            g.lat_deg,
+            g.lon_deg,
+            g.alt_m
+        );
+    }
+    let gnss_csv = tmp.path().join("gnss_in.csv");
+    std::fs::write(&gnss_csv, csv).expect("gnss csv");
+    let jsonl = tmp.path().join("peer.jsonl");
+    let p = peer(
+        &format!("udpin:127.0.0.1:{port}"),
+        &jsonl,
+        20.0,
+        &["--gnss-csv", gnss_csv.to_str().expect("utf8")],
+    );
+    let bridge = start_bridge(&cfg);
+    let mut src = FixSource::new(&instance);
+    let wait = t0
+        - std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .expect("clock")
+            .as_secs_f64();
+    std::thread::sleep(Duration::from_secs_f64(wait.max(0.0)));
+    let start = Instant::now();
+    fly(&mut src, 17.0, start, 0.0);
+    let _ = p.wait_with_output();
+    let (ok, log) = stop(bridge);
+    assert!(ok, "{log}");
+    // gnss.csv: the state of every compared sample, by its time from t0.
+    let out = tmp.path().join("out");
+    let text = std::fs::read_to_string(out.join("gnss.csv")).expect("gnss.csv");
+    let mono_t0 = now_ns() as f64 * 1e-9 - start.elapsed().as_secs_f64();
+    let rows: Vec<(f64, String)> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Some((
+                f[0].parse::<f64>().ok()? * 1e-9 - mono_t0,
+                f.get(6)?.to_string(),
+            ))
+        })
+        .collect();
+    assert!(rows.len() >= 40, "{}", rows.len());
+    let truthful: Vec<&(f64, String)> = rows.iter().filter(|r| r.0 < 6.0).collect();
+    assert!(truthful.len() >= 20, "{}", truthful.len());
+    assert!(
+        truthful.iter().all(|r| r.1 == "agrees"),
+        "false alarm on the truthful part: {truthful:?}"
+    );
+    let alarm = rows
+        .iter()
+        .find(|r| r.1 == "spoofing_alarm")
+        .expect("alarm on the dragged track");
+    assert!(alarm.0 > 6.0 && alarm.0 < 13.0, "{alarm:?}");
+    let sum = summary(&out);
+    assert_eq!(sum["gnss"]["alarms"], 1, "{sum}");
+    assert_eq!(sum["gnss"]["losses"], 1, "{sum}");
+    assert_eq!(sum["gnss"]["state"], "lost", "{sum}");
+    let texts: Vec<String> = of_type(&messages(&jsonl), "STATUSTEXT")
+        .iter()
+        .map(|m| m["text"].as_str().unwrap_or("").to_string())
+        .collect();
+    assert!(texts.iter().any(|t| t.contains("spoofed?")), "{texts:?}");
+    assert!(texts.iter().any(|t| t.contains("GNSS lost")), "{texts:?}");
+}

@@ -200,6 +200,9 @@ def main():
     ap.add_argument("--unix-us", type=int, default=0, help="SYSTEM_TIME.time_unix_usec at start (0: now)")
     ap.add_argument("--hostile", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="send nothing (a silent autopilot)")
+    ap.add_argument("--gnss-csv", default=None,
+                    help="replay a GNSS receiver as GPS_RAW_INT: rows unix_s,lat,lon,alt,fix_type,h_acc_m, "
+                         "each sent when the wall clock reaches unix_s")
     ap.add_argument("--profile", choices=["ardupilot", "px4", "generic"], default=None,
                     help="judge every message as this autopilot's source would")
     a = ap.parse_args()
@@ -212,6 +215,12 @@ def main():
     unix0 = a.unix_us or int(t0 * 1e6)
     heard = False
     judge = Judge(a.profile)
+    gnss = []
+    if a.gnss_csv:
+        with open(a.gnss_csv) as f:
+            next(f)
+            gnss = [[float(x) for x in line.split(",")] for line in f if line.strip()]
+    gnss_next = 0
     nxt = {"hb": 0.0, "att": 0.0, "alt": 0.0, "time": 0.0, "junk": 0.0}
     sent = {"hb": 0, "att": 0, "alt": 0, "time": 0, "junk": 0}
     with open(a.out, "w") as out:
@@ -251,6 +260,17 @@ def main():
                     m.mav.system_time_send(unix0 + int(el * 1e6), boot_ms)
                     nxt["time"] = now + 0.5
                     sent["time"] += 1
+                while gnss_next < len(gnss) and now >= gnss[gnss_next][0]:
+                    t_s, lat, lon, alt, fix, h_acc = gnss[gnss_next]
+                    gnss_next += 1
+                    if t_s < now - 0.5:
+                        continue  # never a burst of stale fixes
+                    m.mav.gps_raw_int_send(int(t_s * 1e6), int(fix), int(round(lat * 1e7)),
+                                           int(round(lon * 1e7)), int(round(alt * 1000)),
+                                           100 if fix >= 3 else 65535, 65535, 65535, 65535,
+                                           10 if fix >= 3 else 0, int(round(alt * 1000)),
+                                           int(round(h_acc * 1000)))
+                    sent["gnss"] = sent.get("gnss", 0) + 1
                 if a.hostile and now >= nxt["junk"]:
                     good = m.mav.attitude_encode(boot_ms, roll, pitch, yaw, 0, 0, 0).pack(m.mav)
                     kind = rng.randrange(3)

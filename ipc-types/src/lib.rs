@@ -325,7 +325,18 @@ pub struct AutopilotMsg {
     /// Messages received, and bytes the parser skipped (garbage, bad CRC).
     pub messages: u64,
     pub bad_frames: u64,
+    /// GPS_RAW_INT: receive time of the newest and its fix type (0 = none seen).
+    pub gnss_ns: u64,
+    pub gnss_fix_type: u32,
+    /// The GNSS check against our fixes ([`GNSS_STATES`] code, 0 = no GNSS), the GNSS minus our
+    /// position (m, horizontal) and that offset in sigmas of both.
+    pub gnss_state: u32,
+    pub gnss_offset_m: f32,
+    pub gnss_offset_sigma: f32,
 }
+
+/// States of the GNSS check ([`AutopilotMsg::gnss_state`] = index).
+pub const GNSS_STATES: [&str; 5] = ["none", "agrees", "disagrees", "spoofing_alarm", "lost"];
 
 /// Reject reasons carried by [`PoseMsg::reason`], in the order of their codes (code = index + 1).
 /// Codes are never reordered: new reasons are appended.

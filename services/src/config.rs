@@ -376,6 +376,13 @@ pub struct MavlinkSection {
     /// Filter: smallest 1-sigma error credited to a fix (m).
     #[serde(default = "default_floor")]
     pub fix_sigma_floor_m: f64,
+    /// GNSS check (spoofing and jamming alarm, with the autopilot's GPS_RAW_INT): a GNSS fix
+    /// farther from ours than this many sigmas of both (Mahalanobis, 2 dof; 0 = off) ...
+    #[serde(default = "default_gnss_sigma")]
+    pub gnss_check_sigma: f64,
+    /// ... for this long raises the alarm; no 3D GNSS fix for this long is a loss.
+    #[serde(default = "default_gnss_hold")]
+    pub gnss_check_s: f64,
     /// Seconds between SET_GPS_GLOBAL_ORIGIN repeats in the local-frame modes.
     #[serde(default = "default_origin_interval")]
     pub origin_interval_s: f64,
@@ -429,6 +436,12 @@ fn default_history() -> f64 {
 fn default_floor() -> f64 {
     geoloc_core::filter::FilterConfig::default().fix_sigma_floor_m
 }
+fn default_gnss_sigma() -> f64 {
+    5.0
+}
+fn default_gnss_hold() -> f64 {
+    2.0
+}
 fn default_origin_interval() -> f64 {
     10.0
 }
@@ -467,6 +480,7 @@ impl MavlinkSection {
             ("max_accel_mps2", self.max_accel_mps2),
             ("history_s", self.history_s),
             ("origin_interval_s", self.origin_interval_s),
+            ("gnss_check_s", self.gnss_check_s),
         ];
         for (k, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -479,6 +493,7 @@ impl MavlinkSection {
             ("baro_check_m", self.baro_check_m),
             ("fix_sigma_floor_m", self.fix_sigma_floor_m),
             ("map_sigma_m", self.map_sigma_m.unwrap_or(0.0)),
+            ("gnss_check_sigma", self.gnss_check_sigma),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("[mavlink] {k} must be >= 0"));

@@ -165,7 +165,8 @@ impl Health {
         }
     }
 
-    fn say(&mut self, severity: MavSeverity, text: String) {
+    /// Queues a text (said at most once a second, the newest kept).
+    pub fn say(&mut self, severity: MavSeverity, text: String) {
         tracing::info!(stage = "mavlink", "{text}");
         if self.texts.len() >= TEXT_QUEUE {
             self.texts.pop_front();

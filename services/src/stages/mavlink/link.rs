@@ -1,6 +1,6 @@
 //! The link to the autopilot (part of the mavlink stage): a connection that its own thread
 //! (re)establishes with back-off, a bounded outbox it writes, and what it learns from the autopilot
-//! (ATTITUDE, ALTITUDE, GLOBAL_POSITION_INT, SYSTEM_TIME, HEARTBEAT).
+//! (ATTITUDE, ALTITUDE, GLOBAL_POSITION_INT, SYSTEM_TIME, HEARTBEAT, GPS_RAW_INT).
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -14,6 +14,10 @@ use mavlink::{MavConnection, MavHeader, MavlinkVersion};
 use crate::ipc::now_ns;
 
 use super::messages::ATTITUDE_HISTORY;
+use super::spoofing::GnssRaw;
+
+/// GPS_RAW_INT without `h_acc`: its HDOP times this (m) is the receiver's 1-sigma.
+const GNSS_UERE_M: f64 = 3.0;
 
 pub(super) type Conn = mavlink::Connection<MavMessage>;
 
@@ -24,6 +28,9 @@ pub(super) struct Shared {
     /// (monotonic ns at receipt, roll, pitch, yaw).
     pub(super) attitudes: VecDeque<(u64, f64, f64, f64)>,
     pub(super) last_heartbeat: Option<Instant>,
+    /// The newest GPS_RAW_INT and how many have arrived.
+    pub(super) gnss: Option<GnssRaw>,
+    pub(super) gnss_count: u64,
     pub(super) connects: u64,
     pub(super) link_errors: u64,
     pub(super) last_error: String,
@@ -125,6 +132,26 @@ pub(super) fn on_message(shared: &mut Shared, msg: &MavMessage, t: u64) {
         {
             shared.msg.altitude_ns = t;
             shared.msg.altitude_amsl_m = g.alt as f64 / 1000.0;
+        }
+        MavMessage::GPS_RAW_INT(g) => {
+            let sigma = if g.h_acc > 0 {
+                g.h_acc as f64 / 1000.0
+            } else if g.eph != u16::MAX {
+                g.eph as f64 / 100.0 * GNSS_UERE_M
+            } else {
+                f64::NAN
+            };
+            shared.gnss = Some(GnssRaw {
+                t_ns: t,
+                lat_deg: g.lat as f64 * 1e-7,
+                lon_deg: g.lon as f64 * 1e-7,
+                alt_m: g.alt as f64 / 1000.0,
+                fix_type: g.fix_type as u8,
+                sigma_h_m: sigma,
+            });
+            shared.gnss_count += 1;
+            shared.msg.gnss_ns = t;
+            shared.msg.gnss_fix_type = g.fix_type as u32;
         }
         MavMessage::SYSTEM_TIME(s) => {
             shared.msg.system_time_ns = t;

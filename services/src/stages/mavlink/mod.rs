@@ -14,7 +14,8 @@
 //! against the source's truth when it has one).
 //!
 //! Files: `profile.rs` (what each autopilot accepts, from its source), `health.rs` (HEARTBEAT's
-//! status and STATUSTEXT), `gnss.rs` (GPS emulation: NMEA and UBX on a serial port), `messages.rs` (what is sent), `link.rs` (the connection and its thread), `trace.rs` (what is recorded); this file is
+//! status and STATUSTEXT), `gnss.rs` (GPS emulation: NMEA and UBX on a serial port), `spoofing.rs` (the
+//! autopilot's GNSS against our fixes: spoofing and jamming alarms), `messages.rs` (what is sent), `link.rs` (the connection and its thread), `trace.rs` (what is recorded); this file is
 //! the stage's loop.
 
 mod gnss;
@@ -22,6 +23,7 @@ mod health;
 mod link;
 mod messages;
 pub mod profile;
+mod spoofing;
 mod trace;
 
 use std::collections::VecDeque;
@@ -179,6 +181,13 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut traces = TraceFile::open(&out.join("mavlink.csv"))?;
     let mut eval = Evaluation::new(crate::source::source_set(&ctx.cfg).ok());
     let mut outputs = OutputStats::default();
+    let mut gnss_check = spoofing::GnssCheck::new(spoofing::CheckConfig {
+        sigma: mcfg.gnss_check_sigma,
+        hold: Duration::from_secs_f64(mcfg.gnss_check_s),
+        latency_s: 0.2,
+    });
+    let mut gnss_seen = 0u64;
+    let mut gnss_rows = GnssFile::open(&out.join("gnss.csv"))?;
     let mut health = health::Health::new(
         Instant::now(),
         &format!(
@@ -201,16 +210,34 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         // termination request.
         let _ = wake.timed_wait(|_| {}, wait);
         ctx.beat()?;
-        let (ap, unix_offset_ns, boot_offset) = {
+        let (ap, unix_offset_ns, boot_offset, gnss_new) = {
             let s = link.shared.lock().map_err(|_| io("link state poisoned"))?;
+            let gnss_new = s.gnss.filter(|_| s.gnss_count > gnss_seen);
+            gnss_seen = s.gnss_count;
             let mut m = s.msg;
             m.link_up = u32::from(s.last_heartbeat.is_some_and(|t| t.elapsed() < LINK_TIMEOUT));
             let unix = (m.time_unix_us > 0)
                 .then(|| m.time_unix_us as i128 * 1000 - m.system_time_ns as i128);
             let boot = (m.system_time_ns > 0)
                 .then(|| m.time_boot_ms as i128 * 1_000_000 - m.system_time_ns as i128);
-            (m, unix.unwrap_or(sys_offset_ns), boot)
+            (m, unix.unwrap_or(sys_offset_ns), boot, gnss_new)
         };
+        if mcfg.gnss_check_sigma > 0.0 {
+            if let Some(g) = gnss_new {
+                let ours = filter.predict(g.t_ns);
+                let (cmp, text) = gnss_check.on_sample(&g, ours.as_ref(), &frame);
+                if let Some(c) = cmp {
+                    gnss_rows.write(&g, &c)?;
+                }
+                if let Some((sev, t)) = text {
+                    health.say(sev, t);
+                }
+            }
+            let now = now_ns();
+            if let Some((sev, t)) = gnss_check.tick(now, filter.predict(now).as_ref()) {
+                health.say(sev, t);
+            }
+        }
         while let Some(p) = fixes.receive()? {
             let received = now_ns();
             checks.fixes += 1;
@@ -361,6 +388,11 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         }
         let mut snapshot = ap;
         snapshot.stamp_ns = t;
+        snapshot.gnss_state = gnss_check.state() as u32;
+        if let Some(c) = gnss_check.last() {
+            snapshot.gnss_offset_m = c.offset_m as f32;
+            snapshot.gnss_offset_sigma = c.offset_sigma as f32;
+        }
         autopilot_out.send(snapshot)?;
         if let Some(port) = &gnss_port {
             let st = filter.predict(t);
@@ -449,7 +481,9 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         traces.write(&tr)?;
     }
     traces.flush()?;
+    gnss_rows.flush()?;
     let mut summary = summarize(&filter, &checks, &link, &eval, &outputs, &health);
+    summary.gnss = GnssSummary::of(&gnss_check);
     if let Some(port) = &gnss_port {
         summary.gnss_bytes_written = Some(port.written.load(Ordering::Relaxed));
         summary.gnss_not_sent = Some(port.not_sent.load(Ordering::Relaxed));

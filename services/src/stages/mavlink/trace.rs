@@ -265,6 +265,8 @@ pub(super) struct Summary {
     /// Mean of (horizontal error / claimed 1-sigma horizontal) of the filtered state at the
     /// fixes' capture times (0.89 for an honest Gaussian claim).
     pub(super) filtered_error_over_sigma: Option<f64>,
+    /// The GNSS check (spoofing and jamming alarms).
+    pub(super) gnss: GnssSummary,
     /// GPS emulation: bytes the port took, and ticks dropped because it was behind.
     pub(super) gnss_bytes_written: Option<u64>,
     pub(super) gnss_not_sent: Option<u64>,
@@ -341,6 +343,7 @@ pub(super) fn summarize(
             .zip(eval.rms(eval.sigma_sq))
             .map(|(e, s)| e / s),
         filtered_error_over_sigma: (eval.n > 0).then(|| eval.ratio_sum / eval.n as f64),
+        gnss: GnssSummary::default(),
         gnss_bytes_written: None,
         gnss_not_sent: None,
         withheld_ticks: outputs.withheld_ticks,
@@ -350,5 +353,78 @@ pub(super) fn summarize(
         statustexts_dropped: health.texts_dropped,
         fix_losses: health.losses,
         relocalisations: health.relocalisations,
+    }
+}
+
+/// The GNSS check's counters (`spoofing.rs`).
+#[derive(Debug, Default, serde::Serialize)]
+pub(super) struct GnssSummary {
+    pub(super) samples: u64,
+    pub(super) compared: u64,
+    pub(super) disagreeing: u64,
+    pub(super) alarms: u64,
+    pub(super) losses: u64,
+    pub(super) first_alarm_ns: Option<u64>,
+    pub(super) first_loss_ns: Option<u64>,
+    pub(super) state: Option<super::spoofing::GnssState>,
+}
+
+impl GnssSummary {
+    pub(super) fn of(c: &super::spoofing::GnssCheck) -> Self {
+        GnssSummary {
+            samples: c.samples,
+            compared: c.compared,
+            disagreeing: c.disagreeing,
+            alarms: c.alarms,
+            losses: c.losses,
+            first_alarm_ns: c.first_alarm_ns,
+            first_loss_ns: c.first_loss_ns,
+            state: Some(c.state()),
+        }
+    }
+}
+
+/// `gnss.csv`: every GNSS sample compared with our fix (appended to after a restart).
+pub(super) struct GnssFile(std::io::BufWriter<std::fs::File>);
+
+/// The columns of `gnss.csv`.
+pub const GNSS_HEADER: &str = "t_ns,lat,lon,sigma_h_gnss,offset_m,offset_sigma,state";
+
+impl GnssFile {
+    pub(super) fn open(path: &std::path::Path) -> Result<Self, StageError> {
+        let fresh = !path.exists();
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(io)?;
+        let mut w = std::io::BufWriter::new(f);
+        if fresh {
+            writeln!(w, "{GNSS_HEADER}").map_err(io)?;
+        }
+        Ok(GnssFile(w))
+    }
+
+    pub(super) fn write(
+        &mut self,
+        g: &super::spoofing::GnssRaw,
+        c: &super::spoofing::Comparison,
+    ) -> Result<(), StageError> {
+        writeln!(
+            self.0,
+            "{},{:.8},{:.8},{:.3},{:.3},{:.3},{}",
+            g.t_ns,
+            g.lat_deg,
+            g.lon_deg,
+            g.sigma_h_m,
+            c.offset_m,
+            c.offset_sigma,
+            geoloc_ipc_types::GNSS_STATES[c.state as usize]
+        )
+        .map_err(io)
+    }
+
+    pub(super) fn flush(&mut self) -> Result<(), StageError> {
+        self.0.flush().map_err(io)
     }
 }
