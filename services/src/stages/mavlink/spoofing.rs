@@ -198,13 +198,12 @@ impl GnssCheck {
                 self.disagreeing += 1;
                 self.agree_since = None;
                 let since = *self.disagree_since.get_or_insert(t);
-                self.state = if gap(t, since) >= self.cfg.hold {
-                    GnssState::SpoofingAlarm
-                } else if self.state == GnssState::SpoofingAlarm {
-                    GnssState::SpoofingAlarm
-                } else {
-                    GnssState::Disagrees
-                };
+                self.state =
+                    if gap(t, since) >= self.cfg.hold || self.state == GnssState::SpoofingAlarm {
+                        GnssState::SpoofingAlarm
+                    } else {
+                        GnssState::Disagrees
+                    };
             } else {
                 self.disagree_since = None;
                 let since = *self.agree_since.get_or_insert(t);
