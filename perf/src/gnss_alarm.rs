@@ -303,7 +303,7 @@ fn run_one(args: &Args, db: &Database, frames: &[Frame], drag: f64, k: usize) ->
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    if !(args.rate > 0.0) {
+    if args.rate.is_nan() || args.rate <= 0.0 || args.rate.is_infinite() {
         bail!("--rate must be positive");
     }
     std::fs::create_dir_all(&args.out)?;
