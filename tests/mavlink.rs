@@ -560,6 +560,7 @@ fn vision_odometry_and_global_vision_are_decoded_by_pymavlink() {
         ),
         ("px4", "odometry", "ODOMETRY", "time_usec"),
         ("px4", "vision_position", "VISION_POSITION_ESTIMATE", "usec"),
+        ("generic", "odometry", "ODOMETRY", "time_usec"),
     ] {
         let KindRun {
             report,

@@ -223,18 +223,14 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             (m, unix.unwrap_or(sys_offset_ns), boot, gnss_new)
         };
         if mcfg.gnss_check_sigma > 0.0 {
+            let now = now_ns();
+            let ours = filter.predict(now).map(|s| s.sigma_h_m());
             if let Some(g) = gnss_new {
-                let ours = filter.predict(g.t_ns);
-                let (cmp, text) = gnss_check.on_sample(&g, ours.as_ref(), &frame);
-                if let Some(c) = cmp {
-                    gnss_rows.write(&g, &c)?;
-                }
-                if let Some((sev, t)) = text {
+                if let Some((sev, t)) = gnss_check.on_sample(&g, &frame, ours) {
                     health.say(sev, t);
                 }
             }
-            let now = now_ns();
-            if let Some((sev, t)) = gnss_check.tick(now, filter.predict(now).as_ref()) {
+            if let Some((sev, t)) = gnss_check.tick(now, ours) {
                 health.say(sev, t);
             }
         }
@@ -335,6 +331,24 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 recent.push_back((h.sequence, h.image_index));
             }
             let st = filter.state_at(h.capture_ns);
+            if accepted && mcfg.gnss_check_sigma > 0.0 {
+                let fix = spoofing::OurFix {
+                    t_ns: h.capture_ns,
+                    enu: p.enu,
+                    sigma_h_m: p.sigma_h_m,
+                    speed_mps: st.as_ref().map_or(0.0, |s| {
+                        let [ve, vn, _] = s.velocity();
+                        ve.hypot(vn)
+                    }),
+                };
+                let (cmp, text) = gnss_check.on_fix(&fix);
+                if let Some(c) = cmp {
+                    gnss_rows.write(&frame, &fix, &c)?;
+                }
+                if let Some((sev, t)) = text {
+                    health.say(sev, t);
+                }
+            }
             if let Some(s) = &st {
                 eval.add(&frame, h.image_index, p.enu, s, accepted);
             }

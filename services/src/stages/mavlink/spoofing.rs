@@ -1,13 +1,15 @@
-//! GNSS alongside (part of the mavlink stage): while the autopilot still has a GNSS receiver, its
-//! raw fixes (GPS_RAW_INT) are compared with our filtered position under both covariances. A
-//! disagreement beyond `gnss_check_sigma` held for `gnss_check_s` raises a spoofing alarm; no 3D
-//! GNSS fix for `gnss_check_s` is a loss (jamming). Each change is said by STATUSTEXT (with what
+//! GNSS alongside (part of the mavlink stage): while the autopilot still has a GNSS receiver, each
+//! of our accepted fixes is compared with the receiver's raw track (GPS_RAW_INT, interpolated at the
+//! fix's capture time) under both covariances — the fix's own, not the filter's prediction, whose
+//! uncertainty between fixes would hide a slow drag. A disagreement beyond `gnss_check_sigma` held
+//! for `gnss_check_s` raises a spoofing alarm; no 3D GNSS fix for `gnss_check_s` is a loss
+//! (jamming). Each change is said by STATUSTEXT (with what
 //! our fixes claim meanwhile) and carried in the `autopilot` service (`AutopilotMsg::gnss_state`).
 //! The autopilot's own fused position (GLOBAL_POSITION_INT) is never used: it may hold our fixes.
 
+use std::collections::VecDeque;
 use std::time::Duration;
 
-use geoloc_core::filter::State;
 use geoloc_core::geodesy::{EnuFrame, Geodetic};
 use mavlink::dialects::common::MavSeverity;
 
@@ -35,6 +37,21 @@ pub enum GnssState {
     SpoofingAlarm = 3,
     Lost = 4,
 }
+
+/// One of our accepted fixes, as the check needs it.
+#[derive(Debug, Clone, Copy)]
+pub struct OurFix {
+    /// Capture time (monotonic).
+    pub t_ns: u64,
+    pub enu: [f64; 3],
+    /// The fix's claimed horizontal 1-sigma (m, both axes together).
+    pub sigma_h_m: f64,
+    /// The vehicle's speed (m/s, from the filter): the receiver's timing error at it.
+    pub speed_mps: f64,
+}
+
+/// GNSS samples kept to interpolate the receiver's track at a fix's capture time (at 10 Hz, 6 s).
+const TRACK: usize = 64;
 
 /// Settings of the check.
 #[derive(Debug, Clone, Copy)]
@@ -66,6 +83,8 @@ pub struct GnssCheck {
     no_fix_since: Option<u64>,
     last_sample_ns: Option<u64>,
     last: Option<Comparison>,
+    /// Recent 3D GNSS fixes: (receive time, ENU position, sigma).
+    track: VecDeque<(u64, [f64; 3], f64)>,
     /// Counters for the summary.
     pub samples: u64,
     pub compared: u64,
@@ -90,6 +109,7 @@ impl GnssCheck {
             no_fix_since: None,
             last_sample_ns: None,
             last: None,
+            track: VecDeque::new(),
             samples: 0,
             compared: 0,
             disagreeing: 0,
@@ -108,49 +128,79 @@ impl GnssCheck {
         self.last
     }
 
-    /// A GNSS sample, with our filtered state at its receive time (None before our first fix).
-    /// Returns the comparison and a text to say when the state changed.
+    /// A GNSS sample: kept for the comparison, and watched for a loss. `ours_sigma_h_m` is what
+    /// our fixes claim now (for the text).
     pub fn on_sample(
         &mut self,
         g: &GnssRaw,
-        ours: Option<&State>,
         frame: &EnuFrame,
-    ) -> (Option<Comparison>, Option<(MavSeverity, String)>) {
+        ours_sigma_h_m: Option<f64>,
+    ) -> Option<(MavSeverity, String)> {
         self.samples += 1;
         self.last_sample_ns = Some(g.t_ns);
         if g.fix_type < 3 {
             self.no_fix_since.get_or_insert(g.t_ns);
-            return (None, self.update(g.t_ns, None, ours));
+            return self.update(g.t_ns, None, ours_sigma_h_m);
         }
         self.no_fix_since = None;
-        let Some(s) = ours else {
-            return (None, self.update(g.t_ns, None, ours));
-        };
         let p = frame.to_enu(Geodetic {
             lat_deg: g.lat_deg,
             lon_deg: g.lon_deg,
             alt_m: g.alt_m,
         });
-        let [e, n, _] = s.position();
-        let (de, dn) = (p[0] - e, p[1] - n);
-        let [ve, vn, _] = s.velocity();
-        let lag = ve.hypot(vn) * self.cfg.latency_s;
-        let extra = g.sigma_h_m * g.sigma_h_m + lag * lag + s.conflict_m2[0] / 2.0;
-        // Ours (E, N block) plus the receiver's, isotropic.
-        let (a, b, d) = (s.p[(0, 0)] + extra, s.p[(0, 1)], s.p[(1, 1)] + extra);
-        let det = a * d - b * b;
-        let m2 = if det > 0.0 {
-            (d * de * de - 2.0 * b * de * dn + a * dn * dn) / det
+        if self.track.len() >= TRACK {
+            self.track.pop_front();
+        }
+        let sigma = if g.sigma_h_m.is_finite() {
+            g.sigma_h_m
         } else {
-            f64::INFINITY
+            5.0
         };
+        self.track.push_back((g.t_ns, p, sigma));
+        if self.state == GnssState::Lost {
+            self.state = GnssState::Agrees;
+            return Some((MavSeverity::MAV_SEVERITY_NOTICE, "geoloc: GNSS back".into()));
+        }
+        None
+    }
+
+    /// The receiver's track at `t` (linear between samples at most 1 s apart; the newest if `t`
+    /// is at most 0.3 s after it) and its sigma.
+    fn track_at(&self, t: u64) -> Option<([f64; 3], f64)> {
+        let newest = self.track.back()?;
+        if t >= newest.0 {
+            return (t - newest.0 <= 300_000_000).then_some((newest.1, newest.2));
+        }
+        let k = self.track.iter().position(|s| s.0 > t)?;
+        let (a, b) = (self.track.get(k.checked_sub(1)?)?, self.track.get(k)?);
+        if b.0 - a.0 > 1_000_000_000 {
+            return None;
+        }
+        let f = (t - a.0) as f64 / (b.0 - a.0).max(1) as f64;
+        Some((
+            [0, 1, 2].map(|i| a.1[i] + f * (b.1[i] - a.1[i])),
+            a.2.max(b.2),
+        ))
+    }
+
+    /// One of our accepted fixes against the receiver's track at its capture time. Returns the
+    /// comparison (None without GNSS around that time) and a text when the state changed.
+    pub fn on_fix(&mut self, f: &OurFix) -> (Option<Comparison>, Option<(MavSeverity, String)>) {
+        let Some((p, sigma_gnss)) = self.track_at(f.t_ns) else {
+            return (None, None);
+        };
+        let (de, dn) = (p[0] - f.enu[0], p[1] - f.enu[1]);
+        let lag = f.speed_mps * self.cfg.latency_s;
+        // Per axis: half our horizontal variance, the receiver's (taken per axis: conservative),
+        // and its timing error at speed.
+        let var = f.sigma_h_m * f.sigma_h_m / 2.0 + sigma_gnss * sigma_gnss + lag * lag;
         self.compared += 1;
         let c = Comparison {
             offset_m: de.hypot(dn),
-            offset_sigma: m2.max(0.0).sqrt(),
+            offset_sigma: ((de * de + dn * dn) / var.max(1e-6)).sqrt(),
             state: self.state,
         };
-        let text = self.update(g.t_ns, Some(c), ours);
+        let text = self.update(f.t_ns, Some(c), Some(f.sigma_h_m));
         let c = Comparison {
             state: self.state,
             ..c
@@ -160,20 +210,24 @@ impl GnssCheck {
     }
 
     /// No sample at all for `hold` after some: the receiver is gone (jammed, unplugged).
-    pub fn tick(&mut self, now_ns: u64, ours: Option<&State>) -> Option<(MavSeverity, String)> {
+    pub fn tick(
+        &mut self,
+        now_ns: u64,
+        ours_sigma_h_m: Option<f64>,
+    ) -> Option<(MavSeverity, String)> {
         let silent = self
             .last_sample_ns
             .is_some_and(|t| gap(now_ns, t) >= self.cfg.hold);
         if silent && self.state != GnssState::Lost {
             self.no_fix_since.get_or_insert(now_ns);
-            return self.update(now_ns, None, ours);
+            return self.update(now_ns, None, ours_sigma_h_m);
         }
         None
     }
 
-    fn ours_text(ours: Option<&State>) -> String {
-        match ours {
-            Some(s) => format!("vision fixes take over (sigma {:.1} m)", s.sigma_h_m()),
+    fn ours_text(ours_sigma_h_m: Option<f64>) -> String {
+        match ours_sigma_h_m {
+            Some(s) => format!("vision fixes take over (sigma {s:.1} m)"),
             None => "no vision fix either".into(),
         }
     }
@@ -182,7 +236,7 @@ impl GnssCheck {
         &mut self,
         t: u64,
         c: Option<Comparison>,
-        ours: Option<&State>,
+        ours: Option<f64>,
     ) -> Option<(MavSeverity, String)> {
         let was = self.state;
         if let Some(since) = self.no_fix_since {
@@ -252,31 +306,23 @@ impl GnssCheck {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Matrix6, Vector6};
 
-    fn ours(e: f64, n: f64, sigma: f64) -> State {
-        State {
-            t_ns: 0,
-            x: Vector6::new(e, n, 100.0, 0.0, 5.0, 0.0),
-            p: Matrix6::identity() * (sigma * sigma / 2.0),
-            last_sequence: 0,
-            conflict_m2: [0.0; 2],
-        }
+    fn check() -> GnssCheck {
+        GnssCheck::new(CheckConfig {
+            sigma: 5.0,
+            hold: Duration::from_secs(2),
+            latency_s: 0.2,
+        })
     }
 
     #[test]
     fn a_dragged_track_raises_the_alarm_a_true_one_does_not_and_a_loss_is_said() {
-        let origin = Geodetic {
+        let frame = EnuFrame::new(Geodetic {
             lat_deg: 47.0,
             lon_deg: 8.0,
             alt_m: 0.0,
-        };
-        let frame = EnuFrame::new(origin);
-        let mut check = GnssCheck::new(CheckConfig {
-            sigma: 5.0,
-            hold: Duration::from_secs(2),
-            latency_s: 0.2,
         });
+        let mut check = check();
         let sample = |t_s: f64, e: f64, n: f64, fix: u8| {
             let g = frame.to_geodetic([e, n, 100.0]);
             GnssRaw {
@@ -288,35 +334,40 @@ mod tests {
                 sigma_h_m: 1.5,
             }
         };
+        // The vehicle flies east at 5 m/s; GNSS at 5 Hz, our fixes at 2 Hz (captured 0.3 s before
+        // they are compared).
+        let fix = |t_s: f64| OurFix {
+            t_ns: (t_s * 1e9) as u64,
+            enu: [5.0 * t_s, 0.0, 100.0],
+            sigma_h_m: 1.0,
+            speed_mps: 5.0,
+        };
         let mut texts = Vec::new();
-        // 20 s truthful (within 1 m), then dragged east at 1 m/s.
-        for k in 0..100 {
-            let t = k as f64 * 0.2;
-            let (_, txt) =
-                check.on_sample(&sample(t, 0.7, -0.5, 3), Some(&ours(0.0, 0.0, 1.0)), &frame);
-            texts.extend(txt);
-        }
-        assert_eq!(check.alarms, 0, "no false alarm on the truthful part");
-        assert_eq!(check.state(), GnssState::Agrees);
         let mut alarm_at = None;
-        for k in 0..100 {
-            let t = 20.0 + k as f64 * 0.2;
-            let drag = k as f64 * 0.2;
-            check.on_sample(&sample(t, drag, 0.0, 3), Some(&ours(0.0, 0.0, 1.0)), &frame);
+        for k in 0..250 {
+            let t = k as f64 * 0.2;
+            // Truthful (0.5 m off) for 20 s, dragged east at 1 m/s from 20 s, no fix from 45 s.
+            let drag = if t >= 20.0 { t - 20.0 } else { 0.0 };
+            let fix_type = if t >= 45.0 { 1 } else { 3 };
+            texts.extend(check.on_sample(
+                &sample(t, 5.0 * t + 0.5 + drag, -0.3, fix_type),
+                &frame,
+                Some(1.0),
+            ));
+            if k % 5 == 2 {
+                let (_, txt) = check.on_fix(&fix(t - 0.3));
+                texts.extend(txt);
+            }
+            if t < 20.0 {
+                assert_eq!(check.alarms, 0, "false alarm at {t}");
+            }
             if check.state() == GnssState::SpoofingAlarm && alarm_at.is_none() {
                 alarm_at = Some(t - 20.0);
             }
         }
-        // sqrt(0.5 + 2.25 + 0.04 + 0.5) = 1.81 m per axis: 5 sigma = 9 m, reached at 9 s, then 2 s held.
+        // Per axis sqrt(0.5 + 2.25 + 1) = 1.94 m: 5 sigma = 9.7 m, reached at about 9.7 s, held 2 s.
         let at = alarm_at.expect("alarm");
-        assert!((10.0..=12.0).contains(&at), "{at}");
-        // Jammed: no 3D fix.
-        for k in 0..20 {
-            let t = 40.0 + k as f64 * 0.2;
-            let (_, txt) =
-                check.on_sample(&sample(t, 0.0, 0.0, 1), Some(&ours(0.0, 0.0, 1.0)), &frame);
-            texts.extend(txt);
-        }
+        assert!((10.0..=13.5).contains(&at), "{at}");
         assert_eq!(check.state(), GnssState::Lost);
         assert!(
             texts
@@ -324,28 +375,35 @@ mod tests {
                 .any(|(_, t)| t.starts_with("geoloc: GNSS lost")),
             "{texts:?}"
         );
+        assert!(
+            texts.iter().any(|(_, t)| t.contains("spoofed?")),
+            "{texts:?}"
+        );
         assert_eq!((check.alarms, check.losses), (1, 1));
     }
 
     #[test]
-    fn silence_after_samples_is_a_loss() {
-        let mut check = GnssCheck::new(CheckConfig {
-            sigma: 5.0,
-            hold: Duration::from_secs(2),
-            latency_s: 0.2,
-        });
+    fn silence_after_samples_is_a_loss_and_no_gnss_is_no_comparison() {
+        let mut check = check();
         let frame = EnuFrame::new(Geodetic {
             lat_deg: 0.0,
             lon_deg: 0.0,
             alt_m: 0.0,
         });
+        let f = OurFix {
+            t_ns: 1_000_000_000,
+            enu: [0.0; 3],
+            sigma_h_m: 1.0,
+            speed_mps: 0.0,
+        };
+        assert!(check.on_fix(&f).0.is_none(), "nothing to compare with");
         let g = GnssRaw {
             t_ns: 1_000_000_000,
             fix_type: 3,
             sigma_h_m: 1.0,
             ..Default::default()
         };
-        check.on_sample(&g, Some(&ours(0.0, 0.0, 1.0)), &frame);
+        check.on_sample(&g, &frame, None);
         assert!(check.tick(2_000_000_000, None).is_none());
         let t = check.tick(3_100_000_000, None).expect("loss said");
         assert!(t.1.contains("no vision fix either"), "{t:?}");

@@ -384,11 +384,11 @@ impl GnssSummary {
     }
 }
 
-/// `gnss.csv`: every GNSS sample compared with our fix (appended to after a restart).
+/// `gnss.csv`: each of our accepted fixes compared with the GNSS track (appended to after a restart).
 pub(super) struct GnssFile(std::io::BufWriter<std::fs::File>);
 
 /// The columns of `gnss.csv`.
-pub const GNSS_HEADER: &str = "t_ns,lat,lon,sigma_h_gnss,offset_m,offset_sigma,state";
+pub const GNSS_HEADER: &str = "t_ns,lat,lon,sigma_h,offset_m,offset_sigma,state";
 
 impl GnssFile {
     pub(super) fn open(path: &std::path::Path) -> Result<Self, StageError> {
@@ -405,18 +405,21 @@ impl GnssFile {
         Ok(GnssFile(w))
     }
 
+    /// A row: the fix's capture time, position and sigma, its offset from the GNSS track.
     pub(super) fn write(
         &mut self,
-        g: &super::spoofing::GnssRaw,
+        frame: &EnuFrame,
+        f: &super::spoofing::OurFix,
         c: &super::spoofing::Comparison,
     ) -> Result<(), StageError> {
+        let g = frame.to_geodetic(f.enu);
         writeln!(
             self.0,
             "{},{:.8},{:.8},{:.3},{:.3},{:.3},{}",
-            g.t_ns,
+            f.t_ns,
             g.lat_deg,
             g.lon_deg,
-            g.sigma_h_m,
+            f.sigma_h_m,
             c.offset_m,
             c.offset_sigma,
             geoloc_ipc_types::GNSS_STATES[c.state as usize]
