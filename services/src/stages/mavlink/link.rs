@@ -143,6 +143,8 @@ pub(super) fn on_message(shared: &mut Shared, msg: &MavMessage, t: u64) {
             };
             shared.gnss = Some(GnssRaw {
                 t_ns: t,
+                time_usec: g.time_usec,
+                timing_sigma_s: 0.0,
                 lat_deg: g.lat as f64 * 1e-7,
                 lon_deg: g.lon as f64 * 1e-7,
                 alt_m: g.alt as f64 / 1000.0,

@@ -51,6 +51,10 @@ use profile::Output;
 pub use trace::FILTERED_HEADER;
 use trace::*;
 
+/// 1-sigma timing error of a GNSS fix dated by its own time through SYSTEM_TIME (the jitter of
+/// SYSTEM_TIME's arrival).
+const GNSS_DATED_SIGMA_S: f64 = 0.03;
+
 /// Most frames waiting for their first message (more only while the link is down).
 const PENDING: usize = 64;
 
@@ -225,7 +229,16 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         if mcfg.gnss_check_sigma > 0.0 {
             let now = now_ns();
             let ours = filter.predict(now).map(|s| s.sigma_h_m());
-            if let Some(g) = gnss_new {
+            if let Some(mut g) = gnss_new {
+                // Dated by its own UNIX time through SYSTEM_TIME when the autopilot gives both
+                // (and they agree with the arrival within 2 s): a few ms instead of a latency.
+                if ap.time_unix_us > 0 && g.time_usec > 1_000_000_000_000_000 {
+                    let t = g.time_usec as i128 * 1000 - unix_offset_ns;
+                    if t > 0 && (t as u64).abs_diff(g.t_ns) < 2_000_000_000 {
+                        g.t_ns = t as u64;
+                        g.timing_sigma_s = GNSS_DATED_SIGMA_S;
+                    }
+                }
                 if let Some((sev, t)) = gnss_check.on_sample(&g, &frame, ours) {
                     health.say(sev, t);
                 }

@@ -16,8 +16,13 @@ use mavlink::dialects::common::MavSeverity;
 /// A GPS_RAW_INT as received.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct GnssRaw {
-    /// Monotonic receive time.
+    /// Monotonic time of the fix: its own UNIX time through the autopilot's SYSTEM_TIME when both
+    /// are known (`timing_sigma_s` small), else the receive time.
     pub t_ns: u64,
+    /// The message's `time_usec` (UNIX time of the fix, or the autopilot's boot time).
+    pub time_usec: u64,
+    /// 1-sigma error of `t_ns` (s).
+    pub timing_sigma_s: f64,
     pub lat_deg: f64,
     pub lon_deg: f64,
     pub alt_m: f64,
@@ -60,8 +65,8 @@ pub struct CheckConfig {
     pub sigma: f64,
     /// How long a disagreement (or a loss) must last before the alarm.
     pub hold: Duration,
-    /// Latency between the receiver's fix and its arrival here (s): its error at the vehicle's
-    /// speed is added to the GNSS sigma.
+    /// 1-sigma timing error of a GNSS fix dated by its arrival (s; a fix dated by its own time
+    /// carries its own): its error at the vehicle's speed is added to the GNSS sigma.
     pub latency_s: f64,
 }
 
@@ -83,8 +88,8 @@ pub struct GnssCheck {
     no_fix_since: Option<u64>,
     last_sample_ns: Option<u64>,
     last: Option<Comparison>,
-    /// Recent 3D GNSS fixes: (receive time, ENU position, sigma).
-    track: VecDeque<(u64, [f64; 3], f64)>,
+    /// Recent 3D GNSS fixes: (time, ENU position, sigma, timing sigma).
+    track: VecDeque<(u64, [f64; 3], f64, f64)>,
     /// Counters for the summary.
     pub samples: u64,
     pub compared: u64,
@@ -156,7 +161,15 @@ impl GnssCheck {
         } else {
             5.0
         };
-        self.track.push_back((g.t_ns, p, sigma));
+        let timing = if g.timing_sigma_s > 0.0 {
+            g.timing_sigma_s
+        } else {
+            self.cfg.latency_s
+        };
+        // A sample older than the newest (a time base that moved) is not kept.
+        if self.track.back().is_none_or(|b| g.t_ns > b.0) {
+            self.track.push_back((g.t_ns, p, sigma, timing));
+        }
         if self.state == GnssState::Lost {
             self.state = GnssState::Agrees;
             return Some((MavSeverity::MAV_SEVERITY_NOTICE, "geoloc: GNSS back".into()));
@@ -165,11 +178,12 @@ impl GnssCheck {
     }
 
     /// The receiver's track at `t` (linear between samples at most 1 s apart; the newest if `t`
-    /// is at most 0.3 s after it) and its sigma.
-    fn track_at(&self, t: u64) -> Option<([f64; 3], f64)> {
+    /// is at most 0.3 s after it, its timing error grown by the gap), its sigma and timing sigma.
+    fn track_at(&self, t: u64) -> Option<([f64; 3], f64, f64)> {
         let newest = self.track.back()?;
         if t >= newest.0 {
-            return (t - newest.0 <= 300_000_000).then_some((newest.1, newest.2));
+            let late = (t - newest.0) as f64 * 1e-9;
+            return (late <= 0.3).then_some((newest.1, newest.2, newest.3.hypot(late)));
         }
         let k = self.track.iter().position(|s| s.0 > t)?;
         let (a, b) = (self.track.get(k.checked_sub(1)?)?, self.track.get(k)?);
@@ -180,17 +194,18 @@ impl GnssCheck {
         Some((
             [0, 1, 2].map(|i| a.1[i] + f * (b.1[i] - a.1[i])),
             a.2.max(b.2),
+            a.3.max(b.3),
         ))
     }
 
     /// One of our accepted fixes against the receiver's track at its capture time. Returns the
     /// comparison (None without GNSS around that time) and a text when the state changed.
     pub fn on_fix(&mut self, f: &OurFix) -> (Option<Comparison>, Option<(MavSeverity, String)>) {
-        let Some((p, sigma_gnss)) = self.track_at(f.t_ns) else {
+        let Some((p, sigma_gnss, timing)) = self.track_at(f.t_ns) else {
             return (None, None);
         };
         let (de, dn) = (p[0] - f.enu[0], p[1] - f.enu[1]);
-        let lag = f.speed_mps * self.cfg.latency_s;
+        let lag = f.speed_mps * timing;
         // Per axis: half our horizontal variance, the receiver's (taken per axis: conservative),
         // and its timing error at speed.
         let var = f.sigma_h_m * f.sigma_h_m / 2.0 + sigma_gnss * sigma_gnss + lag * lag;
@@ -327,6 +342,8 @@ mod tests {
             let g = frame.to_geodetic([e, n, 100.0]);
             GnssRaw {
                 t_ns: (t_s * 1e9) as u64,
+                time_usec: 0,
+                timing_sigma_s: 0.0,
                 lat_deg: g.lat_deg,
                 lon_deg: g.lon_deg,
                 alt_m: g.alt_m,
