@@ -18,7 +18,16 @@ struct Cluster {
 impl Cluster {
     fn start(state: &Path) -> Cluster {
         let script = repo_root().join("deploy/slurm/cluster.sh");
+        // Started with a PATH that lacks the sbin folders (as many users' PATH does): the script
+        // must find the daemons where Debian puts them by itself.
+        let path: Vec<String> = std::env::var("PATH")
+            .unwrap_or_default()
+            .split(':')
+            .filter(|d| !d.ends_with("sbin"))
+            .map(str::to_string)
+            .collect();
         let o = Command::new(&script)
+            .env("PATH", path.join(":"))
             .arg("start")
             .arg(state)
             .output()

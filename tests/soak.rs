@@ -2,7 +2,8 @@
 //! through `geoloc launch` in realtime mode for 3 minutes while it injects 20 seeded faults
 //! (SIGKILL and SIGSTOP of stages and of the launcher, a stalled camera, an exiting stage, a full
 //! output disk, the database moved away and replaced). It must end with every pose belonging to its
-//! frame, no false accept, no orphaned process, no shared memory left, poses after the last fault,
+//! frame, no false accept, no orphaned process, no shared memory left, accepted fixes after the last
+//! fault and at least 90 % of the frames with a pose accepted,
 //! no restart for a stop shorter than the hang timeout, and a clean exit.
 
 use std::process::Command;
@@ -38,6 +39,8 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
         "restarts_after_short_pauses",
         "restarts",
         "poses_after_last_fault",
+        "accepted_after_last_fault",
+        "accepted_share",
         "clean_exit",
         "failure",
     ]
@@ -86,6 +89,18 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
     );
     assert!(
         r["poses_after_last_fault"].as_u64().unwrap_or(0) > 0,
+        "{}",
+        show()
+    );
+    // The vehicle's fixes survive the faults: accepted after the last one, and a share of at least
+    // the stated floor of the frames with a pose (every accepted one within 10 m: false_accepts).
+    assert!(
+        r["accepted_after_last_fault"].as_u64().unwrap_or(0) > 0,
+        "{}",
+        show()
+    );
+    assert!(
+        r["accepted_share"].as_f64().unwrap_or(0.0) >= 0.9,
         "{}",
         show()
     );

@@ -12,9 +12,21 @@ if [ -z "$cmd" ] || [ -z "$state" ]; then
   sed -n 's/^# \{0,1\}//p' "$0" | sed -n '1,8p' >&2
   exit 64
 fi
-for b in munged slurmctld slurmd sinfo; do
-  command -v "$b" >/dev/null || { echo "cluster.sh: $b not found: run scripts/setup.sh" >&2; exit 69; }
-done
+# Debian puts the daemons in /usr/sbin, which not every user's PATH has: look there by absolute path
+# first, then in PATH.
+find_bin() {
+  local d
+  for d in /usr/sbin /sbin /usr/bin /bin; do
+    if [ -x "$d/$1" ]; then echo "$d/$1"; return 0; fi
+  done
+  command -v "$1" 2>/dev/null && return 0
+  echo "cluster.sh: $1 not found (looked in /usr/sbin, /sbin, /usr/bin, /bin and PATH): run scripts/setup.sh" >&2
+  return 69
+}
+MUNGED="$(find_bin munged)"
+SLURMCTLD="$(find_bin slurmctld)"
+SLURMD="$(find_bin slurmd)"
+SINFO="$(find_bin sinfo)"
 mkdir -p "$state"
 state="$(cd "$state" && pwd)"
 conf="$state/slurm.conf"
@@ -42,7 +54,7 @@ start)
   [ -f "$state/munge/munge.key" ] || { mungekey --create --keyfile="$state/munge/munge.key" 2>/dev/null \
     || dd if=/dev/urandom of="$state/munge/munge.key" bs=1024 count=1 status=none; }
   chmod 600 "$state/munge/munge.key"
-  munged --force --socket="$state/munge/munge.sock" --key-file="$state/munge/munge.key" \
+  "$MUNGED" --force --socket="$state/munge/munge.sock" --key-file="$state/munge/munge.key" \
     --pid-file="$state/munged.pid" --log-file="$state/munged.log" --seed-file="$state/munge/seed"
   port="${SLURM_PORT:-$(python3 -c 'import socket
 s=socket.socket(); s.bind(("127.0.0.1",0)); p=s.getsockname()[1]; s.close()
@@ -50,7 +62,7 @@ t=socket.socket(); t.bind(("127.0.0.1",0)); q=t.getsockname()[1]; t.close(); pri
   read -r ctld_port d_port <<<"$port"
   d_port="${d_port:-$((ctld_port + 1))}"
   host="$(hostname -s)"
-  node="$(slurmd -C | head -n 1 | sed 's/^NodeName=[^ ]* //')"
+  node="$("$SLURMD" -C | head -n 1 | sed 's/^NodeName=[^ ]* //')"
   cat >"$conf" <<CONF
 # Written by deploy/slurm/cluster.sh: a single-node test cluster in $state.
 ClusterName=geoloc
@@ -91,10 +103,10 @@ CONF
   # containers); the v1 plugin loads with or without it (tested both ways).
   echo "CgroupPlugin=cgroup/v1" >"$state/cgroup.conf"
   export SLURM_CONF="$conf"
-  slurmctld -f "$conf"
-  slurmd -f "$conf"
+  "$SLURMCTLD" -f "$conf"
+  "$SLURMD" -f "$conf"
   for _ in $(seq 100); do
-    if sinfo -h -o '%T' 2>/dev/null | grep -qE '^(idle|mixed|allocated)'; then
+    if "$SINFO" -h -o '%T' 2>/dev/null | grep -qE '^(idle|mixed|allocated)'; then
       echo "export SLURM_CONF=$conf"
       exit 0
     fi

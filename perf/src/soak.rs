@@ -5,8 +5,9 @@
 //! memory are measured and written to `WORK/soak.json` and `WORK/soak.md`.
 //!
 //! `soak --minutes 20 --faults 120 --seed 7 --work /tmp/soak` (see perf/README.md); the exit code is
-//! 1 when a hard rule is broken (a mixed-up pose, an orphan, leftover shared memory, a pipeline that
-//! stopped), so a test can run a short soak.
+//! 1 when a hard rule is broken (a mixed-up pose, a false accept, fewer accepted fixes than
+//! `--min-accepted-share` or none after the last fault, an orphan, leftover shared memory, a pipeline
+//! that stopped), so a test can run a short soak.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::{BufRead, BufReader};
@@ -45,6 +46,11 @@ struct Args {
     /// Frame rate of the replay.
     #[arg(long, default_value_t = 2.0)]
     rate_hz: f64,
+    /// Smallest share of the frames with a pose that must be accepted fixes (faults lose frames;
+    /// they must not turn the vehicle's fixes into rejections). A run of this flight without
+    /// faults accepts every frame.
+    #[arg(long, default_value_t = 0.9)]
+    min_accepted_share: f64,
     /// Folder of `geoloc` and the stage binaries (default: this binary's folder).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
@@ -160,6 +166,9 @@ fn main() -> Result<()> {
     let args = Args::parse();
     if args.minutes <= 0.0 || args.rate_hz <= 0.0 {
         bail!("--minutes and --rate-hz must be positive");
+    }
+    if !(0.0..=1.0).contains(&args.min_accepted_share) {
+        bail!("--min-accepted-share must be in 0..=1");
     }
     let span = args.minutes * 60.0 - 35.0;
     if args.faults > 0 && span < 5.0 * args.faults as f64 {
@@ -1023,6 +1032,12 @@ impl Soak {
             .values()
             .filter(|m| m.header.capture_ns > last_fault_ns)
             .count();
+        // Accepted fixes after the last fault: the vehicle flies on these, not on rejections.
+        let accepted_after_last_fault = poses
+            .values()
+            .filter(|m| m.header.capture_ns > last_fault_ns && m.ok == 1)
+            .count();
+        let accepted_share = ok as f64 / poses.len().max(1) as f64;
         let mut by_kind: BTreeMap<String, (usize, usize)> = BTreeMap::new();
         for (k, f) in faults.iter().enumerate() {
             let e = by_kind.entry(f.kind.clone()).or_default();
@@ -1036,6 +1051,9 @@ impl Soak {
             || !leftovers.is_empty()
             || failure.is_some()
             || poses_after_last_fault == 0
+            || accepted_after_last_fault == 0
+            || accepted_share < self.args.min_accepted_share
+            || false_accepts > 0
             || !clean_exit;
         let json = serde_json::json!({
             "minutes": self.args.minutes,
@@ -1050,6 +1068,9 @@ impl Soak {
             "frames_seen": captured,
             "frames_lost_without_fault": lost_before_faults,
             "accepted": ok,
+            "accepted_share": accepted_share,
+            "min_accepted_share": self.args.min_accepted_share,
+            "accepted_after_last_fault": accepted_after_last_fault,
             "correct_within_10m": correct,
             "false_accepts": false_accepts,
             "rejected": rejected,
