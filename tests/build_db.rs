@@ -384,8 +384,7 @@ fn sigterm_stops_a_build_at_a_checkpoint_and_a_second_build_of_the_same_path_is_
 
 #[test]
 fn a_gpu_execution_provider_that_does_not_load_is_an_error_not_a_cpu_build() {
-    let Some(shared) = shared() else {
-        eprintln!("../shared is missing: skipped");
+    let Some(shared) = require_shared() else {
         return;
     };
     let tmp = tempfile::tempdir().expect("tmp");

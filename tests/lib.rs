@@ -18,6 +18,39 @@ pub fn shared() -> Option<PathBuf> {
     p.is_dir().then_some(p)
 }
 
+/// The one variable that lets a test skip when a real part it needs is missing (`../shared`, root):
+/// `GEOLOC_TEST_ALLOW_SKIP=1`. Without it such a test fails and says what is missing; CI never sets
+/// it, so a missing precondition there is a failure, never a pass.
+pub const ALLOW_SKIP: &str = "GEOLOC_TEST_ALLOW_SKIP";
+
+/// Fails the test for a missing precondition, unless skipping is allowed (then says so and the
+/// caller returns).
+pub fn missing(what: &str) {
+    if std::env::var(ALLOW_SKIP).as_deref() == Ok("1") {
+        eprintln!("skipped ({ALLOW_SKIP}=1): {what}");
+    } else {
+        panic!("{what} (set {ALLOW_SKIP}=1 to skip this test knowingly)");
+    }
+}
+
+/// `../shared`, or a failure (a skip with [`ALLOW_SKIP`]).
+pub fn require_shared() -> Option<PathBuf> {
+    let s = shared();
+    if s.is_none() {
+        missing("../shared must lie beside the repository for this test");
+    }
+    s
+}
+
+/// True when running as root; otherwise a failure (a skip with [`ALLOW_SKIP`]).
+pub fn require_root() -> bool {
+    let root = nix::unistd::getuid().is_root();
+    if !root {
+        missing("this test switches to another uid and needs root (CI runs as root)");
+    }
+    root
+}
+
 /// The `geoloc` binary (built by `cargo build --workspace` before the tests).
 pub fn geoloc_bin() -> PathBuf {
     let exe = std::env::current_exe().unwrap_or_default();
@@ -243,4 +276,28 @@ pub fn localize_summary(
     eprintln!("{stdout}");
     serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary"))
         .expect("json")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missing_precondition_fails_unless_skipping_is_allowed() {
+        // The only test of this binary that touches the variable.
+        std::env::remove_var(ALLOW_SKIP);
+        let failed = std::panic::catch_unwind(|| missing("a missing part"));
+        let msg = failed
+            .expect_err("fails without the variable")
+            .downcast::<String>()
+            .map(|s| *s)
+            .unwrap_or_default();
+        assert!(
+            msg.contains(ALLOW_SKIP) && msg.contains("a missing part"),
+            "{msg}"
+        );
+        std::env::set_var(ALLOW_SKIP, "1");
+        assert!(std::panic::catch_unwind(|| missing("a missing part")).is_ok());
+        std::env::remove_var(ALLOW_SKIP);
+    }
 }

@@ -141,8 +141,7 @@ fn bad_rasters_get_clear_errors() {
 /// the same ENU texture.
 #[test]
 fn autzen_ortho_in_two_crs_agree() {
-    let Some(shared) = shared() else {
-        eprintln!("../shared is absent: skipped");
+    let Some(shared) = require_shared() else {
         return;
     };
     let d = shared.join("data/autzen");
@@ -207,8 +206,7 @@ fn autzen_ortho_in_two_crs_agree() {
 /// whose 3D points lie on the DSM surface.
 #[test]
 fn autzen_database_points_lie_on_the_dsm() {
-    let Some(shared) = shared() else {
-        eprintln!("../shared is absent: skipped");
+    let Some(shared) = require_shared() else {
         return;
     };
     let tmp = tempfile::tempdir().expect("tmp");

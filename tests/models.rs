@@ -29,8 +29,7 @@ fn view() -> RgbImage {
 
 #[test]
 fn onnx_extractors_and_contract() {
-    let Some(shared) = shared() else {
-        eprintln!("../shared is absent: skipped");
+    let Some(shared) = require_shared() else {
         return;
     };
     let models = shared.join("models");
@@ -93,8 +92,7 @@ fn onnx_extractors_and_contract() {
 
 #[test]
 fn xfeat_effnet_database_stays_small() {
-    let Some(shared) = shared() else {
-        eprintln!("../shared is absent: skipped");
+    let Some(shared) = require_shared() else {
         return;
     };
     let tmp = tempfile::tempdir().expect("tmp");

@@ -533,8 +533,7 @@ fn bad_pipeline_configs_fail_before_anything_starts() {
 /// machine's ONNX Runtime is the CPU-only wheel; on a CUDA machine the stage would run on the GPU).
 #[test]
 fn an_unavailable_execution_provider_is_an_error() {
-    let Some(shared) = shared() else {
-        eprintln!("../shared is absent: skipped");
+    let Some(shared) = require_shared() else {
         return;
     };
     let tmp = tempfile::tempdir().expect("tmp");

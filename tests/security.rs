@@ -60,8 +60,7 @@ fn probe(uid: Option<u32>, args: &[String]) -> serde_json::Value {
 
 #[test]
 fn another_user_can_neither_read_frames_nor_publish_poses() {
-    if !nix::unistd::getuid().is_root() {
-        eprintln!("skipped: switching to another uid needs root (CI runs as root)");
+    if !require_root() {
         return;
     }
     let tmp = tempfile::tempdir().expect("tmp");
