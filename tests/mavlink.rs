@@ -91,6 +91,22 @@ fn peer(endpoint: &str, out: &Path, seconds: f64, extra: &[&str]) -> Child {
         .expect("spawn pymavlink peer")
 }
 
+/// Two linked pseudo-terminals at `a` and `b` (socat, installed by the set-up script), as a serial
+/// line between the bridge and the flight controller; kill the child to close them.
+fn pty_pair(a: &Path, b: &Path) -> Child {
+    let socat = Command::new("socat")
+        .arg(format!("pty,raw,echo=0,link={}", a.display()))
+        .arg(format!("pty,raw,echo=0,link={}", b.display()))
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("socat (run ./scripts/setup.sh)");
+    let t = Instant::now();
+    while !(a.exists() && b.exists()) && t.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    socat
+}
+
 /// A pipeline config (the bridge reads `[pipeline]` for the database and output folder).
 fn bridge_config(dir: &Path, name: &str, mavlink: &str) -> (PathBuf, String) {
     let instance = format!("m{}_{name}", std::process::id());
@@ -792,16 +808,7 @@ fn a_serial_link_carries_the_messages_both_ways() {
     // its serial port (`serial:PATH:BAUD`, as /dev/ttyTHS0 on a Jetson), the peer the other.
     let tmp = tempfile::tempdir().expect("tmp");
     let (ap, br) = (tmp.path().join("ap"), tmp.path().join("bridge"));
-    let mut socat = Command::new("socat")
-        .arg(format!("pty,raw,echo=0,link={}", ap.display()))
-        .arg(format!("pty,raw,echo=0,link={}", br.display()))
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("socat (run ./scripts/setup.sh)");
-    let t = Instant::now();
-    while !(ap.exists() && br.exists()) && t.elapsed() < Duration::from_secs(5) {
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let mut socat = pty_pair(&ap, &br);
     let (cfg, instance) = bridge_config(
         tmp.path(),
         "serial",
@@ -997,16 +1004,7 @@ fn run_gnss(output: &str) -> (Vec<Value>, Value, Vec<HashMap<String, String>>, V
     let _ = fixture(); // built before the decoder's clock starts
     let tmp = tempfile::tempdir().expect("tmp");
     let (fc, br) = (tmp.path().join("fc"), tmp.path().join("gps"));
-    let mut socat = Command::new("socat")
-        .arg(format!("pty,raw,echo=0,link={}", fc.display()))
-        .arg(format!("pty,raw,echo=0,link={}", br.display()))
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("socat (run ./scripts/setup.sh)");
-    let t = Instant::now();
-    while !(fc.exists() && br.exists()) && t.elapsed() < Duration::from_secs(5) {
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let mut socat = pty_pair(&fc, &br);
     let jsonl = tmp.path().join("gnss.jsonl");
     let decoder = Command::new(python())
         .arg(repo_root().join("tests/gnss_peer.py"))

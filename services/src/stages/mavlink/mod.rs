@@ -116,19 +116,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
         FixedOut::open(&ctx.node, &ctx.names.autopilot, &ctx.attrs)?;
     let out = ctx.out_dir();
     std::fs::create_dir_all(&out).map_err(io)?;
-    // Appended to after a restart (the launcher removes it for a fresh run).
-    let filtered_path = out.join("filtered.csv");
-    let fresh = !filtered_path.exists();
-    let mut filtered = std::io::BufWriter::new(
-        std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&filtered_path)
-            .map_err(io)?,
-    );
-    if fresh {
-        writeln!(filtered, "{FILTERED_HEADER}").map_err(io)?;
-    }
+    let mut filtered = append_csv(&out.join("filtered.csv"), FILTERED_HEADER)?;
 
     let (outbox, outbox_rx) = std::sync::mpsc::sync_channel(OUTBOX);
     let link = Arc::new(Link {

@@ -82,23 +82,32 @@ pub(super) fn write_row(
 /// `mavlink.csv`, written as frames are carried (appended to after a restart).
 pub(super) struct TraceFile(std::io::BufWriter<std::fs::File>);
 
+/// Opens one of the stage's CSV files for appending (a restarted stage goes on where it was; the
+/// launcher removes them for a fresh run), writing `header` when the file is new.
+pub(super) fn append_csv(
+    path: &std::path::Path,
+    header: &str,
+) -> Result<std::io::BufWriter<std::fs::File>, StageError> {
+    let fresh = !path.exists();
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| StageError::Io(format!("{}: {e}", path.display())))?;
+    let mut w = std::io::BufWriter::new(f);
+    if fresh {
+        writeln!(w, "{header}").map_err(io)?;
+    }
+    Ok(w)
+}
+
 impl TraceFile {
     pub(super) fn open(path: &std::path::Path) -> Result<Self, StageError> {
-        let fresh = !path.exists();
-        let f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(|e| StageError::Io(format!("{}: {e}", path.display())))?;
-        let mut w = std::io::BufWriter::new(f);
-        if fresh {
-            writeln!(
-                w,
-                "sequence,image_index,capture_ns,fix_received_ns,first_message_ns"
-            )
-            .map_err(io)?;
-        }
-        Ok(Self(w))
+        append_csv(
+            path,
+            "sequence,image_index,capture_ns,fix_received_ns,first_message_ns",
+        )
+        .map(Self)
     }
 
     pub(super) fn write(&mut self, t: &Trace) -> Result<(), StageError> {
@@ -392,17 +401,7 @@ pub const GNSS_HEADER: &str = "t_ns,lat,lon,sigma_h,offset_m,offset_sigma,state"
 
 impl GnssFile {
     pub(super) fn open(path: &std::path::Path) -> Result<Self, StageError> {
-        let fresh = !path.exists();
-        let f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(io)?;
-        let mut w = std::io::BufWriter::new(f);
-        if fresh {
-            writeln!(w, "{GNSS_HEADER}").map_err(io)?;
-        }
-        Ok(GnssFile(w))
+        append_csv(path, GNSS_HEADER).map(GnssFile)
     }
 
     /// A row: the fix's capture time, position and sigma, its offset from the GNSS track.
