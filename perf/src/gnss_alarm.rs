@@ -16,6 +16,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use geoloc_core::db::Database;
 use geoloc_core::geodesy::{EnuFrame, Geodetic};
+use geoloc_core::queryset::read_truth;
 use geoloc_ipc_types::{PoseMsg, ServiceNames};
 use geoloc_services::ipc::{now_ns, Attrs, PoseOut};
 
@@ -94,24 +95,29 @@ fn frames(args: &Args, frame: &EnuFrame) -> Result<Vec<Frame>> {
         .into_iter()
         .filter_map(|r| Some((r.get("image")?.clone(), r)))
         .collect();
+    let truth_path = args.flight.join("truth.csv");
+    let truth =
+        read_truth(&truth_path).with_context(|| format!("read {}", truth_path.display()))?;
     let mut out = Vec::new();
-    for t in read_csv(&args.flight.join("truth.csv"))? {
-        let image = t.get("image").cloned().unwrap_or_default();
-        let g = |r: &HashMap<String, String>| -> Result<[f64; 3]> {
-            Ok(frame.to_enu(Geodetic {
-                lat_deg: num(r, "lat")?,
-                lon_deg: num(r, "lon")?,
-                alt_m: num(r, "alt_m")?,
-            }))
-        };
+    // In image-name order, as the localizer takes a query set.
+    for (image, t) in truth {
         let fix = match poses.get(&image) {
             Some(p) if p.get("status").map(String::as_str) == Some("ok") => {
-                Some((g(p)?, num(p, "sigma_h_m")?, num(p, "sigma_v_m")?))
+                let g = frame.to_enu(Geodetic {
+                    lat_deg: num(p, "lat")?,
+                    lon_deg: num(p, "lon")?,
+                    alt_m: num(p, "alt_m")?,
+                });
+                Some((g, num(p, "sigma_h_m")?, num(p, "sigma_v_m")?))
             }
             _ => None,
         };
         out.push(Frame {
-            truth: g(&t)?,
+            truth: frame.to_enu(Geodetic {
+                lat_deg: t.lat,
+                lon_deg: t.lon,
+                alt_m: t.alt_m,
+            }),
             image,
             fix,
         });

@@ -287,7 +287,8 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 sigma_v_m: p.sigma_v_m,
             };
             let resets_before = filter.stats.resets;
-            let predicted = filter.state_at(h.capture_ns).map(|s| s.position());
+            // The head's prediction (no replay): enough for the size of a relocalisation jump.
+            let predicted = filter.predict(h.capture_ns).map(|s| s.position());
             let fused = match refused {
                 None => Some(filter.fuse(m)),
                 Some(_) => None,
