@@ -1,6 +1,6 @@
 //! Who may talk to the pipeline: everything iceoryx2 creates for a running pipeline is owner-only
-//! (except iceoryx2's own 16-byte node counter, world-writable by its design), and another user on
-//! the same machine can neither read the frames nor publish a pose. The probe runs as uid 65534
+//! (its files under /dev/shm and /tmp/iceoryx2, the node counter and the node folders included),
+//! and another user on the same machine can neither read the frames nor publish a pose. The probe runs as uid 65534
 //! (`nobody`; the test needs root to switch users and says so when it cannot); the same probe as
 //! the owner succeeds, so a probe that could not connect at all would fail the test.
 
@@ -22,7 +22,15 @@ fn walk(dir: &Path, needle: &str, out: &mut Vec<PathBuf>) {
         if p.is_dir() && !p.is_symlink() {
             walk(&p, needle, out);
         }
-        if name.contains(needle) && !name.ends_with("global_mgmt") {
+        if name.contains(needle) {
+            // A node's folder (/tmp/iceoryx2/nodes/ID) holds its files: it is the pipeline's too.
+            if let Some(parent) = p.parent() {
+                if parent.parent() == Some(Path::new("/tmp/iceoryx2/nodes"))
+                    && !out.iter().any(|q| q == parent)
+                {
+                    out.push(parent.to_path_buf());
+                }
+            }
             out.push(p);
         }
     }
@@ -81,12 +89,22 @@ fn another_user_can_neither_read_frames_nor_publish_poses() {
     walk(Path::new("/dev/shm"), &needle, &mut files);
     walk(Path::new("/tmp/iceoryx2"), &needle, &mut files);
     assert!(files.len() > 10, "too few iceoryx2 files found: {files:?}");
+    assert!(
+        files
+            .iter()
+            .any(|f| f.to_string_lossy().ends_with("global_mgmt")),
+        "the node counter was not found: {files:?}"
+    );
+    assert!(
+        files.iter().any(|f| f.is_dir()),
+        "no node folder was found: {files:?}"
+    );
     let mut open_to_others = Vec::new();
     for f in &files {
         let Ok(m) = std::fs::symlink_metadata(f) else {
             continue; // gone meanwhile
         };
-        if m.permissions().mode() & 0o077 != 0 && !m.is_dir() {
+        if m.permissions().mode() & 0o077 != 0 {
             open_to_others.push(format!("{} {:o}", f.display(), m.permissions().mode()));
         }
     }
@@ -146,4 +164,25 @@ fn another_user_can_neither_read_frames_nor_publish_poses() {
     );
     let o = launch.wait_with_output().expect("wait");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // A node counter another user put there first (knowing the instance name) is refused: its
+    // owner could renumber our nodes.
+    let inst2 = format!("t{}_sec2", std::process::id());
+    let planted = Path::new("/dev/shm").join(format!("geoloc_{inst2}_node.0_10_0.global_mgmt"));
+    std::fs::write(&planted, [0u8; 16]).expect("plant");
+    std::os::unix::fs::chown(&planted, Some(65534), Some(65534)).expect("chown");
+    std::fs::set_permissions(&planted, std::fs::Permissions::from_mode(0o666)).expect("chmod");
+    let cfg2 = pipeline_config(dir, &inst2, "mode = \"realtime\"\nrate_hz = 2.0", "");
+    let o = Command::new(geoloc_bin())
+        .args(["launch", "--config"])
+        .arg(&cfg2)
+        .stdin(Stdio::null())
+        .output()
+        .expect("launch");
+    let _ = std::fs::remove_file(&planted);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "ran on a planted node counter: {err}");
+    assert!(
+        err.contains("another user created it") && err.contains("uid 65534"),
+        "{err}"
+    );
 }

@@ -5,6 +5,7 @@ mod build_db;
 mod cli;
 mod db_safety;
 mod fuzz;
+mod jetson;
 mod kubernetes;
 mod localize;
 mod maps;

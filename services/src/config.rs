@@ -548,8 +548,17 @@ impl PipelineConfig {
         Self::from_str(&text, &base).map_err(|e| format!("{}: {e}", path.display()))
     }
 
-    /// Parses and validates.
+    /// Parses and validates for this machine (its cores).
     pub fn from_str(text: &str, base: &Path) -> Result<Self, String> {
+        let ncpu = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
+        Self::from_str_for_cores(text, base, ncpu)
+    }
+
+    /// Parses and validates for a machine with `ncpu` cores (a config checked before it is
+    /// installed on the vehicle).
+    pub fn from_str_for_cores(text: &str, base: &Path, ncpu: usize) -> Result<Self, String> {
         let mut c: PipelineConfig = toml::from_str(text).map_err(|e| e.to_string())?;
         c.base_dir = base.to_path_buf();
         let p = &c.pipeline;
@@ -634,9 +643,6 @@ impl PipelineConfig {
             }
             m.validate()?;
         }
-        let ncpu = std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1);
         for s in Stage::ALL.into_iter().chain([Stage::Mavlink]) {
             let st = c.stages.get(s);
             if let Some(&bad) = st.cores.iter().find(|&&k| k >= ncpu) {

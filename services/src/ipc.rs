@@ -53,14 +53,77 @@ pub fn iox_config(instance: &str) -> Result<Config, IpcError> {
 }
 
 /// A node named after its role.
+///
+/// Every process of the pipeline gets the umask 077 here (before its node, inherited by the stages
+/// the launcher starts): what iceoryx2 creates with the umask (its node folders) and the outputs
+/// are owner-only. iceoryx2 makes the instance's node counter (`/dev/shm/geoloc_<instance>_*global_mgmt`)
+/// readable and writable by every user (it sets mode 0666 explicitly, so a umask does not help).
+/// No other program needs it (the name carries this pipeline's own prefix), so every process of
+/// the pipeline makes it owner-only right after its node exists, and refuses to run on one that
+/// another user created first (whoever owns it could renumber our nodes).
 pub fn node(instance: &str, name: &str) -> Result<Node<Svc>, IpcError> {
     let cfg = iox_config(instance)?;
-    NodeBuilder::new()
+    nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
+    secure_global_mgmt(instance)?;
+    let node = NodeBuilder::new()
         .name(&NodeName::new(name).map_err(|e| err("node name", e))?)
         .config(&cfg)
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Svc>()
-        .map_err(|e| err("creating the iceoryx2 node", e))
+        .map_err(|e| err("creating the iceoryx2 node", e))?;
+    secure_global_mgmt(instance)?;
+    // The node's folder of details and tags: iceoryx2 gives it group read and search (0750,
+    // reapplied after mkdir, so the umask does not reach it).
+    let dir = std::path::PathBuf::from(cfg.global.node_dir().to_string())
+        .join(node.id().value().to_string());
+    owner_only(&dir)?;
+    Ok(node)
+}
+
+/// Clears the group and other bits of `p` (a file or folder this process owns).
+fn owner_only(p: &std::path::Path) -> Result<(), IpcError> {
+    use std::os::unix::fs::PermissionsExt;
+    match std::fs::symlink_metadata(p) {
+        Ok(m) if m.permissions().mode() & 0o077 != 0 => {
+            let mode = m.permissions().mode() & 0o700;
+            std::fs::set_permissions(p, std::fs::Permissions::from_mode(mode))
+                .map_err(|e| err(format!("making {} owner-only", p.display()), e))
+        }
+        _ => Ok(()),
+    }
+}
+
+/// The instance's iceoryx2 global management segments in `/dev/shm`: owned by this user (else an
+/// error) and owner-only (made so when iceoryx2 left them open to everyone).
+fn secure_global_mgmt(instance: &str) -> Result<(), IpcError> {
+    use std::os::unix::fs::MetadataExt;
+    let prefix = format!("geoloc_{instance}_");
+    let Ok(rd) = std::fs::read_dir("/dev/shm") else {
+        return Ok(());
+    };
+    let me = nix::unistd::geteuid().as_raw();
+    for e in rd.flatten() {
+        let n = e.file_name().to_string_lossy().to_string();
+        if !(n.starts_with(&prefix) && n.ends_with("global_mgmt")) {
+            continue;
+        }
+        let p = e.path();
+        let Ok(m) = std::fs::symlink_metadata(&p) else {
+            continue; // removed meanwhile
+        };
+        if m.uid() != me || !m.file_type().is_file() {
+            return Err(IpcError {
+                what: format!("iceoryx2 node counter {}", p.display()),
+                msg: format!(
+                    "owned by uid {} (this process runs as {me}) or not a plain file: another user \
+                     created it; remove it, or give the pipeline another instance name",
+                    m.uid()
+                ),
+            });
+        }
+        owner_only(&p)?;
+    }
+    Ok(())
 }
 
 /// What a stage connects with: services are created with these attributes and opening them
