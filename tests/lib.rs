@@ -278,6 +278,130 @@ pub fn localize_summary(
         .expect("json")
 }
 
+/// Per image: ENU position from a CSV with lat, lon, alt_m columns (rows without a number in them
+/// are left out), with the named extra columns (NaN where empty).
+pub fn read_positions(
+    path: &Path,
+    frame: &geoloc_core::geodesy::EnuFrame,
+    extra: &[&str],
+) -> std::collections::BTreeMap<String, ([f64; 3], Vec<f64>)> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |n: &str| {
+        head.iter()
+            .position(|h| *h == n)
+            .unwrap_or_else(|| panic!("{} has no column {n}: {head:?}", path.display()))
+    };
+    let (la, lo, al) = (col("lat"), col("lon"), col("alt_m"));
+    let ex: Vec<usize> = extra.iter().map(|n| col(n)).collect();
+    let mut out = std::collections::BTreeMap::new();
+    for l in lines {
+        let f: Vec<&str> = l.split(',').collect();
+        let num = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok());
+        let (Some(lat), Some(lon), Some(alt)) = (num(la), num(lo), num(al)) else {
+            continue;
+        };
+        let enu = frame.to_enu(geoloc_core::geodesy::Geodetic {
+            lat_deg: lat,
+            lon_deg: lon,
+            alt_m: alt,
+        });
+        let vals: Vec<f64> = ex.iter().map(|&i| num(i).unwrap_or(f64::NAN)).collect();
+        out.insert(f[0].to_string(), (enu, vals));
+    }
+    out
+}
+
+/// A run judged from its poses.csv and the query set's truth.csv alone (not from the code's own
+/// summary.json): accept/reject as a classifier by 3D error.
+#[derive(Debug, Clone, Default)]
+pub struct Judged {
+    /// Rows of poses.csv (every frame, accepted or not).
+    pub frames: usize,
+    pub accepted: usize,
+    /// Accepted within 5 m of the truth.
+    pub correct: usize,
+    /// Accepted 5-10 m off.
+    pub marginal: usize,
+    /// Accepted more than 10 m off.
+    pub false_accepts: usize,
+    pub rejected: usize,
+    /// RMSE of the accepted fixes' 3D errors (m).
+    pub rmse_3d_m: Option<f64>,
+}
+
+/// Recomputes the classifier of a `localize` (or pipeline) output folder: every row of
+/// `out/poses.csv` with status `ok` against its image's row of `queries/truth.csv` (by file name or
+/// stem), in the database's ENU frame. A fix without a truth row fails the test.
+pub fn judge_run(db: &Path, out: &Path, queries: &Path) -> Judged {
+    let frame = geoloc_core::geodesy::EnuFrame::new(
+        geoloc_core::db::Database::open(db)
+            .expect("db")
+            .manifest
+            .origin,
+    );
+    let truth = read_positions(&queries.join("truth.csv"), &frame, &[]);
+    let stem = |n: &str| {
+        Path::new(n)
+            .with_extension("")
+            .to_string_lossy()
+            .to_string()
+    };
+    let poses = out.join("poses.csv");
+    let text =
+        std::fs::read_to_string(&poses).unwrap_or_else(|e| panic!("{}: {e}", poses.display()));
+    let fixes = read_positions(&poses, &frame, &[]);
+    let mut j = Judged::default();
+    let mut sq = Vec::new();
+    for l in text.lines().skip(1) {
+        let mut f = l.split(',');
+        let (Some(name), Some(status)) = (f.next(), f.next()) else {
+            continue;
+        };
+        j.frames += 1;
+        if status != "ok" {
+            j.rejected += 1;
+            continue;
+        }
+        j.accepted += 1;
+        let (p, _) = fixes
+            .get(name)
+            .unwrap_or_else(|| panic!("{name}: accepted without a position in poses.csv"));
+        let (t, _) = truth
+            .get(name)
+            .or_else(|| truth.get(&stem(name)))
+            .unwrap_or_else(|| panic!("{name}: no truth row"));
+        let e = ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2)).sqrt();
+        sq.push(e * e);
+        match e {
+            e if e <= 5.0 => j.correct += 1,
+            e if e <= 10.0 => j.marginal += 1,
+            _ => j.false_accepts += 1,
+        }
+    }
+    j.rmse_3d_m = (!sq.is_empty()).then(|| (sq.iter().sum::<f64>() / sq.len() as f64).sqrt());
+    j
+}
+
+/// Asserts that summary.json's classifier is what poses.csv and truth.csv say (poses.csv rounds
+/// positions, so a fix within a few millimetres of 5 or 10 m may change class: one frame's slack).
+pub fn assert_summary_agrees(summary: &serde_json::Value, j: &Judged) {
+    let n = |k: &str| summary[k].as_u64().unwrap_or(u64::MAX) as i64;
+    for (k, v) in [
+        ("correct_accepts", j.correct),
+        ("marginal_accepts", j.marginal),
+        ("false_accepts", j.false_accepts),
+        ("accepted", j.accepted),
+    ] {
+        assert!(
+            (n(k) - v as i64).abs() <= 1,
+            "summary.json {k} = {} but poses.csv and truth.csv say {v} ({j:?})",
+            n(k)
+        );
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

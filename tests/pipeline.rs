@@ -49,6 +49,124 @@ fn shm_leftovers(instance: &str) -> Vec<String> {
     geoloc_services::ipc::leftover_files(instance)
 }
 
+/// The per-stage profile of a run, read from outside: `out/trace.json` parsed against
+/// `out/timings.csv` (the sink's stamps). Every stage has its track, every one of the `frames`
+/// frames one event on each, at the stamps' times; a frame's stages follow one another without
+/// overlap, their durations and the queueing between them add up to the frame's end-to-end time
+/// (capture -> pnp) within 1 us per stage (the trace's rounding), and the whole trace spans no
+/// more than the launch took by the test's own clock (`wall`: units right).
+fn check_trace(out: &Path, frames: usize, wall: Duration) {
+    const STAGES: [&str; 6] = [
+        "capture",
+        "global-encode",
+        "retrieve",
+        "local-match",
+        "pnp",
+        "sink",
+    ];
+    let text = std::fs::read_to_string(out.join("timings.csv")).expect("timings.csv");
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |n: &str| {
+        head.iter()
+            .position(|h| *h == n)
+            .unwrap_or_else(|| panic!("timings.csv has no {n}: {head:?}"))
+    };
+    let rows: Vec<Vec<u64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap_or(0)).collect())
+        .collect();
+    assert_eq!(rows.len(), frames, "timings.csv rows");
+    let t0 = rows
+        .iter()
+        .map(|r| r[col("capture_ns")])
+        .filter(|&c| c > 0)
+        .min()
+        .expect("capture times");
+    let trace: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("trace.json")).expect("trace.json"))
+            .expect("trace.json is JSON");
+    let ev = trace["traceEvents"].as_array().expect("traceEvents");
+    let track: std::collections::HashMap<u64, String> = ev
+        .iter()
+        .filter(|e| e["ph"] == "M" && e["name"] == "thread_name")
+        .map(|e| {
+            (
+                e["tid"].as_u64().expect("tid"),
+                e["args"]["name"].as_str().expect("name").to_string(),
+            )
+        })
+        .collect();
+    for st in STAGES {
+        assert!(
+            track.values().any(|n| n == st),
+            "no {st} track in trace.json: {track:?}"
+        );
+    }
+    // (frame, stage) -> (ts, dur) in microseconds.
+    let mut got: std::collections::HashMap<(u64, String), Vec<(f64, f64)>> = Default::default();
+    for e in ev.iter().filter(|e| e["ph"] == "X") {
+        let seq: u64 = e["name"]
+            .as_str()
+            .and_then(|n| n.strip_prefix("frame "))
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("event name {}", e["name"]));
+        let st = track
+            .get(&e["tid"].as_u64().expect("tid"))
+            .expect("event on a named track")
+            .clone();
+        let (ts, dur) = (
+            e["ts"].as_f64().expect("ts"),
+            e["dur"].as_f64().expect("dur"),
+        );
+        assert!(ts >= 0.0 && dur > 0.0, "{e}");
+        got.entry((seq, st)).or_default().push((ts, dur));
+    }
+    assert_eq!(
+        got.len(),
+        frames * STAGES.len(),
+        "one event per frame and stage"
+    );
+    let mut span_us: f64 = 0.0;
+    for r in &rows {
+        let seq = r[col("sequence")];
+        let mut prev_end = (r[col("capture_ns")] - t0) as f64 / 1e3;
+        let e2e = (r[col("pnp_end_ns")] - r[col("capture_ns")]) as f64 / 1e3;
+        let (mut busy, mut queued) = (0.0, 0.0);
+        for st in STAGES {
+            let v = &got[&(seq, st.to_string())];
+            assert_eq!(v.len(), 1, "frame {seq} {st}: {v:?}");
+            let (ts, dur) = v[0];
+            let (a, b) = (
+                r[col(&format!("{st}_start_ns"))],
+                r[col(&format!("{st}_end_ns"))],
+            );
+            assert!(
+                (ts - (a - t0) as f64 / 1e3).abs() <= 1.0
+                    && (dur - (b - a) as f64 / 1e3).abs() <= 1.0,
+                "frame {seq} {st}: trace ({ts}, {dur}) us vs stamps ({a}, {b}) ns"
+            );
+            assert!(
+                ts + 1.0 >= prev_end,
+                "frame {seq}: {st} starts before the stage before ends"
+            );
+            if st != "sink" {
+                queued += ts - prev_end;
+                busy += dur;
+            }
+            prev_end = ts + dur;
+            span_us = span_us.max(prev_end);
+        }
+        assert!(
+            (busy + queued - e2e).abs() <= STAGES.len() as f64,
+            "frame {seq}: stages {busy} us + queues {queued} us != end to end {e2e} us"
+        );
+    }
+    assert!(
+        span_us <= wall.as_secs_f64() * 1e6,
+        "trace spans {span_us} us, the launch took {wall:?}"
+    );
+}
+
 /// Runs `geoloc localize --no-tracking` with `localize_extra` and the pipeline with
 /// `pipeline_extra` on the same 6 frames, checks that they give the same poses (at least 5 fixes)
 /// and leave no shared memory, and returns the pipeline's stderr.
@@ -70,13 +188,16 @@ fn same_poses_as_one_process(name: &str, pipeline_extra: &str, localize_extra: &
     args.extend(localize_extra.iter().map(|a| a.to_string()));
     let o = geoloc(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t = Instant::now();
     let o = geoloc(&["launch", "--config", cfg.to_str().expect("utf8")]);
+    let wall = t.elapsed();
     assert!(
         o.status.success(),
         "{}\n{}",
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     );
+    check_trace(&s.dir.join("out"), 6, wall);
     let a = poses(&s.dir.join("single/poses.csv"));
     let b = poses(&s.dir.join("out/poses.csv"));
     assert_eq!(a.len(), 6);
@@ -95,7 +216,7 @@ fn same_poses_as_one_process(name: &str, pipeline_extra: &str, localize_extra: &
         }
     }
     assert!(ok >= 5, "only {ok} fixes");
-    assert!(s.dir.join("out/trace.json").exists() && s.dir.join("out/summary.json").exists());
+    assert!(s.dir.join("out/summary.json").exists());
     assert!(
         shm_leftovers(&inst).is_empty(),
         "left behind: {:?}",
@@ -417,10 +538,13 @@ fn a_hung_stage_is_detected_and_restarted() {
 fn stages_stopped_and_continued_carry_on() {
     let s = setup(14);
     let inst = instance("cont");
+    // 1 Hz: a 300 ms stop leaves 700 ms of a frame's slot, so a stage slowed by a loaded 2-core
+    // machine (this flaked at 2 Hz, where realtime mode drops a frame a late stage cannot take)
+    // still takes every frame; the stops stay far below the 5 s hang timeout.
     let cfg = pipeline_config(
         &s.dir,
         &inst,
-        "mode = \"realtime\"\nrate_hz = 2.0",
+        "mode = \"realtime\"\nrate_hz = 1.0",
         "hang_timeout_s = 5.0",
     );
     let _ = std::fs::remove_dir_all(s.dir.join("out"));

@@ -71,6 +71,7 @@ fn compact_index_is_built_added_used_and_checked() {
         "12",
     ]);
     let mut res = Vec::new();
+    let mut judged = Vec::new();
     for r in ["exact", "index"] {
         let o = d.join(format!("loc-{r}"));
         run_ok(&[
@@ -85,22 +86,27 @@ fn compact_index_is_built_added_used_and_checked() {
             r,
             "--no-tracking",
         ]);
-        res.push(summary(&o));
+        let v = summary(&o);
+        // Judged from poses.csv and truth.csv, not from the code's own summary.
+        let j = judge_run(&db_ix, &o, &flight);
+        assert_summary_agrees(&v, &j);
+        judged.push(j);
+        res.push(v);
     }
-    let ok = |v: &serde_json::Value| v["correct_accepts"].as_u64().expect("correct");
+    let ok = |k: usize| judged[k].correct;
     let recall3 = |v: &serde_json::Value| v["retrieval"]["recall_at"]["3"].as_f64().unwrap_or(0.0);
     assert!(
-        ok(&res[0]) >= 8,
-        "the exact scan localizes the flight: {}",
-        res[0]
+        ok(0) >= 8,
+        "the exact scan localizes the flight: {:?}",
+        judged[0]
     );
     assert!(
-        ok(&res[1]) + 1 >= ok(&res[0]),
-        "index {} vs exact {}",
-        res[1],
-        res[0]
+        ok(1) + 1 >= ok(0),
+        "index {:?} vs exact {:?}",
+        judged[1],
+        judged[0]
     );
-    assert_eq!(res[1]["false_accepts"].as_u64(), Some(0), "{}", res[1]);
+    assert_eq!(judged[1].false_accepts, 0, "{:?}", judged[1]);
     assert!(
         recall3(&res[1]) + 0.1 >= recall3(&res[0]),
         "retrieval recall@3: {} vs {}",

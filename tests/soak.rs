@@ -1,10 +1,12 @@
 //! The short soak (the long one is `perf/soak.sh`): the `soak` binary replays a flight in a loop
-//! through `geoloc launch` in realtime mode for 3 minutes while it injects 20 seeded faults
-//! (SIGKILL and SIGSTOP of stages and of the launcher, a stalled camera, an exiting stage, a full
-//! output disk, the database moved away and replaced). It must end with every pose belonging to its
-//! frame, no false accept, no orphaned process, no shared memory left, accepted fixes after the last
-//! fault and at least 90 % of the frames with a pose accepted,
-//! no restart for a stop shorter than the hang timeout, and a clean exit.
+//! through `geoloc launch` in realtime mode for 3 minutes while it injects 20 seeded faults, each of
+//! its 10 kinds twice (SIGKILL and SIGSTOP of stages and of the launcher, a stalled camera, an
+//! exiting stage, a full output disk, the database moved away and replaced). It must end with every
+//! fault injected, every pose belonging to its frame, no false accept, no orphaned process, no
+//! shared memory left, accepted fixes after the last fault and at least 90 % of the frames with a
+//! pose accepted, no restart for a stop shorter than the hang timeout, restarts within the p99
+//! bound (2.5 s), frames lost per fault within the rate x (outage + 4 s) bound per kind, private
+//! memory growth within 256 KB/min and descriptors flat (+2 at most), and a clean exit.
 
 use std::process::Command;
 
@@ -41,6 +43,12 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
         "poses_after_last_fault",
         "accepted_after_last_fault",
         "accepted_share",
+        "faults_not_injected",
+        "kinds_not_injected",
+        "frames_lost_over_bound",
+        "restart_ms_after_first_delay_p99",
+        "restart_over_bound",
+        "growth_over_bound",
         "clean_exit",
         "failure",
     ]
@@ -64,7 +72,30 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
         .join("\n");
     let show =
         || format!("{summary}\n{launcher_notes}\n{text}\n{log}\n{summary}\n{launcher_notes}");
-    assert_eq!(r["faults"], 20, "{}", show());
+    // Every fault injected, every kind (the full disk needs root for its tmpfs: without root it is
+    // reported as not injected, and only it).
+    let root = nix::unistd::geteuid().is_root();
+    let (want_faults, want_missing) = if root {
+        (20, vec![])
+    } else {
+        (18, vec!["disk-full"])
+    };
+    assert_eq!(r["faults"], want_faults, "{}", show());
+    assert_eq!(
+        r["kinds_not_injected"],
+        serde_json::json!(want_missing),
+        "{}",
+        show()
+    );
+    let empty = |k: &str| r[k].as_array().is_some_and(Vec::is_empty);
+    assert!(empty("frames_lost_over_bound"), "{}", show());
+    assert_eq!(r["restart_over_bound"], false, "{}", show());
+    assert!(
+        r["restart_ms_after_first_delay_p99"].as_f64().is_some(),
+        "no restart at the first back-off delay was timed: {}",
+        show()
+    );
+    assert!(empty("growth_over_bound"), "{}", show());
     assert_eq!(r["wrong_image_index"], 0, "{}", show());
     assert_eq!(r["pose_of_another_frame"], 0, "{}", show());
     assert_eq!(r["false_accepts"], 0, "{}", show());

@@ -84,11 +84,6 @@ fn views_that_see_no_map_are_left_out_of_retrieval() {
     assert_eq!(v["excluded_views"].as_u64(), Some(excluded.len() as u64));
 }
 
-fn count(v: &serde_json::Value, k: &str) -> u64 {
-    v[k].as_u64()
-        .unwrap_or_else(|| panic!("summary lacks {k}: {v}"))
-}
-
 /// A synthetic area at the published 10 m spacing, flown off-nominal (altitude 0.7-1.5x the
 /// database's, tilt +-20 deg about it): no fix more than 10 m off, and most frames within 5 m.
 #[test]
@@ -113,15 +108,19 @@ fn off_nominal_flight_at_10m_spacing_has_no_false_accepts() {
         .iter()
         .fold((f64::MAX, f64::MIN), |(a, b), &t| (a.min(t), b.max(t)));
     assert!(tmin < 40.0 && tmax > 60.0, "tilts {tmin}..{tmax}");
-    let v = localize_summary(&db, &q, &tmp.path().join("out"), &["--top-n", "3"]);
-    assert_eq!(count(&v, "false_accepts"), 0, "no fix > 10 m off: {v}");
-    let correct = count(&v, "correct_accepts");
-    assert!(correct >= 14, "at least 14 of 16 within 5 m: {correct}");
+    let out = tmp.path().join("out");
+    let v = localize_summary(&db, &q, &out, &["--top-n", "3"]);
+    // Judged from poses.csv and truth.csv, not from the code's own summary.
+    let j = judge_run(&db, &out, &q);
+    assert_eq!(j.frames, 16, "{j:?}");
+    assert_eq!(j.false_accepts, 0, "no fix > 10 m off: {j:?}");
+    assert!(j.correct >= 14, "at least 14 of 16 within 5 m: {j:?}");
     assert_eq!(
-        correct + count(&v, "marginal_accepts") + count(&v, "rejected"),
+        j.correct + j.marginal + j.rejected,
         16,
         "every frame is classified once"
     );
+    assert_summary_agrees(&v, &j);
 }
 
 /// Real drone photos against a map made hard the way real maps are: the ortho averaged to 0.5 m,
@@ -137,17 +136,21 @@ fn caliterra_real_photos_localize_against_a_coarse_map() {
     let cfg = repo_root().join("perf/areas/caliterra-hard.toml");
     let db = tmp.path().join("cal.db");
     run_ok(&["build-db", "--config", s(&cfg), "--out", s(&db)]);
+    let out = tmp.path().join("out");
     let v = localize_summary(
         &db,
         &cal.join("queries"),
-        &tmp.path().join("out"),
+        &out,
         &["--top-n", "3", "--models-dir", s(&shared.join("models"))],
     );
-    assert_eq!(count(&v, "false_accepts"), 0, "{v}");
-    let correct = count(&v, "correct_accepts");
-    assert!(correct >= 14, "real photos within 5 m: {correct}/15");
-    let rmse = v["rmse_3d_m"].as_f64().expect("rmse");
+    // Judged from poses.csv and the photos' SfM truth, not from the code's own summary.
+    let j = judge_run(&db, &out, &cal.join("queries"));
+    assert_eq!(j.frames, 15, "{j:?}");
+    assert_eq!(j.false_accepts, 0, "{j:?}");
+    assert!(j.correct >= 14, "real photos within 5 m: {j:?}");
+    let rmse = j.rmse_3d_m.expect("rmse");
     assert!(rmse <= 2.0, "3D RMSE {rmse} m");
+    assert_summary_agrees(&v, &j);
     // Retrieval diagnostics exist and say where the truth's view ranked.
     let r = &v["retrieval"];
     assert_eq!(r["frames"].as_u64(), Some(15), "{r}");

@@ -3,46 +3,11 @@
 //! fail), poses.csv carries the sigmas, and summary.json's calibration is what poses.csv and
 //! truth.csv say (recomputed here).
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use geoloc_core::db::Database;
-use geoloc_core::geodesy::{EnuFrame, Geodetic};
+use geoloc_core::geodesy::EnuFrame;
 use geoloc_tests::*;
-
-/// Per image: ENU position from a CSV with lat, lon, alt columns (and the named extra columns).
-fn read_positions(
-    path: &Path,
-    frame: &EnuFrame,
-    extra: &[&str],
-) -> BTreeMap<String, ([f64; 3], Vec<f64>)> {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let mut lines = text.lines();
-    let head: Vec<&str> = lines.next().expect("header").split(',').collect();
-    let col = |n: &str| {
-        head.iter()
-            .position(|h| *h == n)
-            .unwrap_or_else(|| panic!("{} has no column {n}: {head:?}", path.display()))
-    };
-    let (la, lo, al) = (col("lat"), col("lon"), col("alt_m"));
-    let ex: Vec<usize> = extra.iter().map(|n| col(n)).collect();
-    let mut out = BTreeMap::new();
-    for l in lines {
-        let f: Vec<&str> = l.split(',').collect();
-        let num = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok());
-        let (Some(lat), Some(lon), Some(alt)) = (num(la), num(lo), num(al)) else {
-            continue;
-        };
-        let enu = frame.to_enu(Geodetic {
-            lat_deg: lat,
-            lon_deg: lon,
-            alt_m: alt,
-        });
-        let vals: Vec<f64> = ex.iter().map(|&i| num(i).unwrap_or(f64::NAN)).collect();
-        out.insert(f[0].to_string(), (enu, vals));
-    }
-    out
-}
 
 /// Per accepted fix: (horizontal error, sigma_h, vertical error, sigma_v), from poses.csv and
 /// truth.csv alone.

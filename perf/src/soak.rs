@@ -54,24 +54,61 @@ struct Args {
     /// Folder of `geoloc` and the stage binaries (default: this binary's folder).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
+    /// Folder of the ONNX models (e.g. ../shared/models): the database and the stages then use
+    /// XFeat local features matched by LighterGlue (the learned-model stages) instead of SIFT.
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Bound on the 99th percentile of the restart time (stage seen dead or hung -> its
+    /// replacement's first heartbeat) of kill and hang faults at the first back-off delay.
+    #[arg(long, default_value_t = 2500.0)]
+    max_restart_p99_ms: f64,
+    /// Bound on the frames lost per fault, on average per kind, beyond what the fault itself
+    /// silences (its outage: the hang timeout, the stop, the stall): rate x (outage + this).
+    #[arg(long, default_value_t = 4.0)]
+    lost_margin_s: f64,
+    /// Bound on the growth of a process's private memory (RssAnon) in the second half of its life
+    /// after a 60 s warm-up, per minute (processes that lived 2 minutes or more). The sink keeps
+    /// every pose for its report by design (424 bytes each: 51 KB/min at 2 Hz).
+    #[arg(long, default_value_t = 256.0)]
+    max_growth_kb_per_min: f64,
 }
 
-/// Fault kinds, with their weight in the schedule.
-const KINDS: &[(&str, u32)] = &[
-    ("kill-stage", 30),
-    ("hang-stage", 10),
-    ("pause-stage", 8),
-    ("stall-camera", 8),
-    ("error-exit", 10),
-    ("disk-full", 8),
-    ("db-unreadable", 6),
-    ("db-replaced", 6),
-    ("kill-launcher", 7),
-    ("stop-launcher", 7),
+/// Fault kinds. The schedule is stratified: every run of `KINDS.len()` faults holds each kind
+/// once, in a seeded order, so a run of at least that many faults has every kind.
+const KINDS: &[&str] = &[
+    "kill-stage",
+    "hang-stage",
+    "pause-stage",
+    "stall-camera",
+    "error-exit",
+    "disk-full",
+    "db-unreadable",
+    "db-replaced",
+    "kill-launcher",
+    "stop-launcher",
 ];
+
+/// Seconds of a fault's own outage: frames it silences by design (the hang timeout before a hung
+/// stage is killed, a stop, a stalled camera, the database away while a stage restarts), beyond
+/// which lost frames count against the pipeline. The hang timeouts are the soak's config's.
+fn outage_s(f: &Fault) -> f64 {
+    match f.kind.as_str() {
+        "hang-stage" if f.target == "geoloc-capture" => CAPTURE_HANG_S,
+        "hang-stage" => HANG_S,
+        "pause-stage" => 1.0,
+        "stall-camera" => 5.0,
+        "error-exit" => 1.5,
+        "stop-launcher" => 4.0,
+        _ => 0.0,
+    }
+}
 
 /// The soak's restart delay (`backoff_ms` of every stage).
 const BACKOFF_MS: f64 = 100.0;
+
+/// The soak's hang timeouts: every stage's, and the capture's (longer than a 5 s camera stall).
+const HANG_S: f64 = 3.0;
+const CAPTURE_HANG_S: f64 = 8.0;
 
 const STAGES: &[&str] = &[
     "geoloc-capture",
@@ -104,19 +141,40 @@ struct Fault {
     #[serde(skip)]
     t_ns: u64,
     note: String,
+    /// False when the fault could not be injected (nothing to hit, no tmpfs): reported, not
+    /// counted.
+    injected: bool,
 }
 
-/// One /proc sample of a pipeline process.
+/// One /proc sample of a pipeline process: resident memory split as the kernel counts it
+/// (private anonymous memory, where a leak shows; mapped files, the database; shared memory, the
+/// iceoryx2 segments) and open descriptors.
 #[derive(Clone)]
 struct Sample {
     t_ns: u64,
     rss_kb: u64,
+    anon_kb: u64,
+    file_kb: u64,
+    shmem_kb: u64,
     fds: usize,
 }
 
 struct Proc {
     name: String,
     samples: Vec<Sample>,
+}
+
+/// Growth of one process from 60 s after its start to its end (KB, descriptors).
+#[derive(Clone, Copy, serde::Serialize)]
+struct Growth {
+    rss_kb: i64,
+    anon_kb: i64,
+    anon_kb_second_half: i64,
+    anon_kb_per_min_second_half: f64,
+    file_kb: i64,
+    shmem_kb: i64,
+    fds: i64,
+    lived_s: f64,
 }
 
 struct Launch {
@@ -193,7 +251,7 @@ fn main() -> Result<()> {
     }
     std::fs::create_dir_all(&args.work)?;
     let work = std::path::absolute(&args.work)?;
-    prepare(&work)?;
+    prepare(&work, args.models.as_deref())?;
     let out = work.join("out");
     let tmpfs = mount_tmpfs(&out);
     let instance = format!("soak{}", std::process::id());
@@ -224,30 +282,25 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// Builds the small synthetic database and the flight once.
-fn prepare(work: &Path) -> Result<()> {
-    if work.join("db/manifest.json").is_file() && work.join("flight/truth.csv").is_file() {
+/// Builds the small synthetic database and the flight once (again when the area changed: the
+/// features asked for are another database).
+fn prepare(work: &Path, models: Option<&Path>) -> Result<()> {
+    let features = match models {
+        Some(m) => format!(
+            "local = \"xfeat\"\nglobal = \"vlad\"\nmodels_dir = {:?}\n",
+            std::path::absolute(m)?
+        ),
+        None => "local = \"sift\"\n".to_string(),
+    };
+    let text = AREA.replace("@FEATURES@", &features);
+    let area = work.join("area.toml");
+    if work.join("db/manifest.json").is_file()
+        && work.join("flight/truth.csv").is_file()
+        && std::fs::read_to_string(&area).ok().as_deref() == Some(text.as_str())
+    {
         return Ok(());
     }
-    let text = r#"
-[map]
-synthetic = { seed = 3, size_m = 400.0, origin = [47.3769, 8.5417] }
-[camera]
-width = 320
-height = 240
-hfov_deg = 80.0
-[grid]
-area = { min_lat = 47.37662, min_lon = 8.54129, max_lat = 47.37718, max_lon = 8.54211 }
-altitudes_agl_m = [60.0]
-tilts_deg = [50.0]
-heading_step_deg = 90.0
-spacing_m = 30.0
-[features]
-local = "sift"
-[render]
-max_range_m = 300.0
-"#;
-    let cfg = geoloc_db_builder::AreaConfig::from_str(text, work)?;
+    let cfg = geoloc_db_builder::AreaConfig::from_str(&text, work)?;
     eprintln!(
         "soak: building the database and the flight in {}",
         work.display()
@@ -269,8 +322,29 @@ max_range_m = 300.0
             ..Default::default()
         },
     )?;
+    std::fs::write(&area, &text)?;
     Ok(())
 }
+
+/// The soak's small synthetic area (`@FEATURES@`: the `[features]` lines).
+const AREA: &str = r#"
+[map]
+synthetic = { seed = 3, size_m = 400.0, origin = [47.3769, 8.5417] }
+[camera]
+width = 320
+height = 240
+hfov_deg = 80.0
+[grid]
+area = { min_lat = 47.37662, min_lon = 8.54129, max_lat = 47.37718, max_lon = 8.54211 }
+altitudes_agl_m = [60.0]
+tilts_deg = [50.0]
+heading_step_deg = 90.0
+spacing_m = 30.0
+[features]
+@FEATURES@
+[render]
+max_range_m = 300.0
+"#;
 
 /// A 2 MiB tmpfs as the output folder, so that "disk full" is a real ENOSPC (needs root).
 fn mount_tmpfs(out: &Path) -> bool {
@@ -305,7 +379,11 @@ fn write_config(work: &Path, instance: &str, rate: f64) -> Result<PathBuf> {
         "sink",
     ] {
         // Hung after 3 s of silence; the capture after 8 s, so a 5 s camera stall is not a hang.
-        let hang = if st == "capture" { 8.0 } else { 3.0 };
+        let hang = if st == "capture" {
+            CAPTURE_HANG_S
+        } else {
+            HANG_S
+        };
         s.push_str(&format!(
             "[stages.{st}]\nbackoff_ms = {BACKOFF_MS}\nmax_restarts = 20\nrestart_window_s = 60\nhang_timeout_s = {hang}\n"
         ));
@@ -514,12 +592,20 @@ impl Soak {
                 for (pid, name) in processes_of(&cfg) {
                     let status =
                         std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-                    let rss_kb = status
-                        .lines()
-                        .find(|l| l.starts_with("VmRSS:"))
-                        .and_then(|l| l.split_whitespace().nth(1))
-                        .and_then(|v| v.parse().ok())
-                        .unwrap_or(0);
+                    let kb = |key: &str| -> u64 {
+                        status
+                            .lines()
+                            .find(|l| l.starts_with(key))
+                            .and_then(|l| l.split_whitespace().nth(1))
+                            .and_then(|v| v.parse().ok())
+                            .unwrap_or(0)
+                    };
+                    let (rss_kb, anon_kb, file_kb, shmem_kb) = (
+                        kb("VmRSS:"),
+                        kb("RssAnon:"),
+                        kb("RssFile:"),
+                        kb("RssShmem:"),
+                    );
                     let fds = std::fs::read_dir(format!("/proc/{pid}/fd"))
                         .map(|r| r.count())
                         .unwrap_or(0);
@@ -530,7 +616,14 @@ impl Soak {
                                 samples: Vec::new(),
                             })
                             .samples
-                            .push(Sample { t_ns, rss_kb, fds });
+                            .push(Sample {
+                                t_ns,
+                                rss_kb,
+                                anon_kb,
+                                file_kb,
+                                shmem_kb,
+                                fds,
+                            });
                     }
                 }
                 std::thread::sleep(Duration::from_secs(2));
@@ -550,7 +643,13 @@ impl Soak {
                 times.push(20.0 + k as f64 * slot + rng.f64() * (slot - 4.0).max(0.0));
             }
         }
-        let weight: u32 = KINDS.iter().map(|k| k.1).sum();
+        // Stratified: each block of KINDS.len() faults is a seeded permutation of the kinds.
+        let mut schedule: Vec<&str> = Vec::new();
+        while schedule.len() < times.len() {
+            let mut block = KINDS.to_vec();
+            rng.shuffle(&mut block);
+            schedule.extend(block);
+        }
         let stop_sampler = Arc::new(AtomicBool::new(false));
         let sampler = self.sampler(stop_sampler.clone());
         self.t0_ns = now_ns();
@@ -559,7 +658,7 @@ impl Soak {
         let mut launch = self.start_launch(epoch)?;
         let mut faults: Vec<Fault> = Vec::new();
         let mut failure: Option<String> = None;
-        for &at in &times {
+        for (&at, &kind) in times.iter().zip(&schedule) {
             while start.elapsed().as_secs_f64() < at {
                 if let Some(st) = launch.child.try_wait()? {
                     failure = Some(format!("the launcher exited by itself ({st})"));
@@ -569,18 +668,6 @@ impl Soak {
             }
             if failure.is_some() {
                 break;
-            }
-            let mut pick = rng.u32(0..weight);
-            let mut kind = KINDS[0].0;
-            for (k, w) in KINDS {
-                if pick < *w {
-                    kind = k;
-                    break;
-                }
-                pick -= w;
-            }
-            if kind == "disk-full" && !self.tmpfs {
-                kind = "kill-stage";
             }
             let f = self.inject(kind, &mut rng, &mut launch, &mut epoch, work)?;
             eprintln!(
@@ -677,14 +764,21 @@ impl Soak {
             t_s: secs(t_ns, self.t0_ns),
             t_ns,
             note: String::new(),
+            injected: false,
         };
         let sig = |pid: i32, s: Signal| {
             let _ = kill(Pid::from_raw(pid), s);
         };
+        if kind == "disk-full" && !self.tmpfs {
+            f.note = "no tmpfs for the output (not root): not injected".into();
+            return Ok(f);
+        }
+        f.injected = true;
         match kind {
             "kill-stage" | "hang-stage" | "pause-stage" => {
                 let Some((pid, name)) = self.stage_pid(launch, rng, None) else {
-                    f.note = "no stage running (skipped)".into();
+                    f.note = "no stage running: not injected".into();
+                    f.injected = false;
                     return Ok(f);
                 };
                 f.target = name;
@@ -708,7 +802,8 @@ impl Soak {
             }
             "stall-camera" => {
                 let Some((pid, name)) = self.stage_pid(launch, rng, Some("geoloc-capture")) else {
-                    f.note = "no capture running (skipped)".into();
+                    f.note = "no capture running: not injected".into();
+                    f.injected = false;
                     return Ok(f);
                 };
                 f.target = name;
@@ -721,7 +816,8 @@ impl Soak {
                 // The database is gone while a stage restarts: its restarts exit with an error
                 // until the database is back.
                 let Some((pid, name)) = self.stage_pid(launch, rng, None) else {
-                    f.note = "no stage running (skipped)".into();
+                    f.note = "no stage running: not injected".into();
+                    f.injected = false;
                     return Ok(f);
                 };
                 f.target = name;
@@ -835,13 +931,22 @@ impl Soak {
     fn report(
         &self,
         work: &Path,
-        faults: &[Fault],
+        scheduled: &[Fault],
         end_ns: u64,
         failure: Option<String>,
         clean_exit: bool,
         left_processes: Vec<(i32, String)>,
         leftovers: Vec<String>,
     ) -> Result<bool> {
+        // Faults that could not be injected are reported, never counted or blamed for losses.
+        let injected: Vec<Fault> = scheduled.iter().filter(|f| f.injected).cloned().collect();
+        let faults = &injected[..];
+        let not_injected: Vec<&Fault> = scheduled.iter().filter(|f| !f.injected).collect();
+        let kinds_not_injected: Vec<&str> = KINDS
+            .iter()
+            .copied()
+            .filter(|k| !faults.iter().any(|f| f.kind == *k))
+            .collect();
         let qs = geoloc_core::queryset::QuerySet::open(&work.join("flight"))?;
         let db = geoloc_core::db::Database::open(&self.db)?;
         let frame = EnuFrame::new(db.manifest.origin);
@@ -991,13 +1096,16 @@ impl Soak {
                     .count()
             })
             .sum();
-        // Growth per process that lived at least 2 minutes: from 60 s after its start to its end.
+        // Growth per process that lived at least 2 minutes: from 60 s after its start to its end,
+        // and in the second half of that alone (warm-up levels off, a leak does not). Judged on
+        // private memory (RssAnon): mapped database pages (RssFile) and iceoryx2 segments
+        // (RssShmem) are bounded by the files' sizes and reported apart.
         let procs = self.procs.lock().map(|p| {
             p.iter()
                 .map(|(pid, pr)| (*pid, pr.name.clone(), pr.samples.clone()))
                 .collect::<Vec<_>>()
         });
-        let mut growth: BTreeMap<String, (i64, i64, f64, i64)> = BTreeMap::new();
+        let mut growth: BTreeMap<String, Growth> = BTreeMap::new();
         for (_, name, s) in procs.unwrap_or_default() {
             let (Some(first), Some(last)) = (s.first(), s.last()) else {
                 continue;
@@ -1008,25 +1116,41 @@ impl Soak {
             let Some(base) = s.iter().find(|x| x.t_ns >= first.t_ns + 60_000_000_000) else {
                 continue;
             };
-            let d_rss = last.rss_kb as i64 - base.rss_kb as i64;
-            let d_fd = last.fds as i64 - base.fds as i64;
-            let life = secs(last.t_ns, first.t_ns);
-            // Growth in the second half alone: warm-up levels off, a leak does not.
             let half = base.t_ns + (last.t_ns - base.t_ns) / 2;
             let mid = s.iter().find(|x| x.t_ns >= half).unwrap_or(base);
-            let d_late = last.rss_kb as i64 - mid.rss_kb as i64;
-            let e = growth
-                .entry(name)
-                .or_insert((i64::MIN, i64::MIN, 0.0, i64::MIN));
-            if d_rss > e.0 {
-                e.0 = d_rss;
-                e.3 = d_late;
+            let d = |a: u64, b: u64| a as i64 - b as i64;
+            let g = Growth {
+                rss_kb: d(last.rss_kb, base.rss_kb),
+                anon_kb: d(last.anon_kb, base.anon_kb),
+                anon_kb_second_half: d(last.anon_kb, mid.anon_kb),
+                anon_kb_per_min_second_half: d(last.anon_kb, mid.anon_kb) as f64
+                    / (secs(last.t_ns, mid.t_ns) / 60.0).max(1e-3),
+                file_kb: d(last.file_kb, base.file_kb),
+                shmem_kb: d(last.shmem_kb, base.shmem_kb),
+                fds: d(last.fds as u64, base.fds as u64),
+                lived_s: secs(last.t_ns, first.t_ns),
+            };
+            // Per process name, the one that grew most.
+            let e = growth.entry(name).or_insert(g);
+            if g.anon_kb_per_min_second_half > e.anon_kb_per_min_second_half
+                || (g.fds > e.fds && g.anon_kb_per_min_second_half >= e.anon_kb_per_min_second_half)
+            {
+                *e = g;
             }
-            if d_fd > e.1 {
-                e.1 = d_fd;
-            }
-            e.2 = e.2.max(life);
+            e.fds = e.fds.max(g.fds);
         }
+        let growth_over: Vec<String> = growth
+            .iter()
+            .filter(|(_, g)| {
+                g.anon_kb_per_min_second_half > self.args.max_growth_kb_per_min || g.fds > 2
+            })
+            .map(|(k, g)| {
+                format!(
+                    "{k}: private memory {:+.0} KB/min in the second half, descriptors {:+}",
+                    g.anon_kb_per_min_second_half, g.fds
+                )
+            })
+            .collect();
         let last_fault_ns = faults.last().map(|f| f.t_ns).unwrap_or(self.t0_ns);
         let poses_after_last_fault = poses
             .values()
@@ -1039,11 +1163,33 @@ impl Soak {
             .count();
         let accepted_share = ok as f64 / poses.len().max(1) as f64;
         let mut by_kind: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+        // Bound: frames lost per fault within rate x (the fault's outage + margin), per kind on
+        // average (the sum of the bounds of its faults).
+        let mut bound_by_kind: BTreeMap<String, f64> = BTreeMap::new();
         for (k, f) in faults.iter().enumerate() {
             let e = by_kind.entry(f.kind.clone()).or_default();
             e.0 += 1;
             e.1 += lost_by_fault[k];
+            *bound_by_kind.entry(f.kind.clone()).or_default() +=
+                self.args.rate_hz * (outage_s(f) + self.args.lost_margin_s);
         }
+        let lost_bound = |k: &str| {
+            bound_by_kind.get(k).copied().unwrap_or(0.0)
+                / by_kind.get(k).map(|e| e.0).unwrap_or(1).max(1) as f64
+        };
+        let lost_over: Vec<String> = by_kind
+            .iter()
+            .filter(|(k, (n, lost))| *lost as f64 / (*n).max(1) as f64 > lost_bound(k))
+            .map(|(k, (n, lost))| {
+                format!(
+                    "{k}: {:.1} frames lost per fault (bound {:.1})",
+                    *lost as f64 / (*n).max(1) as f64,
+                    lost_bound(k)
+                )
+            })
+            .collect();
+        let restart_p99 = percentile(&first_delay_restarts, 99.0);
+        let restart_over = restart_p99.is_some_and(|v| v > self.args.max_restart_p99_ms);
         let broken = wrong_index > 0
             || other_frame > 0
             || !self.orphans.is_empty()
@@ -1054,6 +1200,9 @@ impl Soak {
             || accepted_after_last_fault == 0
             || accepted_share < self.args.min_accepted_share
             || false_accepts > 0
+            || !lost_over.is_empty()
+            || restart_over
+            || !growth_over.is_empty()
             || !clean_exit;
         let json = serde_json::json!({
             "minutes": self.args.minutes,
@@ -1061,7 +1210,7 @@ impl Soak {
             "rate_hz": self.args.rate_hz,
             "faults": faults.len(),
             "faults_by_kind": by_kind.iter().map(|(k, (n, lost))| (k.clone(), serde_json::json!({"count": n, "frames_lost": lost, "frames_lost_per_fault": *lost as f64 / (*n).max(1) as f64}))).collect::<serde_json::Map<_, _>>(),
-            "fault_log": faults,
+            "fault_log": scheduled,
             "launches": self.launcher_exits.len(),
             "launcher_exits": self.launcher_exits,
             "frames_with_pose": poses.len(),
@@ -1086,7 +1235,7 @@ impl Soak {
             "restart_ms_by_fault": restarts.iter().map(|(k, v)| (k.clone(), serde_json::json!({"n": v.len(), "p50": percentile(v, 50.0), "p99": percentile(v, 99.0), "max": percentile(v, 100.0)}))).collect::<serde_json::Map<_, _>>(),
             "hangs_detected": hangs_detected,
             "restarts_after_short_pauses": paused_restarts,
-            "growth_per_process": growth.iter().map(|(k, (r, f, life, late))| (k.clone(), serde_json::json!({"rss_kb": r, "rss_kb_second_half": late, "fds": f, "lived_s": life}))).collect::<serde_json::Map<_, _>>(),
+            "growth_per_process": growth.iter().map(|(k, g)| (k.clone(), serde_json::json!(g))).collect::<serde_json::Map<_, _>>(),
             "orphans": self.orphans,
             "processes_left": left_processes.iter().map(|(p, n)| format!("{n} ({p})")).collect::<Vec<_>>(),
             "shm_left": leftovers,
@@ -1096,6 +1245,23 @@ impl Soak {
             "tmpfs_output": self.tmpfs,
             "passed": !broken,
         });
+        // The bounds and their verdicts (a second object: one json! of all would be too deep).
+        let bounds = serde_json::json!({
+            "faults_scheduled": scheduled.len(),
+            "faults_not_injected": not_injected,
+            "kinds_not_injected": kinds_not_injected,
+            "features": if self.args.models.is_some() { "xfeat + lighterglue" } else { "sift" },
+            "frames_lost_bound_per_kind": by_kind.keys().map(|k| (k.clone(), serde_json::json!(lost_bound(k)))).collect::<serde_json::Map<_, _>>(),
+            "frames_lost_over_bound": lost_over,
+            "max_restart_p99_ms": self.args.max_restart_p99_ms,
+            "restart_over_bound": restart_over,
+            "max_growth_kb_per_min": self.args.max_growth_kb_per_min,
+            "growth_over_bound": growth_over,
+        });
+        let mut json = json;
+        if let (Some(o), Some(b)) = (json.as_object_mut(), bounds.as_object()) {
+            o.extend(b.clone());
+        }
         std::fs::write(work.join("soak.json"), format!("{json:#}\n"))?;
         let mut md = format!(
             "# Soak: {:.1} min, {} faults, seed {}, {} Hz\n\n",
@@ -1114,6 +1280,30 @@ impl Soak {
                 f(percentile(&r, 50.0)),
                 f(percentile(&r, 99.0)),
                 f(percentile(&r, 100.0))
+            ));
+        }
+        if !not_injected.is_empty() {
+            md.push_str(&format!(
+                "\nNot injected (not counted): {}\n",
+                not_injected
+                    .iter()
+                    .map(|f| format!("{} at {:.0} s ({})", f.kind, f.t_s, f.note))
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            ));
+        }
+        md.push_str("\n| process | RSS | private (RssAnon) | private, second half | per min, second half | mapped files | shared memory | descriptors | lived |\n|---|---|---|---|---|---|---|---|---|\n");
+        for (k, g) in &growth {
+            md.push_str(&format!(
+                "| {k} | {:+} KB | {:+} KB | {:+} KB | {:+.1} KB | {:+} KB | {:+} KB | {:+} | {:.0} s |\n",
+                g.rss_kb,
+                g.anon_kb,
+                g.anon_kb_second_half,
+                g.anon_kb_per_min_second_half,
+                g.file_kb,
+                g.shmem_kb,
+                g.fds,
+                g.lived_s
             ));
         }
         md.push_str(&format!("\n{json:#}\n"));
