@@ -159,11 +159,18 @@ fn an_interrupted_build_resumes_to_the_same_database() {
     }
     let _ = child.kill();
     let _ = child.wait();
-    if out.exists() {
-        // The machine was fast enough to finish; the resume path is then not exercised by this run.
-        eprintln!("build finished before it could be interrupted");
-        return;
-    }
+    // The area needs more than one chunk of 32 views: after the first checkpoint the build still
+    // renders the next, far longer than the 20 ms poll, so a finished build here is a failure (it
+    // used to return early and count as a pass without exercising the resume path).
+    let views = Database::open(&reference)
+        .expect("reference")
+        .manifest
+        .views;
+    assert!(views > 32, "{views} views: one chunk, nothing to resume");
+    assert!(
+        !out.exists(),
+        "the build finished before it could be interrupted: the resume path was not exercised"
+    );
     assert!(first.exists(), "no checkpoint appeared");
     assert!(
         Database::open(&out).is_err(),

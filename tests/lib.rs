@@ -132,19 +132,39 @@ pub fn write_config(dir: &Path, text: &str) -> PathBuf {
     p
 }
 
-/// Builds the small synthetic SIFT database (`dir/db`) and returns its area config.
+/// The small synthetic SIFT database (`dir/db`) and its area config. Built once per test run and
+/// copied for each test (the builds are deterministic: a copy is the database a build of `dir`
+/// would give, and each test may alter its own copy); the tests of the builder itself build theirs.
 pub fn small_db(dir: &Path) -> geoloc_db_builder::AreaConfig {
-    let cfg = geoloc_db_builder::AreaConfig::from_str(&small_synthetic_config("sift", ""), dir)
-        .expect("config");
-    geoloc_db_builder::build(
-        &cfg,
-        &geoloc_db_builder::BuildOptions {
-            out: dir.join("db"),
-            ..Default::default()
-        },
-    )
-    .expect("build");
-    cfg
+    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    let text = small_synthetic_config("sift", "");
+    let built = BUILT.get_or_init(|| {
+        // Beside the build (target/<profile>/test-tmp), one per run (a static is never dropped,
+        // so a temporary folder would stay in /tmp): the copies of earlier runs are removed first.
+        let root = geoloc_bin().with_file_name("test-tmp");
+        let mine = format!("small-db-{}", std::process::id());
+        for e in std::fs::read_dir(&root).into_iter().flatten().flatten() {
+            let n = e.file_name().to_string_lossy().to_string();
+            if n.starts_with("small-db-") && n != mine {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+        let at = root.join(mine);
+        let _ = std::fs::remove_dir_all(&at);
+        std::fs::create_dir_all(&at).expect("test folder");
+        let cfg = geoloc_db_builder::AreaConfig::from_str(&text, &at).expect("config");
+        geoloc_db_builder::build(
+            &cfg,
+            &geoloc_db_builder::BuildOptions {
+                out: at.join("db"),
+                ..Default::default()
+            },
+        )
+        .expect("build");
+        at
+    });
+    copy_dir(&built.join("db"), &dir.join("db"));
+    geoloc_db_builder::AreaConfig::from_str(&text, dir).expect("config")
 }
 
 /// Builds the small synthetic SIFT database (`dir/db`) and a simulated flight over it (`dir/flight`).

@@ -200,9 +200,11 @@ fn log_of(out: &Path, array: &str, task: usize) -> String {
 #[test]
 fn a_slurm_job_array_builds_the_same_database_as_one_process_also_after_a_cancelled_task() {
     let tmp = tempfile::tempdir().expect("tmp");
-    // 56 positions x 8 headings = 448 poses, 112 per shard (4 checkpoints each).
+    // 56 positions x 6 headings = 336 poses, 84 per shard (3 checkpoints each: the cancelled task
+    // has two chunks left after its first, time for scancel; 448 poses made this the suite's
+    // longest test).
     let text = synthetic_config("orb", (47.3769, 8.5417), 105.0, 600.0, "")
-        .replace("heading_step_deg = 90.0", "heading_step_deg = 45.0");
+        .replace("heading_step_deg = 90.0", "heading_step_deg = 60.0");
     let config = write_config(tmp.path(), &text);
     let cfg = AreaConfig::from_str(&text, tmp.path()).expect("config");
     let whole = tmp.path().join("whole.db");
@@ -214,7 +216,7 @@ fn a_slurm_job_array_builds_the_same_database_as_one_process_also_after_a_cancel
         },
     )
     .expect("single-process build");
-    assert!(r.poses_total >= 400, "{} poses", r.poses_total);
+    assert!(r.poses_total >= 300, "{} poses", r.poses_total);
 
     let cluster = Cluster::start(&tmp.path().join("slurm"));
     let limit = Duration::from_secs(600);

@@ -66,9 +66,10 @@ struct Args {
     /// silences (its outage: the hang timeout, the stop, the stall): rate x (outage + this).
     #[arg(long, default_value_t = 4.0)]
     lost_margin_s: f64,
-    /// Bound on the growth of a process's private memory (RssAnon) in the second half of its life
-    /// after a 60 s warm-up, per minute (processes that lived 2 minutes or more). The sink keeps
-    /// every pose for its report by design (424 bytes each: 51 KB/min at 2 Hz).
+    /// Bound on the growth of a process's private memory (RssAnon) after a 60 s warm-up, per
+    /// minute (median of the last third of its samples against the first third; processes that
+    /// lived 2 minutes or more). The sink keeps every pose for its report by design (424 bytes
+    /// each: 51 KB/min at 2 Hz).
     #[arg(long, default_value_t = 256.0)]
     max_growth_kb_per_min: f64,
 }
@@ -169,8 +170,9 @@ struct Proc {
 struct Growth {
     rss_kb: i64,
     anon_kb: i64,
-    anon_kb_second_half: i64,
-    anon_kb_per_min_second_half: f64,
+    /// Median of the last third minus median of the first third of the window.
+    anon_kb_late: i64,
+    anon_kb_per_min: f64,
     file_kb: i64,
     shmem_kb: i64,
     fds: i64,
@@ -1096,15 +1098,21 @@ impl Soak {
                     .count()
             })
             .sum();
-        // Growth per process that lived at least 2 minutes: from 60 s after its start to its end,
-        // and in the second half of that alone (warm-up levels off, a leak does not). Judged on
-        // private memory (RssAnon): mapped database pages (RssFile) and iceoryx2 segments
-        // (RssShmem) are bounded by the files' sizes and reported apart.
+        // Growth per process that lived at least 2 minutes, after a 60 s warm-up: from the median
+        // of the window's first third to the median of its last third (medians: the allocator
+        // keeps and returns memory in steps of arenas, single samples move both ways), per minute.
+        // Judged on private memory (RssAnon): mapped database pages (RssFile) and iceoryx2
+        // segments (RssShmem) are bounded by the files' sizes and reported apart. Per process
+        // name, the longest-lived instance (the best estimate); descriptors the most of any.
         let procs = self.procs.lock().map(|p| {
             p.iter()
                 .map(|(pid, pr)| (*pid, pr.name.clone(), pr.samples.clone()))
                 .collect::<Vec<_>>()
         });
+        let median = |v: &mut Vec<u64>| -> i64 {
+            v.sort_unstable();
+            v.get(v.len() / 2).copied().unwrap_or(0) as i64
+        };
         let mut growth: BTreeMap<String, Growth> = BTreeMap::new();
         for (_, name, s) in procs.unwrap_or_default() {
             let (Some(first), Some(last)) = (s.first(), s.last()) else {
@@ -1116,38 +1124,40 @@ impl Soak {
             let Some(base) = s.iter().find(|x| x.t_ns >= first.t_ns + 60_000_000_000) else {
                 continue;
             };
-            let half = base.t_ns + (last.t_ns - base.t_ns) / 2;
-            let mid = s.iter().find(|x| x.t_ns >= half).unwrap_or(base);
+            let w: Vec<&Sample> = s.iter().filter(|x| x.t_ns >= base.t_ns).collect();
+            let third = (w.len() / 3).max(1);
+            let (early, late) = (&w[..third], &w[w.len() - third..]);
+            let med = |part: &[&Sample], f: fn(&Sample) -> u64| {
+                median(&mut part.iter().map(|x| f(x)).collect())
+            };
+            let centre = |part: &[&Sample]| part[part.len() / 2].t_ns;
             let d = |a: u64, b: u64| a as i64 - b as i64;
+            let late_kb = med(late, |x| x.anon_kb) - med(early, |x| x.anon_kb);
             let g = Growth {
                 rss_kb: d(last.rss_kb, base.rss_kb),
                 anon_kb: d(last.anon_kb, base.anon_kb),
-                anon_kb_second_half: d(last.anon_kb, mid.anon_kb),
-                anon_kb_per_min_second_half: d(last.anon_kb, mid.anon_kb) as f64
-                    / (secs(last.t_ns, mid.t_ns) / 60.0).max(1e-3),
+                anon_kb_late: late_kb,
+                anon_kb_per_min: late_kb as f64
+                    / (secs(centre(late), centre(early)) / 60.0).max(1e-3),
                 file_kb: d(last.file_kb, base.file_kb),
                 shmem_kb: d(last.shmem_kb, base.shmem_kb),
                 fds: d(last.fds as u64, base.fds as u64),
                 lived_s: secs(last.t_ns, first.t_ns),
             };
-            // Per process name, the one that grew most.
             let e = growth.entry(name).or_insert(g);
-            if g.anon_kb_per_min_second_half > e.anon_kb_per_min_second_half
-                || (g.fds > e.fds && g.anon_kb_per_min_second_half >= e.anon_kb_per_min_second_half)
-            {
+            let fds = e.fds.max(g.fds);
+            if g.lived_s > e.lived_s {
                 *e = g;
             }
-            e.fds = e.fds.max(g.fds);
+            e.fds = fds;
         }
         let growth_over: Vec<String> = growth
             .iter()
-            .filter(|(_, g)| {
-                g.anon_kb_per_min_second_half > self.args.max_growth_kb_per_min || g.fds > 2
-            })
+            .filter(|(_, g)| g.anon_kb_per_min > self.args.max_growth_kb_per_min || g.fds > 2)
             .map(|(k, g)| {
                 format!(
-                    "{k}: private memory {:+.0} KB/min in the second half, descriptors {:+}",
-                    g.anon_kb_per_min_second_half, g.fds
+                    "{k}: private memory {:+.0} KB/min after warm-up, descriptors {:+}",
+                    g.anon_kb_per_min, g.fds
                 )
             })
             .collect();
@@ -1292,14 +1302,14 @@ impl Soak {
                     .join("; ")
             ));
         }
-        md.push_str("\n| process | RSS | private (RssAnon) | private, second half | per min, second half | mapped files | shared memory | descriptors | lived |\n|---|---|---|---|---|---|---|---|---|\n");
+        md.push_str("\n| process (longest-lived) | RSS | private (RssAnon) | private, last third vs first (medians) | per min | mapped files | shared memory | descriptors | lived |\n|---|---|---|---|---|---|---|---|---|\n");
         for (k, g) in &growth {
             md.push_str(&format!(
                 "| {k} | {:+} KB | {:+} KB | {:+} KB | {:+.1} KB | {:+} KB | {:+} KB | {:+} | {:.0} s |\n",
                 g.rss_kb,
                 g.anon_kb,
-                g.anon_kb_second_half,
-                g.anon_kb_per_min_second_half,
+                g.anon_kb_late,
+                g.anon_kb_per_min,
                 g.file_kb,
                 g.shmem_kb,
                 g.fds,

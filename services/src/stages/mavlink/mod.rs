@@ -161,6 +161,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut next_out = Instant::now();
     let mut next_beat = Instant::now();
     let mut next_origin = Instant::now();
+    let mut origins_queued = 0u32;
     let local_mode = mcfg.output.is_local();
     let mut attitude: Option<(f64, f64, f64)> = None;
     let mut local_base: Option<Option<i128>> = None;
@@ -394,13 +395,23 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             .get_or_insert(boot_offset)
             .map(|b| ((t as i128 + b) / 1000).max(0) as u64)
             .unwrap_or(t / 1000);
+        // The first origins 1 s apart (a lost datagram at the link's start, e.g. a UDP peer not
+        // listening yet, must not leave the EKF without an origin for a whole interval), then
+        // every origin_interval_s.
         if local_mode && now >= next_origin && filter.is_initialised() {
-            link.send(origin_message(
+            if link.send(origin_message(
                 mcfg.target_system,
                 ctx.db.manifest.origin,
                 unix_us,
-            ));
-            next_origin = now + Duration::from_secs_f64(mcfg.origin_interval_s);
+            )) {
+                origins_queued += 1;
+            }
+            let every = if origins_queued < 3 {
+                1.0_f64.min(mcfg.origin_interval_s)
+            } else {
+                mcfg.origin_interval_s
+            };
+            next_origin = now + Duration::from_secs_f64(every);
         }
         let mut snapshot = ap;
         snapshot.stamp_ns = t;
