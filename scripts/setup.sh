@@ -71,3 +71,12 @@ if ! .venv/bin/python -c "import yaml, importlib.metadata as m, sys; sys.exit(0 
   echo "setup: installing the kubernetes client $K8S_CLIENT_VERSION and PyYAML into .venv"
   .venv/bin/pip install -q "kubernetes==$K8S_CLIENT_VERSION" "PyYAML==6.0.2"
 fi
+
+# cargo-nextest, for the test suite only (`setup.sh --tests`, run by scripts/test.sh): one process per
+# test, two at a time, the timing-sensitive tests alone (.config/nextest.toml). Built from crates.io
+# with its own lock file when the machine has none.
+NEXTEST_VERSION="${GEOLOC_NEXTEST_VERSION:-0.9.143}"
+if [ "${1:-}" = "--tests" ] && ! cargo nextest --version >/dev/null 2>&1; then
+  echo "setup: installing cargo-nextest $NEXTEST_VERSION (cargo install, a few minutes)"
+  cargo install --locked cargo-nextest --version "$NEXTEST_VERSION"
+fi

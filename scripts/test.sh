@@ -2,12 +2,19 @@
 #! Sets up a fresh machine (scripts/setup.sh) and runs every check: fmt, clippy, build, all tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-./scripts/setup.sh
+./scripts/setup.sh --tests
 export CARGO_TERM_COLOR=never
 cargo fmt --all -- --check
-cargo clippy --workspace --all-targets -- -D warnings
-# The end-to-end tests run the geoloc binary, so build it first.
-cargo build --workspace
-# One test at a time: the pipeline tests time stages (hang detection, frame timeouts) and must not
-# share the 2 cores with a database build of another test.
-cargo test --workspace -- --test-threads 1
+# Clippy and the build are one compilation: clippy-driver compiles the workspace's own crates (with
+# its lints, every warning an error) as cargo clippy would, and produces the binaries and test
+# binaries the tests run; dependencies are compiled once, by rustc. (A separate `cargo clippy` would
+# compile every dependency a second time, in check mode: 4 of CI's minutes.) CLIPPY_ARGS is the
+# form cargo-clippy itself passes its arguments in.
+export RUSTC_WORKSPACE_WRAPPER="$(rustc --print sysroot)/bin/clippy-driver"
+export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+[ -x "$RUSTC_WORKSPACE_WRAPPER" ] || { echo "test: clippy-driver not found at $RUSTC_WORKSPACE_WRAPPER (rustup component add clippy)" >&2; exit 1; }
+cargo build --workspace --all-targets
+# Two tests at a time, the ones that time a running pipeline alone (.config/nextest.toml); each test in
+# its own process. Databases the tests only read are built once per run (tests/lib.rs once_per_run),
+# the real-photo database once per change of its inputs (cached_db, in ~/.cache/geoloc-tests).
+cargo nextest run --workspace --no-fail-fast

@@ -235,11 +235,12 @@ fn fuzz_image_decoding() {
 /// A small real SIFT database, built once for the database and message targets.
 fn database() -> &'static PathBuf {
     static DB: OnceLock<PathBuf> = OnceLock::new();
+    // Read only: the small database of the run, where it was built.
     DB.get_or_init(|| {
-        let tmp = Box::leak(Box::new(tempfile::tempdir().expect("tmp")));
-        let dir = tmp.path().to_path_buf();
-        small_db(&dir);
-        dir.join("db")
+        once_per_run("fuzz-db", |dir| {
+            small_db(dir);
+        })
+        .join("db")
     })
 }
 
@@ -362,6 +363,7 @@ fn payload(len: usize) -> impl Strategy<Value = Vec<u8>> {
     ]
 }
 
+/// Features and candidates messages, into what local-match does with them.
 #[test]
 fn fuzz_stage_messages() {
     let db = Database::open(database()).expect("db");
@@ -394,8 +396,14 @@ fn fuzz_stage_messages() {
         Ok(())
     })
     .unwrap_or_else(|e| panic!("features message: {e}"));
+}
 
-    // Matches messages, into what pnp does with them.
+/// Matches messages, into what pnp does with them (a target of its own: the solves take most of the
+/// fuzzing time, and two targets run side by side).
+#[test]
+fn fuzz_matches_messages() {
+    let db = Database::open(database()).expect("db");
+    let cfg = LocalizerConfig::default();
     let mut r = runner(300, 18);
     let views = db.len() as u32;
     let strategy = (

@@ -132,39 +132,165 @@ pub fn write_config(dir: &Path, text: &str) -> PathBuf {
     p
 }
 
-/// The small synthetic SIFT database (`dir/db`) and its area config. Built once per test run and
-/// copied for each test (the builds are deterministic: a copy is the database a build of `dir`
-/// would give, and each test may alter its own copy); the tests of the builder itself build theirs.
+/// A folder made once per test run and shared by every test process of the run (`cargo test` runs
+/// the tests in one process, `cargo nextest` in one process each): the first test that asks makes it
+/// under an exclusive lock, the others wait for it and reuse it. It lies beside the build
+/// (`target/<profile>/test-tmp/NAME-RUN`, RUN nextest's run id or this process's id; a static would
+/// never be dropped, so a temporary folder would stay in /tmp), and earlier runs' folders of the same
+/// name are removed. Callers must only read it (or copy it first).
+pub fn once_per_run(name: &str, make: impl FnOnce(&Path)) -> PathBuf {
+    let root = geoloc_bin().with_file_name("test-tmp");
+    std::fs::create_dir_all(&root).expect("test folder");
+    let run = std::env::var("NEXTEST_RUN_ID").unwrap_or_else(|_| std::process::id().to_string());
+    let lock = std::fs::File::create(root.join(format!("{name}.lock"))).expect("lock file");
+    let _held = nix::fcntl::Flock::lock(lock, nix::fcntl::FlockArg::LockExclusive)
+        .map_err(|(_, e)| e)
+        .expect("lock");
+    let at = root.join(format!("{name}-{run}"));
+    if at.join(".complete").is_file() {
+        return at;
+    }
+    for e in std::fs::read_dir(&root).into_iter().flatten().flatten() {
+        let n = e.file_name().to_string_lossy().to_string();
+        if n.strip_prefix(name)
+            .and_then(|r| r.strip_prefix('-'))
+            .is_some()
+            && e.path() != at
+        {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+    let _ = std::fs::remove_dir_all(&at);
+    std::fs::create_dir_all(&at).expect("test folder");
+    make(&at);
+    std::fs::write(at.join(".complete"), b"").expect("marker");
+    at
+}
+
+/// The small synthetic SIFT database (`dir/db`) and its area config. Built once per test run
+/// ([`once_per_run`]) and copied for each test (the builds are deterministic: a copy is the database a
+/// build of `dir` would give, and each test may alter its own copy); the tests of the builder itself
+/// build theirs.
 pub fn small_db(dir: &Path) -> geoloc_db_builder::AreaConfig {
     static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     let text = small_synthetic_config("sift", "");
     let built = BUILT.get_or_init(|| {
-        // Beside the build (target/<profile>/test-tmp), one per run (a static is never dropped,
-        // so a temporary folder would stay in /tmp): the copies of earlier runs are removed first.
-        let root = geoloc_bin().with_file_name("test-tmp");
-        let mine = format!("small-db-{}", std::process::id());
-        for e in std::fs::read_dir(&root).into_iter().flatten().flatten() {
-            let n = e.file_name().to_string_lossy().to_string();
-            if n.starts_with("small-db-") && n != mine {
-                let _ = std::fs::remove_dir_all(e.path());
-            }
-        }
-        let at = root.join(mine);
-        let _ = std::fs::remove_dir_all(&at);
-        std::fs::create_dir_all(&at).expect("test folder");
-        let cfg = geoloc_db_builder::AreaConfig::from_str(&text, &at).expect("config");
-        geoloc_db_builder::build(
-            &cfg,
-            &geoloc_db_builder::BuildOptions {
-                out: at.join("db"),
-                ..Default::default()
-            },
-        )
-        .expect("build");
-        at
+        once_per_run("small-db", |at| {
+            let cfg = geoloc_db_builder::AreaConfig::from_str(&text, at).expect("config");
+            geoloc_db_builder::build(
+                &cfg,
+                &geoloc_db_builder::BuildOptions {
+                    out: at.join("db"),
+                    ..Default::default()
+                },
+            )
+            .expect("build");
+        })
     });
     copy_dir(&built.join("db"), &dir.join("db"));
     geoloc_db_builder::AreaConfig::from_str(&text, dir).expect("config")
+}
+
+/// The folder of databases kept between test runs ([`cached_db`]): `GEOLOC_TEST_CACHE`, else
+/// `$XDG_CACHE_HOME/geoloc-tests`, else `~/.cache/geoloc-tests`.
+pub fn test_cache_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("GEOLOC_TEST_CACHE") {
+        return PathBuf::from(d);
+    }
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(std::env::temp_dir);
+    base.join("geoloc-tests")
+}
+
+/// Feeds a file or every file under a folder (sorted, by relative path and content) into the hash.
+fn hash_tree(h: &mut sha2::Sha256, root: &Path, path: &Path) {
+    use sha2::Digest;
+    if path.is_dir() {
+        let mut entries: Vec<PathBuf> = std::fs::read_dir(path)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+            .flatten()
+            .map(|e| e.path())
+            .collect();
+        entries.sort();
+        for e in entries {
+            hash_tree(h, root, &e);
+        }
+    } else {
+        let rel = path.strip_prefix(root).unwrap_or(path);
+        h.update(rel.to_string_lossy().as_bytes());
+        h.update([0]);
+        let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(&bytes);
+    }
+}
+
+/// The database `geoloc build-db --config CONFIG` gives, built once and kept between test runs in
+/// [`test_cache_dir`] under a key of everything the build reads: the config's text, the files it
+/// names (maps, models), the builder's sources (`core/`, `db-builder/`, `cli/`) and `Cargo.lock`.
+/// Any change to one of them builds it again (the builds are deterministic, so a database from the
+/// cache is the one a build would give). For large databases that tests only read; the tests of
+/// the builder build their own.
+pub fn cached_db(config: &Path) -> PathBuf {
+    use sha2::Digest;
+    let text =
+        std::fs::read_to_string(config).unwrap_or_else(|e| panic!("{}: {e}", config.display()));
+    let cfg =
+        geoloc_db_builder::AreaConfig::from_str(&text, config.parent().unwrap_or(Path::new(".")))
+            .unwrap_or_else(|e| panic!("{}: {e}", config.display()));
+    let mut h = sha2::Sha256::new();
+    h.update(text.as_bytes());
+    let root = repo_root();
+    let features = cfg
+        .feature_config()
+        .unwrap_or_else(|e| panic!("{}: {e}", config.display()));
+    let inputs = [cfg.map.ortho.as_ref(), cfg.map.dem.as_ref()]
+        .into_iter()
+        .flatten()
+        .map(|p| cfg.resolve(p))
+        .chain(features.local_model)
+        .chain(features.global_model);
+    for input in inputs {
+        hash_tree(&mut h, &input, &input);
+    }
+    for src in ["core", "db-builder", "cli", "Cargo.lock"] {
+        hash_tree(&mut h, &root, &root.join(src));
+    }
+    let key: String = h.finalize()[..12]
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    let stem = config
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let cache = test_cache_dir();
+    let db = cache.join(format!("{stem}-{key}.db"));
+    if db.join("manifest.json").is_file() {
+        eprintln!("database from the test cache: {}", db.display());
+        return db;
+    }
+    std::fs::create_dir_all(&cache).expect("test cache");
+    let lock = std::fs::File::create(cache.join(format!("{stem}.lock"))).expect("lock file");
+    let _held = nix::fcntl::Flock::lock(lock, nix::fcntl::FlockArg::LockExclusive)
+        .map_err(|(_, e)| e)
+        .expect("lock");
+    if !db.join("manifest.json").is_file() {
+        // Older keys of this config are stale: remove them, then build beside and rename.
+        for e in std::fs::read_dir(&cache).into_iter().flatten().flatten() {
+            let n = e.file_name().to_string_lossy().to_string();
+            if n.starts_with(&format!("{stem}-")) && e.path() != db {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+        let tmp = cache.join(format!(".{stem}-{key}.building"));
+        let _ = std::fs::remove_dir_all(&tmp);
+        run_ok(&["build-db", "--config", s(config), "--out", s(&tmp)]);
+        std::fs::rename(&tmp, &db).expect("rename into the cache");
+    }
+    db
 }
 
 /// Builds the small synthetic SIFT database (`dir/db`) and a simulated flight over it (`dir/flight`).

@@ -19,39 +19,39 @@ use geoloc_tests::*;
 use serde_json::Value;
 
 struct Fixture {
-    _tmp: tempfile::TempDir,
     dir: PathBuf,
 }
 
-/// One database (and an 80-frame flight, 7 m/s when replayed at 4 Hz) for every test of this module.
+/// One database (and an 80-frame flight, 7 m/s when replayed at 4 Hz) for every test of this module,
+/// made once per test run ([`once_per_run`]); the tests only read it.
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
-        let tmp = tempfile::tempdir().expect("tmp");
-        let dir = tmp.path().to_path_buf();
-        // The flight is rendered from this same map, so the map is exact: the integrator declares
-        // it (the fixes' error model then holds only what the images and the solve show).
-        let text = small_synthetic_config("sift", "").replace(
-            "[map]\n",
-            "[map]\ncoregistration_sigma_m = 0.0\ndsm_sigma_m = 0.0\n",
-        );
-        let cfg = geoloc_db_builder::AreaConfig::from_str(&text, &dir).expect("config");
-        geoloc_db_builder::build(
-            &cfg,
-            &geoloc_db_builder::BuildOptions {
-                out: dir.join("db"),
+        let dir = once_per_run("mavlink-fixture", |dir| {
+            // The flight is rendered from this same map, so the map is exact: the integrator
+            // declares it (the fixes' error model then holds only what the images and the solve show).
+            let text = small_synthetic_config("sift", "").replace(
+                "[map]\n",
+                "[map]\ncoregistration_sigma_m = 0.0\ndsm_sigma_m = 0.0\n",
+            );
+            let cfg = geoloc_db_builder::AreaConfig::from_str(&text, dir).expect("config");
+            geoloc_db_builder::build(
+                &cfg,
+                &geoloc_db_builder::BuildOptions {
+                    out: dir.join("db"),
+                    ..Default::default()
+                },
+            )
+            .expect("build");
+            let flight = FlightOptions {
+                frames: 80,
+                extent: 0.6,
                 ..Default::default()
-            },
-        )
-        .expect("build");
-        let flight = FlightOptions {
-            frames: 80,
-            extent: 0.6,
-            ..Default::default()
-        };
-        geoloc_db_builder::simulate::simulate_flight(&cfg, &dir.join("flight"), &flight)
-            .expect("flight");
-        Fixture { _tmp: tmp, dir }
+            };
+            geoloc_db_builder::simulate::simulate_flight(&cfg, &dir.join("flight"), &flight)
+                .expect("flight");
+        });
+        Fixture { dir }
     })
 }
 

@@ -133,9 +133,9 @@ fn caliterra_real_photos_localize_against_a_coarse_map() {
     let cal = shared.join("data/caliterra");
     assert!(cal.join("queries/truth.csv").is_file(), "{}", cal.display());
     let tmp = tempfile::tempdir().expect("tmp");
-    let cfg = repo_root().join("perf/areas/caliterra-hard.toml");
-    let db = tmp.path().join("cal.db");
-    run_ok(&["build-db", "--config", s(&cfg), "--out", s(&db)]);
+    // Built once and kept between runs under a key of its config, maps, models and the builder's
+    // sources (the builder's own tests build theirs).
+    let db = cached_db(&repo_root().join("perf/areas/caliterra-hard.toml"));
     let out = tmp.path().join("out");
     let v = localize_summary(
         &db,
