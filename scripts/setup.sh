@@ -75,6 +75,12 @@ fi
 # cargo-nextest, for the test suite only (`setup.sh --tests`, run by scripts/test.sh): one process per
 # test, two at a time, the timing-sensitive tests alone (.config/nextest.toml). Built from crates.io
 # with its own lock file when the machine has none.
+# Debian's Chromium, for the browser tests of the report (tests/report.rs), also only with --tests.
+if [ "${1:-}" = "--tests" ] && ! dpkg -s chromium >/dev/null 2>&1; then
+  echo "setup: installing chromium (headless browser of the report tests)"
+  $SUDO apt-get update -q
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q --no-install-recommends chromium
+fi
 NEXTEST_VERSION="${GEOLOC_NEXTEST_VERSION:-0.9.143}"
 if [ "${1:-}" = "--tests" ] && ! cargo nextest --version >/dev/null 2>&1; then
   echo "setup: installing cargo-nextest $NEXTEST_VERSION (cargo install, a few minutes)"

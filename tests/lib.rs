@@ -571,3 +571,63 @@ mod tests {
         std::env::remove_var(ALLOW_SKIP);
     }
 }
+
+/// One feature of a vector file as OGR reads it back: its layer, its points (lon, lat, z; rings and
+/// lines flattened in order), its geometry type name ("" without geometry) and its fields as text.
+#[derive(Debug, Clone)]
+pub struct OgrFeature {
+    pub layer: String,
+    pub geometry: String,
+    pub points: Vec<(f64, f64, f64)>,
+    pub fields: std::collections::BTreeMap<String, String>,
+}
+
+/// Every feature of every layer of a GeoJSON, KML or GPX file, read with GDAL/OGR.
+pub fn ogr_read(path: &Path) -> Vec<OgrFeature> {
+    use gdal::vector::LayerAccess;
+    fn points(g: &gdal::vector::Geometry, out: &mut Vec<(f64, f64, f64)>) {
+        if g.geometry_count() > 0 {
+            for i in 0..g.geometry_count() {
+                points(&g.get_geometry(i), out);
+            }
+        } else {
+            g.get_points(out);
+        }
+    }
+    let ds = gdal::Dataset::open(path)
+        .unwrap_or_else(|e| panic!("OGR cannot open {}: {e}", path.display()));
+    let mut out = Vec::new();
+    for mut layer in ds.layers() {
+        let name = layer.name();
+        for f in layer.features() {
+            let mut fields = std::collections::BTreeMap::new();
+            for (k, v) in f.fields() {
+                if let Some(v) = v {
+                    let t = match v {
+                        gdal::vector::FieldValue::RealValue(x) => x.to_string(),
+                        gdal::vector::FieldValue::IntegerValue(x) => x.to_string(),
+                        gdal::vector::FieldValue::Integer64Value(x) => x.to_string(),
+                        gdal::vector::FieldValue::StringValue(s) => s,
+                        other => format!("{other:?}"),
+                    };
+                    fields.insert(k, t);
+                }
+            }
+            let mut pts = Vec::new();
+            let geometry = match f.geometry() {
+                Some(g) => {
+                    points(g, &mut pts);
+                    g.geometry_name()
+                }
+                None => String::new(),
+            };
+            out.push(OgrFeature {
+                layer: name.clone(),
+                geometry,
+                points: pts,
+                fields,
+            });
+        }
+    }
+    out
+}

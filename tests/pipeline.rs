@@ -217,6 +217,23 @@ fn same_poses_as_one_process(name: &str, pipeline_extra: &str, localize_extra: &
     }
     assert!(ok >= 5, "only {ok} fixes");
     assert!(s.dir.join("out/summary.json").exists());
+    // A pipeline run exports as a localize run does: the same fixes, read back with OGR.
+    run_ok(&["export", &d("out"), "--format", "geojson"]);
+    let fixes: Vec<OgrFeature> = ogr_read(&s.dir.join("out/fixes.geojson"))
+        .into_iter()
+        .filter(|f| f.fields.get("kind").map(String::as_str) == Some("fix"))
+        .collect();
+    assert_eq!(fixes.len(), b.len(), "one feature per frame");
+    for (f, y) in fixes.iter().zip(&b) {
+        assert_eq!(f.fields["name"], y.0);
+        if y.1 == "ok" {
+            let (lon, lat, _) = f.points[0];
+            assert!(
+                (lat - y.2).abs() < 1e-8 && (lon - y.3).abs() < 1e-8,
+                "{f:?} vs {y:?}"
+            );
+        }
+    }
     assert!(
         shm_leftovers(&inst).is_empty(),
         "left behind: {:?}",

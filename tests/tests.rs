@@ -2,8 +2,10 @@
 
 mod bad_input;
 mod build_db;
+mod check_map;
 mod cli;
 mod db_safety;
+mod export;
 mod fuzz;
 mod jetson;
 mod kubernetes;
@@ -12,6 +14,7 @@ mod maps;
 mod mavlink;
 mod models;
 mod pipeline;
+mod report;
 mod retrieval;
 mod runtime;
 mod security;

@@ -323,6 +323,58 @@ enum Cmd {
     Profile {
         /// The pipeline's output folder (holding timings.csv).
         dir: PathBuf,
+        /// The run's database: also (re)write DIR/report.html (the fixes on the map, the frames, the
+        /// stages' latency and timeline; the pipeline's sink writes one itself at shutdown).
+        #[arg(long)]
+        db: Option<PathBuf>,
+        /// The query set's truth.csv, for the report.
+        #[arg(long, requires = "db")]
+        truth: Option<PathBuf>,
+    },
+    /// Check an area's maps before building: CRS and units, overlap with the search grid, resolution,
+    /// nodata, implausible heights, and the ortho's co-registration with the surface model.
+    ///
+    /// Reads the config's ortho and surface model (anything GDAL reads, a VRT of many tiles too) and
+    /// prints what it found: problems (that would make a bad database; exit code 3), warnings and
+    /// notes, each with the threshold it used. Writes a preview PNG: the ortho with missing heights in
+    /// red, the search area in yellow, the grid positions (cyan; red where no map lies under them) and
+    /// the problems. Nothing is built.
+    #[command(allow_negative_numbers = true)]
+    CheckMap {
+        #[arg(long)]
+        config: PathBuf,
+        /// The preview PNG.
+        #[arg(long, default_value = "check-map.png")]
+        preview: PathBuf,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Write a run's fixes for GIS and ground-station tools: GeoJSON (RFC 7946), KML and GPX.
+    ///
+    /// Reads RUN/poses.csv (written by `localize` and by the pipeline's sink) and, with --truth (or a
+    /// truth.csv in RUN), the true positions. GeoJSON: one feature per frame (`kind` = fix; rejected
+    /// frames without geometry, `status` says why), the track of accepted fixes, each fix's horizontal
+    /// 1-sigma circle (radius sigma_h_m, the radial RMS it claims) and the truth's points and track;
+    /// KML: the same as folders (rejected frames left out); GPX: the fixes as waypoints and the tracks
+    /// of fixes and truth. Longitude/latitude in WGS84, heights as poses.csv gives them (metres above
+    /// the WGS84 ellipsoid).
+    #[command(allow_negative_numbers = true)]
+    Export {
+        /// The run's output folder (holding poses.csv).
+        run: PathBuf,
+        /// The query set's truth.csv (image,lat,lon,alt_m,...); default: RUN/truth.csv when present.
+        #[arg(long)]
+        truth: Option<PathBuf>,
+        /// Folder for the files (default: RUN).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Formats to write (comma-separated): geojson, kml, gpx.
+        #[arg(long, value_delimiter = ',', default_value = "geojson,kml,gpx", value_parser = parse_format)]
+        format: Vec<geoloc_core::export::Format>,
+        /// File name stem: STEM.geojson, STEM.kml, STEM.gpx.
+        #[arg(long, default_value = "fixes")]
+        stem: String,
     },
     /// Run the built-in demo: synthetic area, database, simulated flight, localization, report.
     #[command(allow_negative_numbers = true)]
@@ -343,6 +395,162 @@ enum Cmd {
         #[arg(long, default_value = "sift", value_parser = parse_local)]
         features: LocalKind,
     },
+}
+
+/// `geoloc check-map`: the report, the preview, exit code 3 on problems.
+fn check_map(config: &Path, preview: &Path, json: Option<&Path>) -> Result<()> {
+    use geoloc_db_builder::check_map::Severity;
+    let cfg = AreaConfig::from_file(config)?;
+    eprintln!("check-map: reading the maps of {}", config.display());
+    let r = geoloc_db_builder::check_map::check_map(&cfg, Some(preview))?;
+    for (role, x) in [("ortho", &r.ortho), ("surface model", &r.dem)] {
+        if let Some(x) = x {
+            println!(
+                "{role}: {} ({}x{} px, {} band(s)), CRS {}{}, {} units, {:.3} m per pixel{}{}",
+                x.path.display(),
+                x.size.0,
+                x.size.1,
+                x.bands,
+                x.crs,
+                x.epsg.map(|c| format!(" (EPSG:{c})")).unwrap_or_default(),
+                x.linear_unit,
+                x.pixel_size_m,
+                if role == "surface model" {
+                    format!(
+                        ", heights in '{}'",
+                        if x.band_unit.is_empty() {
+                            "(none declared)"
+                        } else {
+                            &x.band_unit
+                        }
+                    )
+                } else {
+                    String::new()
+                },
+                x.nodata_share
+                    .map(|s| format!(", {:.1} % without data", 100.0 * s))
+                    .unwrap_or_default()
+            );
+        }
+    }
+    if let (Some(g), Some(u)) = (r.render_gsd_m, r.ortho_used_m) {
+        println!(
+            "renders: {g:.3} m per pixel at the lowest altitude; ortho used at {u:.3} m per pixel"
+        );
+    }
+    if let Some((lo, hi)) = r.heights_m {
+        println!("heights: {lo:.1} .. {hi:.1} m");
+    }
+    if r.positions > 0 {
+        println!(
+            "grid: {} positions, {:.1} % with map under them",
+            r.positions,
+            100.0 * r.positions_covered
+        );
+    }
+    for f in &r.findings {
+        let tag = match f.severity {
+            Severity::Problem => "PROBLEM",
+            Severity::Warning => "warning",
+            Severity::Note => "note",
+        };
+        println!("{tag} [{}]: {}", f.code, f.message);
+    }
+    if let Some(p) = &r.preview {
+        println!("preview: {}", p.display());
+    }
+    if let Some(j) = json {
+        let text = serde_json::to_string_pretty(&r)?;
+        std::fs::write(j, text).with_context(|| format!("writing {}", j.display()))?;
+        println!("report: {}", j.display());
+    }
+    if r.has_problems() {
+        eprintln!("check-map: problems found: a database built from these maps would be bad");
+        return Err(CheckFailed.into());
+    }
+    println!("check-map: no problems");
+    Ok(())
+}
+
+/// `check-map` found problems (exit code 3).
+#[derive(Debug)]
+struct CheckFailed;
+
+impl std::fmt::Display for CheckFailed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("the maps have problems (see above)")
+    }
+}
+
+impl std::error::Error for CheckFailed {}
+
+fn parse_format(s: &str) -> Result<geoloc_core::export::Format, String> {
+    geoloc_core::export::Format::parse(s)
+        .ok_or_else(|| format!("unknown format `{s}` (geojson, kml or gpx)"))
+}
+
+/// `geoloc export`: a run's poses.csv (and truth) as GeoJSON, KML and GPX.
+fn export(
+    run: &Path,
+    truth: Option<&Path>,
+    out: Option<&Path>,
+    formats: &[geoloc_core::export::Format],
+    stem: &str,
+) -> Result<()> {
+    // Bad input is exit code 2, as everywhere (a geoloc_core::Error).
+    let bad = |path: &Path, msg: String| geoloc_core::Error::Output {
+        path: path.to_path_buf(),
+        msg,
+    };
+    let poses = run.join("poses.csv");
+    if !poses.is_file() {
+        return Err(bad(
+            run,
+            "has no poses.csv: give the output folder of `geoloc localize` or of a pipeline run"
+                .into(),
+        )
+        .into());
+    }
+    if stem.is_empty() || stem.contains('/') {
+        return Err(bad(Path::new(stem), "--stem must be a plain file name".into()).into());
+    }
+    let rows = geoloc_core::export::read_poses(&poses)?;
+    let truth_path = truth
+        .map(Path::to_path_buf)
+        .or_else(|| Some(run.join("truth.csv")).filter(|p| p.is_file()));
+    let truth = match &truth_path {
+        Some(p) => geoloc_core::queryset::read_truth(p)?,
+        None => Default::default(),
+    };
+    let matched = rows
+        .iter()
+        .filter(|r| geoloc_core::export::lookup_truth(&truth, &r.image).is_some())
+        .count();
+    if let (Some(t), 0, false) = (&truth_path, matched, rows.is_empty()) {
+        return Err(bad(
+            t,
+            format!(
+                "no image of {} has a row here (rows match by file name or stem)",
+                poses.display()
+            ),
+        )
+        .into());
+    }
+    let e = geoloc_core::export::export(&rows, &truth, out.unwrap_or(run), stem, formats)?;
+    println!(
+        "{} frames, {} accepted{}",
+        e.frames,
+        e.accepted,
+        if truth_path.is_some() {
+            format!(", {} with truth", e.with_truth)
+        } else {
+            String::new()
+        }
+    );
+    for f in &e.files {
+        println!("wrote {}", f.display());
+    }
+    Ok(())
 }
 
 /// `--shard I/N` or `--shard auto`.
@@ -425,6 +633,9 @@ fn exit_code(e: &anyhow::Error) -> u8 {
                 geoloc_core::Error::Io { source, .. } => geoloc_db_builder::io_exit_code(source),
                 _ => 2,
             };
+        }
+        if c.downcast_ref::<CheckFailed>().is_some() {
+            return 3;
         }
         if let Some(l) = c.downcast_ref::<geoloc_launch::LaunchError>() {
             if matches!(l, geoloc_launch::LaunchError::Config(_)) {
@@ -585,7 +796,19 @@ fn run(cli: Cli) -> Result<()> {
             mavlink,
         } => demo(&out, features, pipeline, mavlink.as_deref()),
         Cmd::Launch { config } => launch(&config).map(|_| ()),
-        Cmd::Profile { dir } => {
+        Cmd::CheckMap {
+            config,
+            preview,
+            json,
+        } => check_map(&config, &preview, json.as_deref()),
+        Cmd::Export {
+            run,
+            truth,
+            out,
+            format,
+            stem,
+        } => export(&run, truth.as_deref(), out.as_deref(), &format, &stem),
+        Cmd::Profile { dir, db, truth } => {
             let p = geoloc_services::profile::profile(&dir.join("timings.csv"))?;
             print!("{}", geoloc_services::profile::format_profile(&p));
             geoloc_services::profile::write_trace(
@@ -593,6 +816,26 @@ fn run(cli: Cli) -> Result<()> {
                 &dir.join("trace.json"),
             )?;
             println!("trace: {}", dir.join("trace.json").display());
+            if let Some(db) = db {
+                let db = Database::open(&db)?;
+                let truth = match truth {
+                    Some(t) => geoloc_core::queryset::read_truth(&t)?,
+                    None => Default::default(),
+                };
+                let extras = geoloc_services::profile::report_extras(
+                    &dir.join("timings.csv"),
+                    &format!("geoloc pipeline: {}", dir.display()),
+                )?;
+                let report = dir.join("report.html");
+                geoloc_core::report::write_report(
+                    &report,
+                    &db,
+                    &geoloc_core::export::read_poses(&dir.join("poses.csv"))?,
+                    &truth,
+                    &extras,
+                )?;
+                println!("report: {}", report.display());
+            }
             Ok(())
         }
         Cmd::Localize {
@@ -1003,6 +1246,27 @@ fn localize(
     })?;
     bar.finish_and_clear();
     let s = write_outputs(&loc.db, &qs, out, top_n, &rows)?;
+    let times: Vec<geoloc_core::localize::StageTimes> = rows
+        .first()
+        .map(|r| {
+            r.iter()
+                .filter_map(|r| r.fix.as_ref().map(|f| f.times))
+                .collect()
+        })
+        .unwrap_or_default();
+    let report = out.join("report.html");
+    geoloc_core::report::write_report(
+        &report,
+        &loc.db,
+        &geoloc_core::export::read_poses(&out.join("poses.csv"))?,
+        &qs.truth,
+        &geoloc_core::report::ReportExtras {
+            title: format!("geoloc localize: {}", queries_label(&qs)),
+            stages: geoloc_core::report::stage_latency_of(&times),
+            timeline: Vec::new(),
+            notes: vec![format!("database {}", loc.db.dir.display())],
+        },
+    )?;
     let f = |v: Option<f64>| v.map(|x| format!("{x:.2}")).unwrap_or_else(|| "-".into());
     println!("localized {} frames -> {}", qs.images.len(), out.display());
     println!("  top-n  accepted  <=5m  5-10m  FALSE>10m  rejected  recall@5m  rmse3d  rmse2d  median3d  p90_3d  latency_ms");
@@ -1051,7 +1315,16 @@ fn localize(
         "  stages (mean ms): prepare {:.1}, local {:.1}, global {:.1}, retrieve {:.2}, match {:.1}, pnp {:.1}",
         t.prepare_ms, t.local_ms, t.global_ms, t.retrieve_ms, t.match_ms, t.pnp_ms
     );
+    println!("  report: {}", report.display());
     Ok(s)
+}
+
+/// The query set's folder name, for titles.
+fn queries_label(qs: &QuerySet) -> String {
+    qs.dir
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| qs.dir.display().to_string())
 }
 
 fn launch(config: &Path) -> Result<geoloc_launch::LaunchReport> {
@@ -1206,6 +1479,10 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) 
         "plots: {} and {}",
         out.join("localization/trajectory.png").display(),
         out.join("localization/altitude.png").display()
+    );
+    println!(
+        "report (open in a browser): {}",
+        out.join("localization/report.html").display()
     );
     Ok(())
 }

@@ -17,6 +17,8 @@ pub enum Error {
     Model { path: PathBuf, msg: String },
     #[error("database {path}: {msg}")]
     Database { path: PathBuf, msg: String },
+    #[error("{path}: {msg}")]
+    Output { path: PathBuf, msg: String },
     #[error("image: {0}")]
     Image(String),
     #[error("I/O on {path}")]

@@ -324,6 +324,76 @@ fn bilinear(src: &[f32], valid: Option<&[u8]>, w: usize, h: usize, x: f32, y: f3
     v.is_finite().then_some(v)
 }
 
+/// What a raster says about itself (for `geoloc check-map`): its CRS and units, size, resolution,
+/// orientation, nodata and where it lies in the ENU frame of the area.
+#[derive(Debug, Clone)]
+pub struct RasterInfo {
+    pub crs: String,
+    pub epsg: Option<i32>,
+    pub geographic: bool,
+    /// The CRS's horizontal unit and metres per unit (1 for degrees: see `geographic`).
+    pub linear_unit: String,
+    pub linear_unit_m: f64,
+    /// The first band's unit string as the loader reads it ("" = none declared, read as metres).
+    pub band_unit: String,
+    /// Metres per band unit as the loader applies it (None: a unit the loader refuses).
+    pub band_unit_m: Option<f64>,
+    pub size: (usize, usize),
+    pub bands: usize,
+    /// Pixel size (m) near the raster's centre.
+    pub pixel_size_m: f64,
+    /// Rows run south to north (positive geotransform row step): legal, but often a raster written
+    /// upside down.
+    pub rows_south_up: bool,
+    /// The geotransform has rotation or shear terms.
+    pub rotated: bool,
+    pub nodata: Option<f64>,
+    /// ENU bounding box of the footprint.
+    pub footprint: EnuBox,
+}
+
+/// Reads what [`RasterInfo`] holds for `path`, in the ENU frame about `origin` (lat, lon).
+pub fn describe_raster(path: &Path, origin: (f64, f64)) -> Result<RasterInfo, Error> {
+    let frame = EnuFrame::new(Geodetic {
+        lat_deg: origin.0,
+        lon_deg: origin.1,
+        alt_m: 0.0,
+    });
+    let r = Raster::open(path)?;
+    let srs = r.ds.spatial_ref().map_err(|e| map_err(path, e))?;
+    let bands = r.ds.raster_count();
+    let (band_unit, nodata) = if bands > 0 {
+        let b = r.ds.rasterband(1).map_err(|e| map_err(path, e))?;
+        (b.unit(), b.no_data_value())
+    } else {
+        (String::new(), None)
+    };
+    Ok(RasterInfo {
+        crs: srs.name().unwrap_or_default(),
+        epsg: srs.auth_code().ok(),
+        geographic: srs.is_geographic(),
+        linear_unit: if srs.is_geographic() {
+            "degree".into()
+        } else {
+            srs.linear_units_name().unwrap_or_default()
+        },
+        linear_unit_m: if srs.is_geographic() {
+            1.0
+        } else {
+            srs.linear_units()
+        },
+        band_unit_m: unit_scale(&band_unit),
+        band_unit,
+        size: r.size,
+        bands,
+        pixel_size_m: r.pixel_size_m(&frame)?,
+        rows_south_up: r.gt[5] > 0.0,
+        rotated: r.gt[2] != 0.0 || r.gt[4] != 0.0,
+        nodata,
+        footprint: r.enu_footprint(&frame)?,
+    })
+}
+
 /// Metres per unit of a band's `unit` string.
 fn unit_scale(unit: &str) -> Option<f64> {
     match unit.trim().to_ascii_lowercase().as_str() {

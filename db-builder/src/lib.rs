@@ -3,6 +3,7 @@
 //! (resumable, shardable, atomically published).
 
 pub mod build;
+pub mod check_map;
 pub mod chunk;
 pub mod config;
 pub mod grid;

@@ -338,3 +338,68 @@ pub fn write_trace(timings: &Path, out: &Path) -> Result<(), StageError> {
     let text = serde_json::json!({"traceEvents": ev, "displayTimeUnit": "ms"}).to_string();
     std::fs::write(out, text).map_err(|e| StageError::Io(format!("{}: {e}", out.display())))
 }
+
+/// The report's latency part of a pipeline run (`core::report`): the stages' percentiles and capture
+/// to pose, and each frame's stage spans from the first capture, from `timings.csv`.
+pub fn report_extras(
+    timings: &Path,
+    title: &str,
+) -> Result<geoloc_core::report::ReportExtras, StageError> {
+    let p = profile(timings)?;
+    let mut stages: Vec<geoloc_core::report::StageLatency> = p
+        .stage_ms
+        .iter()
+        .chain(std::iter::once(&(
+            "capture to pose".to_string(),
+            p.end_to_end_ms,
+        )))
+        .filter_map(|(name, q)| {
+            let q = q.as_ref()?;
+            Some(geoloc_core::report::StageLatency {
+                stage: name.clone(),
+                p50_ms: q.p50,
+                p90_ms: q.p90,
+                p99_ms: q.p99,
+                max_ms: q.max,
+            })
+        })
+        .collect();
+    stages.retain(|s| !s.stage.starts_with(' '));
+    let f = read(timings)?;
+    let t0 = f
+        .iter()
+        .map(|x| x.capture)
+        .filter(|&c| c > 0)
+        .min()
+        .unwrap_or(0);
+    let ms = |ns: u64| ns.saturating_sub(t0) as f64 / 1e6;
+    let timeline = f
+        .iter()
+        .map(|x| geoloc_core::report::FrameSpans {
+            frame: x.sequence as usize,
+            spans: Stage::ALL
+                .iter()
+                .filter(|s| {
+                    x.start[**s as usize] != 0 && x.end[**s as usize] >= x.start[**s as usize]
+                })
+                .map(|s| {
+                    let k = *s as usize;
+                    (
+                        s.name().to_string(),
+                        ms(x.start[k]),
+                        ms(x.end[k]) - ms(x.start[k]),
+                    )
+                })
+                .collect(),
+        })
+        .collect();
+    Ok(geoloc_core::report::ReportExtras {
+        title: title.to_string(),
+        stages,
+        timeline,
+        notes: vec![format!(
+            "{} frames of {}, {} dropped, {:.2} frames/s",
+            p.frames, p.expected, p.dropped, p.throughput_hz
+        )],
+    })
+}

@@ -1,5 +1,5 @@
 //! Stage "sink": collects the poses, writes `poses.csv` (the localization issue's format),
-//! `timings.csv` (every frame's per-stage stamps) and, on shutdown, `summary.json`, the plots and a
+//! `timings.csv` (every frame's per-stage stamps) and, on shutdown, `summary.json`, `report.html`, the plots and a
 //! Chrome/Perfetto `trace.json`. Frames that never arrived are written as `dropped`.
 
 use std::collections::BTreeMap;
@@ -385,6 +385,18 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
     write_timings(&out.join("timings.csv"), got.values())?;
     write_outputs(&ctx.db, &qs, &out, &[ctx.cfg.pipeline.top_n], &[rows])?;
     crate::profile::write_trace(&out.join("timings.csv"), &out.join("trace.json"))?;
+    // The report a person opens: the fixes on the map, the frames, the stages' latency.
+    let extras = crate::profile::report_extras(
+        &out.join("timings.csv"),
+        &format!("geoloc pipeline: {}", out.display()),
+    )?;
+    geoloc_core::report::write_report(
+        &out.join("report.html"),
+        &ctx.db,
+        &geoloc_core::export::read_poses(&out.join("poses.csv"))?,
+        &qs.truth,
+        &extras,
+    )?;
     Ok(())
 }
 
