@@ -344,7 +344,10 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
                     Severity::Warning,
                     "coregistration",
                     format!(
-                        "the ortho's edges and the surface model's correlate weakly (peak {:.2} < {COREG_TRUSTED}):                          the estimate ({e:.1} m E, {n:.1} m N) is not trusted. The surface model shows little                          relief at its resolution, shadows dominate the ortho's edges, or a raster is flipped or                          of another place; declare what you know ([map] coregistration_sigma_m)",
+                        "the ortho's edges and the surface model's correlate weakly (peak {:.2} < {COREG_TRUSTED}): \
+                         the estimate ({e:.1} m E, {n:.1} m N) is not trusted. The surface model shows little \
+                         relief at its resolution, shadows dominate the ortho's edges, or a raster is flipped or \
+                         of another place; declare what you know ([map] coregistration_sigma_m)",
                         c.peak
                     ),
                 );
@@ -353,7 +356,8 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
                     Severity::Problem,
                     "coregistration",
                     format!(
-                        "the ortho's best match with the surface model lies at the search limit ({e:.1} m E,                          {n:.1} m N; searched {:.0} m): they are misplaced by at least that much",
+                        "the ortho's best match with the surface model lies at the search limit ({e:.1} m E, \
+                         {n:.1} m N; searched {:.0} m): they are misplaced by at least that much",
                         c.searched_m
                     ),
                 );
