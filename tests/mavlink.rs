@@ -79,7 +79,7 @@ fn peer(endpoint: &str, out: &Path, seconds: f64, extra: &[&str]) -> Child {
         "{} is missing: run ./scripts/setup.sh (it installs pymavlink)",
         python().display()
     );
-    Command::new(python())
+    let child = Command::new(python())
         .arg(repo_root().join("tests/mavlink_peer.py"))
         .args(["--endpoint", endpoint, "--out"])
         .arg(out)
@@ -88,7 +88,37 @@ fn peer(endpoint: &str, out: &Path, seconds: f64, extra: &[&str]) -> Child {
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("spawn pymavlink peer")
+        .expect("spawn pymavlink peer");
+    // A UDP peer hears nothing sent before it binds its port (Python and pymavlink take a second or
+    // more to start on a loaded machine): wait until the kernel lists the port as bound
+    // (/proc/net/udp, without binding it ourselves), so that the bridge's first messages (STANDBY,
+    // "geoloc: started") are not lost to the race.
+    if let Some(port) = endpoint
+        .strip_prefix("udpin:127.0.0.1:")
+        .and_then(|p| p.parse::<u16>().ok())
+    {
+        let t = Instant::now();
+        let bound = || {
+            let want = format!(":{port:04X} ");
+            std::fs::read_to_string("/proc/net/udp")
+                .map(|t| {
+                    t.lines().skip(1).any(|l| {
+                        l.split_whitespace()
+                            .nth(1)
+                            .is_some_and(|a| format!("{a} ").ends_with(&want))
+                    })
+                })
+                .unwrap_or(true)
+        };
+        while !bound() {
+            assert!(
+                t.elapsed() < Duration::from_secs(20),
+                "the pymavlink peer did not bind udp port {port} in 20 s"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    child
 }
 
 /// Two linked pseudo-terminals at `a` and `b` (socat, installed by the set-up script), as a serial
