@@ -99,12 +99,7 @@ fn load_map_full(cfg: &AreaConfig, cam: &Camera) -> Result<MapData, BuildError> 
         return Err(BuildError::Config("[map] needs ortho and dem".into()));
     };
     let poly = cfg.area_polygon();
-    let (la0, lo0, la1, lo1) = poly
-        .iter()
-        .fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
-            (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
-        });
-    let origin = ((la0 + la1) / 2.0, (lo0 + lo1) / 2.0);
+    let origin = cfg.area_centre();
     let frame = geoloc_core::geodesy::EnuFrame::new(Geodetic {
         lat_deg: origin.0,
         lon_deg: origin.1,

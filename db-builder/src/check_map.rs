@@ -150,13 +150,7 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
         return Ok(r);
     };
     let (op, dp) = (cfg.resolve(o), cfg.resolve(d));
-    let poly = cfg.area_polygon();
-    let (la0, lo0, la1, lo1) = poly
-        .iter()
-        .fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
-            (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
-        });
-    let origin = ((la0 + la1) / 2.0, (lo0 + lo1) / 2.0);
+    let origin = cfg.area_centre();
 
     // What each raster declares.
     let oi = describe_raster(&op, origin)?;

@@ -357,6 +357,18 @@ impl AreaConfig {
         }
     }
 
+    /// The centre (lat, lon) of the search area's bounding box: the origin of the ENU frame a map
+    /// loaded from files is resampled into.
+    pub fn area_centre(&self) -> (f64, f64) {
+        let (la0, lo0, la1, lo1) = self
+            .area_polygon()
+            .iter()
+            .fold((f64::MAX, f64::MAX, f64::MIN, f64::MIN), |b, p| {
+                (b.0.min(p[0]), b.1.min(p[1]), b.2.max(p[0]), b.3.max(p[1]))
+            });
+        ((la0 + la1) / 2.0, (lo0 + lo1) / 2.0)
+    }
+
     /// Resolved feature settings (model paths checked to exist).
     pub fn feature_config(&self) -> Result<FeatureConfig, BuildError> {
         let f = &self.features;

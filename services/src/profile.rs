@@ -185,9 +185,23 @@ pub fn mavlink_profile(dir: &Path) -> Option<MavlinkProfile> {
     })
 }
 
+/// The earliest capture stamp of a run (ns; 0 without one): the zero of its timelines.
+fn first_capture(f: &[Frame]) -> u64 {
+    f.iter()
+        .map(|x| x.capture)
+        .filter(|&c| c > 0)
+        .min()
+        .unwrap_or(0)
+}
+
 /// Computes the profile from `timings.csv`.
 pub fn profile(timings: &Path) -> Result<Profile, StageError> {
     let f = read(timings)?;
+    Ok(profile_of(&f, timings.parent()))
+}
+
+/// The profile of a run's frames (`dir`: where the bridge's files may be).
+fn profile_of(f: &[Frame], dir: Option<&Path>) -> Profile {
     let expected = f.iter().map(|x| x.total).max().unwrap_or(0);
     let d = |a: u64, b: u64| (a != 0 && b >= a).then(|| (b - a) as f64 / 1e6);
     let mut stage_ms = Vec::new();
@@ -230,12 +244,7 @@ pub fn profile(timings: &Path) -> Result<Profile, StageError> {
         .iter()
         .filter_map(|x| d(x.capture, x.end[Stage::Pnp as usize]))
         .collect());
-    let first = f
-        .iter()
-        .map(|x| x.capture)
-        .filter(|&c| c > 0)
-        .min()
-        .unwrap_or(0);
+    let first = first_capture(f);
     let last = f
         .iter()
         .map(|x| x.end[Stage::Pnp as usize])
@@ -248,7 +257,7 @@ pub fn profile(timings: &Path) -> Result<Profile, StageError> {
     };
     let seen: std::collections::BTreeSet<u64> = f.iter().map(|x| x.sequence).collect();
     let dropped = (1..=expected).filter(|s| !seen.contains(s)).count() as u64;
-    Ok(Profile {
+    Profile {
         frames: f.len(),
         expected,
         dropped,
@@ -256,8 +265,8 @@ pub fn profile(timings: &Path) -> Result<Profile, StageError> {
         end_to_end_ms: e2e,
         stage_ms,
         queue_ms,
-        mavlink: timings.parent().and_then(mavlink_profile),
-    })
+        mavlink: dir.and_then(mavlink_profile),
+    }
 }
 
 /// A readable table of a profile.
@@ -303,12 +312,7 @@ fn tracks_of(f: &[Frame], s: Stage) -> usize {
 /// Writes a Chrome/Perfetto trace (`chrome://tracing`, ui.perfetto.dev) with one track per stage.
 pub fn write_trace(timings: &Path, out: &Path) -> Result<(), StageError> {
     let f = read(timings)?;
-    let t0 = f
-        .iter()
-        .map(|x| x.capture)
-        .filter(|&c| c > 0)
-        .min()
-        .unwrap_or(0);
+    let t0 = first_capture(&f);
     let mut ev = Vec::new();
     // One track per process: stage x replica.
     let mut tracks = std::collections::BTreeSet::new();
@@ -345,7 +349,8 @@ pub fn report_extras(
     timings: &Path,
     title: &str,
 ) -> Result<geoloc_core::report::ReportExtras, StageError> {
-    let p = profile(timings)?;
+    let f = read(timings)?;
+    let p = profile_of(&f, timings.parent());
     let mut stages: Vec<geoloc_core::report::StageLatency> = p
         .stage_ms
         .iter()
@@ -365,13 +370,7 @@ pub fn report_extras(
         })
         .collect();
     stages.retain(|s| !s.stage.starts_with(' '));
-    let f = read(timings)?;
-    let t0 = f
-        .iter()
-        .map(|x| x.capture)
-        .filter(|&c| c > 0)
-        .min()
-        .unwrap_or(0);
+    let t0 = first_capture(&f);
     let ms = |ns: u64| ns.saturating_sub(t0) as f64 / 1e6;
     let timeline = f
         .iter()
