@@ -123,10 +123,7 @@ fn the_xavier_pipeline_config_parses_and_validates() {
         "the vehicle config feeds the autopilot"
     );
     // Every pinned core exists on the Xavier (the parse checks it too).
-    let stages = geoloc_ipc_types::Stage::ALL
-        .into_iter()
-        .chain([geoloc_ipc_types::Stage::Mavlink]);
-    for s in stages {
+    for s in geoloc_ipc_types::Stage::every() {
         for k in 0..cfg.stages.get(s).replicas.max(1) {
             for c in cfg.replica_cores(s, k) {
                 assert!(c < XAVIER_CORES, "{s:?} pinned to core {c}");

@@ -316,6 +316,13 @@ enum Cmd {
     Launch {
         #[arg(long)]
         config: PathBuf,
+        /// Serve the live map view for field tests on this address (default 127.0.0.1:8080 when
+        /// given without one): open http://ADDR/ in a browser to see each fix as it arrives over
+        /// the area's ortho, the MAVLink bridge's filtered position and health, and the latency
+        /// per stage. A read-only subscriber (it never slows the pipeline); loopback unless you
+        /// name another interface. Overrides the config's `[view] listen`.
+        #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8080")]
+        view: Option<std::net::SocketAddr>,
     },
     /// Per-stage latency percentiles, queueing, throughput and drops of a pipeline run (its output
     /// folder); writes trace.json (Chrome/Perfetto, one track per stage).
@@ -795,7 +802,7 @@ fn run(cli: Cli) -> Result<()> {
             pipeline,
             mavlink,
         } => demo(&out, features, pipeline, mavlink.as_deref()),
-        Cmd::Launch { config } => launch(&config).map(|_| ()),
+        Cmd::Launch { config, view } => launch(&config, view).map(|_| ()),
         Cmd::CheckMap {
             config,
             preview,
@@ -1327,10 +1334,17 @@ fn queries_label(qs: &QuerySet) -> String {
         .unwrap_or_else(|| qs.dir.display().to_string())
 }
 
-fn launch(config: &Path) -> Result<geoloc_launch::LaunchReport> {
+fn launch(
+    config: &Path,
+    view: Option<std::net::SocketAddr>,
+) -> Result<geoloc_launch::LaunchReport> {
     let exe = std::env::current_exe().context("locating the geoloc executable")?;
     let bin_dir = exe.parent().context("executable without a folder")?;
-    let report = geoloc_launch::launch(config, bin_dir, |m| eprintln!("launch: {m}"))?;
+    if let Some(a) = view {
+        eprintln!("launch: live view at http://{a}/");
+    }
+    let opts = geoloc_launch::LaunchOptions { view };
+    let report = geoloc_launch::launch_with(config, bin_dir, &opts, |m| eprintln!("launch: {m}"))?;
     println!("pipeline finished; per stage:");
     for s in &report.stages {
         println!(
@@ -1463,7 +1477,7 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) 
         }
         let p = out.join("pipeline.toml");
         std::fs::write(&p, cfg).with_context(|| format!("writing {}", p.display()))?;
-        launch(&p)?;
+        launch(&p, None)?;
     } else {
         localize(
             &db,

@@ -57,17 +57,18 @@ fn esc(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
-/// Pixel of an ENU point on the overview.
-struct MapFrame {
+/// Pixel of an ENU point on the page's map (the database's overview, drawn 1:1).
+#[derive(Debug, Clone, Copy)]
+pub struct MapFrame {
     min_x: f64,
     max_y: f64,
-    m_per_px: f64,
-    w: usize,
-    h: usize,
+    /// Metres per map pixel.
+    pub m_per_px: f64,
 }
 
 impl MapFrame {
-    fn px(&self, e: [f64; 3]) -> (f64, f64) {
+    /// The map pixel (x right, y down) of an ENU point of the database.
+    pub fn px(&self, e: [f64; 3]) -> (f64, f64) {
         (
             (e[0] - self.min_x) / self.m_per_px,
             (self.max_y - e[1]) / self.m_per_px,
@@ -83,6 +84,34 @@ pub fn write_report(
     truth: &BTreeMap<String, Truth>,
     extras: &ReportExtras,
 ) -> Result<(), Error> {
+    let (html, _) = page(db, rows, truth, extras, false)?;
+    std::fs::write(path, html).map_err(|e| Error::io(path, e))
+}
+
+/// The live view's page (services/src/stages/view/): the report's page with no frames yet and a
+/// script that draws each fix as it arrives from `/events` (server-sent events), the health the
+/// MAVLink bridge reports and the per-stage latency of the latest frames.
+pub struct LivePage {
+    pub html: String,
+    /// Where an ENU point is drawn on the page's map.
+    pub map: MapFrame,
+}
+
+/// The live view's page over `db`'s map.
+pub fn live_page(db: &Database, extras: &ReportExtras) -> Result<LivePage, Error> {
+    let (html, map) = page(db, &[], &BTreeMap::new(), extras, true)?;
+    Ok(LivePage { html, map })
+}
+
+/// The page: the map with the marks of `rows`, the counts, the stages and the per-frame table;
+/// `live` adds the containers and the script of the live view.
+fn page(
+    db: &Database,
+    rows: &[PoseRow],
+    truth: &BTreeMap<String, Truth>,
+    extras: &ReportExtras,
+    live: bool,
+) -> Result<(String, MapFrame), Error> {
     let frame = crate::geodesy::EnuFrame::new(db.manifest.origin);
     // Background: the database's overview of the ortho, else a dark field over the views.
     let (png, info, w, h) = match db.overview() {
@@ -116,8 +145,6 @@ pub fn write_report(
         min_x: info.min_x,
         max_y: info.max_y,
         m_per_px: (info.max_x - info.min_x) / w as f64,
-        w,
-        h,
     };
     let enu = |g: Geodetic| frame.to_enu(g);
     let tg = |t: &Truth| Geodetic {
@@ -206,6 +233,13 @@ pub fn write_report(
             "<circle class=\"truth\" cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"2\" fill=\"{TRUTH_COLOUR}\"/>"
         );
     }
+    if live {
+        // The live marks go here: truth under the track under the fixes, the filtered position on top.
+        svg.push_str(
+            "<g id=\"live-truth\"></g><polyline id=\"live-track\" points=\"\" fill=\"none\" \
+             stroke=\"#ff8080\" stroke-width=\"1.5\"/><g id=\"live-fixes\"></g><g id=\"live-filtered\"></g>",
+        );
+    }
     svg.push_str("</svg>");
 
     // Counts and calibration.
@@ -223,7 +257,7 @@ pub fn write_report(
         })
         .collect();
     let mut summary = format!(
-        "<p>{} frames, <b>{} accepted</b>, {} rejected",
+        "<p id=\"summary\">{} frames, <b>{} accepted</b>, {} rejected",
         rows.len(),
         accepted.len(),
         rows.len() - accepted.len()
@@ -290,6 +324,12 @@ pub fn write_report(
 
     // Stages.
     let mut stages = String::new();
+    if live {
+        stages.push_str(
+            "<h2>Health</h2><div id=\"health\">waiting for the first fix</div>\
+             <h2>Latency per stage (latest frames)</h2><table id=\"stages\"></table>",
+        );
+    }
     if !extras.stages.is_empty() {
         stages.push_str(
             "<h2>Latency per stage</h2><table id=\"stages\"><tr><th>stage</th><th>p50 ms</th><th>p90 ms</th><th>p99 ms</th><th>max ms</th></tr>",
@@ -316,6 +356,15 @@ pub fn write_report(
         .map(|n| format!("<li>{}</li>", esc(n)))
         .collect();
     let title = esc(&extras.title);
+    let script = if live {
+        format!(
+            "<script>const FIX_COLOUR = \"{FIX_COLOUR}\", TRUTH_COLOUR = \"{TRUTH_COLOUR}\", \
+             REJECTED_COLOUR = \"{REJECTED_COLOUR}\";\n{}</script>",
+            include_str!("report_live.js")
+        )
+    } else {
+        String::new()
+    };
     let html = format!(
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{title}</title>\
          <style>body{{margin:0;font-family:sans-serif;background:#fff;color:#111}}#map{{display:block}}\
@@ -323,11 +372,10 @@ pub fn write_report(
          tr.rejected{{background:#fde}}</style></head><body>\n{svg}\n<main><h1>{title}</h1>{summary}\
          <p>Map: the area's ortho ({w} x {h} px, {:.2} m per pixel). Red: accepted fixes, white: their \
          1-sigma circles (sigma_h), green: truth, yellow: fix to truth, magenta crosses: rejected frames \
-         at their truth (hover for the reason).</p><ul>{notes}</ul>{stages}<h2>Frames</h2>{table}</main></body></html>\n",
+         at their truth (hover for the reason).</p><ul>{notes}</ul>{stages}<h2>Frames</h2>{table}</main>{script}</body></html>\n",
         mf.m_per_px
     );
-    let _ = (mf.w, mf.h);
-    std::fs::write(path, html).map_err(|e| Error::io(path, e))
+    Ok((html, mf))
 }
 
 /// A Gantt chart of the first frames' stage spans.
@@ -393,8 +441,8 @@ fn timeline_svg(frames: &[FrameSpans]) -> String {
     s
 }
 
-/// Percentiles (nearest rank) of a list of milliseconds; `None` when empty.
-fn percentiles(mut v: Vec<f64>) -> Option<[f64; 4]> {
+/// Percentiles (nearest rank) of a list of milliseconds: p50, p90, p99, max; `None` when empty.
+pub fn percentiles(mut v: Vec<f64>) -> Option<[f64; 4]> {
     v.retain(|x| x.is_finite());
     if v.is_empty() {
         return None;

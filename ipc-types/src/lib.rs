@@ -25,10 +25,16 @@ pub enum Stage {
     /// The flight-controller bridge: follows the sink's `fixes`, not a frame stage (it has no
     /// stamps in [`FrameHeader`]; its latency is in its own `mavlink.csv`). Optional.
     Mavlink = 6,
+    /// The live map view for field tests (`geoloc launch --view`): a read-only subscriber of the
+    /// fixes and the autopilot's state that serves a web page. Optional, not a frame stage.
+    View = 7,
 }
 
 impl Stage {
-    /// Every frame stage in order (the optional [`Stage::Mavlink`] bridge is not one).
+    /// The optional processes that follow the fixes (not frame stages).
+    pub const OPTIONAL: [Stage; 2] = [Stage::Mavlink, Stage::View];
+
+    /// Every frame stage in order (the optional [`Stage::OPTIONAL`] processes are not ones).
     pub const ALL: [Stage; STAGES] = [
         Stage::Capture,
         Stage::GlobalEncode,
@@ -48,6 +54,7 @@ impl Stage {
             Stage::Pnp => "pnp",
             Stage::Sink => "sink",
             Stage::Mavlink => "mavlink",
+            Stage::View => "view",
         }
     }
 
@@ -57,12 +64,14 @@ impl Stage {
         matches!(self, Stage::GlobalEncode | Stage::LocalMatch | Stage::Pnp)
     }
 
-    /// From a name (frame stages and the bridge).
+    /// Every process role: the frame stages, then the optional ones.
+    pub fn every() -> impl Iterator<Item = Stage> {
+        Stage::ALL.into_iter().chain(Stage::OPTIONAL)
+    }
+
+    /// From a name (frame stages and the optional processes).
     pub fn from_name(s: &str) -> Option<Stage> {
-        Stage::ALL
-            .into_iter()
-            .chain([Stage::Mavlink])
-            .find(|st| st.name() == s)
+        Stage::every().find(|st| st.name() == s)
     }
 }
 
@@ -303,7 +312,7 @@ pub struct PoseMsg {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
 )]
-#[type_name("geoloc.AutopilotMsg.v1")]
+#[type_name("geoloc.AutopilotMsg.v2")]
 pub struct AutopilotMsg {
     /// Monotonic time of this snapshot.
     pub stamp_ns: u64,
@@ -333,7 +342,18 @@ pub struct AutopilotMsg {
     pub gnss_state: u32,
     pub gnss_offset_m: f32,
     pub gnss_offset_sigma: f32,
+    /// The health the bridge reports in its HEARTBEAT ([`HEALTH_STATES`] code).
+    pub health: u32,
+    /// The bridge's filtered position at `stamp_ns` (ENU m of the database, what it sends the
+    /// autopilot) and its 1-sigma horizontal error; `filter_ok` 0 before the filter has a state.
+    pub filter_ok: u32,
+    pub filtered_enu: [f64; 3],
+    pub filtered_sigma_h_m: f64,
 }
+
+/// The bridge's health ([`AutopilotMsg::health`] = index): starting (HEARTBEAT STANDBY), active
+/// (ACTIVE), lost (no accepted fix lately: CRITICAL), no_frames (nothing arrives: CRITICAL).
+pub const HEALTH_STATES: [&str; 4] = ["starting", "active", "lost", "no_frames"];
 
 /// States of the GNSS check ([`AutopilotMsg::gnss_state`] = index).
 pub const GNSS_STATES: [&str; 5] = ["none", "agrees", "disagrees", "spoofing_alarm", "lost"];
@@ -457,14 +477,12 @@ mod tests {
             ),
             (0, 2, 1)
         );
-        let ids: std::collections::BTreeSet<usize> = Stage::ALL
-            .into_iter()
-            .chain([Stage::Mavlink])
+        let ids: std::collections::BTreeSet<usize> = Stage::every()
             .flat_map(|s| (0..MAX_REPLICAS).map(move |k| heartbeat_id(s, k)))
             .collect();
         assert_eq!(
             ids.len(),
-            (STAGES + 1) * MAX_REPLICAS,
+            (STAGES + Stage::OPTIONAL.len()) * MAX_REPLICAS,
             "heartbeat ids are unique"
         );
         assert!(
@@ -486,6 +504,8 @@ mod tests {
             assert_eq!(Stage::from_name(s.name()), Some(s));
         }
         assert_eq!(Stage::from_name("mavlink"), Some(Stage::Mavlink));
+        assert_eq!(Stage::from_name("view"), Some(Stage::View));
+        assert_eq!(h.stage_ns(Stage::View), None);
         assert_eq!(h.stage_ns(Stage::Mavlink), None);
     }
 }

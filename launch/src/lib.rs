@@ -38,6 +38,7 @@ pub fn stage_binary(s: Stage) -> &'static str {
         Stage::Pnp => "geoloc-pnp",
         Stage::Sink => "geoloc-sink",
         Stage::Mavlink => "geoloc-mavlink",
+        Stage::View => "geoloc-view",
     }
 }
 
@@ -99,19 +100,39 @@ impl Running {
 /// A stage that dies within this time of its start is in a crash loop (its back-off grows).
 const QUICK_DEATH: Duration = Duration::from_secs(10);
 
-fn spawn(bin_dir: &Path, cfg_path: &Path, s: Stage, replica: usize) -> Result<Child, LaunchError> {
-    let bin = bin_dir.join(stage_binary(s));
-    // The launcher's own iceoryx2 files (its node's liveness lock among them) must not live on in
-    // the stages.
-    geoloc_services::ipc::close_on_exec_all();
-    Command::new(&bin)
-        .arg("--config")
-        .arg(cfg_path)
-        .env(LAUNCHER_PID_ENV, std::process::id().to_string())
-        .env(geoloc_ipc_types::REPLICA_ENV, replica.to_string())
-        .stdin(Stdio::null())
-        .spawn()
-        .map_err(|e| LaunchError::Runtime(format!("starting {}: {e}", bin.display())))
+/// What every start of a process needs: where the binaries and the config are, and the live
+/// view's address when `--view` gave one.
+struct Spawner<'a> {
+    bin_dir: &'a Path,
+    cfg_path: &'a Path,
+    view: Option<String>,
+}
+
+impl Spawner<'_> {
+    fn spawn(&self, s: Stage, replica: usize) -> Result<Child, LaunchError> {
+        let bin = self.bin_dir.join(stage_binary(s));
+        // The launcher's own iceoryx2 files (its node's liveness lock among them) must not live on
+        // in the stages.
+        geoloc_services::ipc::close_on_exec_all();
+        let mut cmd = Command::new(&bin);
+        cmd.arg("--config")
+            .arg(self.cfg_path)
+            .env(LAUNCHER_PID_ENV, std::process::id().to_string())
+            .env(geoloc_ipc_types::REPLICA_ENV, replica.to_string())
+            .stdin(Stdio::null());
+        if let (Stage::View, Some(addr)) = (s, &self.view) {
+            cmd.env(geoloc_services::stages::view::LISTEN_ENV, addr);
+        }
+        cmd.spawn()
+            .map_err(|e| LaunchError::Runtime(format!("starting {}: {e}", bin.display())))
+    }
+}
+
+/// How a launch differs from its config.
+#[derive(Debug, Clone, Default)]
+pub struct LaunchOptions {
+    /// Serve the live view on this address (`geoloc launch --view`), over the config's `[view]`.
+    pub view: Option<std::net::SocketAddr>,
 }
 
 fn signal(child: &Child, sig: Signal) {
@@ -123,14 +144,45 @@ fn signal(child: &Child, sig: Signal) {
 pub fn launch(
     cfg_path: &Path,
     bin_dir: &Path,
+    log: impl FnMut(&str),
+) -> Result<LaunchReport, LaunchError> {
+    launch_with(cfg_path, bin_dir, &LaunchOptions::default(), log)
+}
+
+/// [`launch`] with options (the live view).
+pub fn launch_with(
+    cfg_path: &Path,
+    bin_dir: &Path,
+    opts: &LaunchOptions,
     mut log: impl FnMut(&str),
 ) -> Result<LaunchReport, LaunchError> {
     let cfg = PipelineConfig::from_file(cfg_path).map_err(LaunchError::Config)?;
     let cfg_path = std::path::absolute(cfg_path).unwrap_or_else(|_| cfg_path.to_path_buf());
-    // The frame stages, then the flight-controller bridge when the config has one.
+    let view = match (opts.view, &cfg.view) {
+        (Some(a), _) => Some(a),
+        (None, Some(v)) => Some(v.addr().map_err(LaunchError::Config)?),
+        (None, None) => None,
+    };
+    if let Some(a) = view {
+        // Said now, not after the stages have started: the address must be free and ours to use.
+        std::net::TcpListener::bind(a)
+            .map_err(|e| LaunchError::Config(format!("the live view cannot listen on {a}: {e}")))?;
+        if !a.ip().is_loopback() {
+            log(&format!(
+                "warning: the live view listens on {a}, not loopback: anyone who reaches this address sees where the vehicle is"
+            ));
+        }
+    }
+    let spawner = Spawner {
+        bin_dir,
+        cfg_path: &cfg_path,
+        view: view.map(|a| a.to_string()),
+    };
+    // The frame stages, then the flight-controller bridge and the live view when asked for.
     let stages: Vec<Stage> = Stage::ALL
         .into_iter()
         .chain(cfg.mavlink.as_ref().map(|_| Stage::Mavlink))
+        .chain(view.map(|_| Stage::View))
         .collect();
     // Every process: a stage with replicas is several.
     let processes: Vec<(Stage, usize)> = stages
@@ -220,7 +272,7 @@ pub fn launch(
         .collect();
     // Downstream first; the capture once everything else reported ready.
     for r in run.iter_mut().rev().filter(|r| r.stage != Stage::Capture) {
-        r.child = Some(spawn(bin_dir, &cfg_path, r.stage, r.replica)?);
+        r.child = Some(spawner.spawn(r.stage, r.replica)?);
         r.started = Instant::now();
         r.spawned = r.started;
         r.report.starts += 1;
@@ -285,7 +337,7 @@ pub fn launch(
                 .all(|r| beats.contains_key(&r.hb()));
             if ready {
                 let r = &mut run[0];
-                r.child = Some(spawn(bin_dir, &cfg_path, Stage::Capture, 0)?);
+                r.child = Some(spawner.spawn(Stage::Capture, 0)?);
                 r.started = Instant::now();
                 r.spawned = r.started;
                 r.report.starts += 1;
@@ -312,7 +364,7 @@ pub fn launch(
                         Ok(_) => {}
                         Err(e) => log(&format!("dead-node cleanup failed: {e}")),
                     }
-                    r.child = Some(spawn(bin_dir, &cfg_path, r.stage, r.replica)?);
+                    r.child = Some(spawner.spawn(r.stage, r.replica)?);
                     r.started = Instant::now();
                     r.spawned = r.started;
                     r.restart_at = None;

@@ -16,8 +16,51 @@ pub struct PipelineConfig {
     pub stages: StagesSection,
     /// The flight-controller bridge; present = the launcher starts the `mavlink` stage.
     pub mavlink: Option<MavlinkSection>,
+    /// The live map view; present = the launcher starts the `view` process (`geoloc launch
+    /// --view ADDR` starts it without this section).
+    pub view: Option<ViewSection>,
     #[serde(skip)]
     pub base_dir: PathBuf,
+}
+
+/// `[view]`: the live map view for field tests (services/src/stages/view/).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewSection {
+    /// Address and port the page is served on (`127.0.0.1:8080`, loopback by default: the page
+    /// shows where the vehicle is; give another interface's address only on a trusted network).
+    #[serde(default = "default_view_listen")]
+    pub listen: String,
+    /// Browsers served at once (each its own thread and connection); more are refused with 503.
+    #[serde(default = "default_view_clients")]
+    pub max_clients: usize,
+}
+
+fn default_view_listen() -> String {
+    "127.0.0.1:8080".into()
+}
+fn default_view_clients() -> usize {
+    4
+}
+
+impl ViewSection {
+    /// The listening address, checked.
+    pub fn addr(&self) -> Result<std::net::SocketAddr, String> {
+        self.listen.parse().map_err(|_| {
+            format!(
+                "[view] listen = {:?}: not an address and port such as 127.0.0.1:8080 or [::1]:8080",
+                self.listen
+            )
+        })
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        self.addr()?;
+        if self.max_clients == 0 || self.max_clients > 64 {
+            return Err("[view] max_clients must be in 1..=64".into());
+        }
+        Ok(())
+    }
 }
 
 /// `[pipeline]`.
@@ -282,6 +325,9 @@ pub struct StagesSection {
     /// The bridge's process settings (optional; it runs only with a `[mavlink]` section).
     #[serde(default)]
     pub mavlink: StageSection,
+    /// The live view's process settings (optional; it runs only with `[view]` or `--view`).
+    #[serde(default)]
+    pub view: StageSection,
 }
 
 impl StagesSection {
@@ -295,6 +341,7 @@ impl StagesSection {
             Stage::Pnp => &self.pnp,
             Stage::Sink => &self.sink,
             Stage::Mavlink => &self.mavlink,
+            Stage::View => &self.view,
         }
     }
 }
@@ -617,7 +664,7 @@ impl PipelineConfig {
         if !(p.frame_timeout_s.is_finite() && p.frame_timeout_s > 0.0) {
             return Err("[pipeline] frame_timeout_s must be a positive number of seconds".into());
         }
-        for s in Stage::ALL.into_iter().chain([Stage::Mavlink]) {
+        for s in Stage::every() {
             let st = c.stages.get(s);
             let name = s.name();
             if !(st.hang_timeout_s.is_finite() && st.hang_timeout_s > 0.0) {
@@ -643,7 +690,10 @@ impl PipelineConfig {
             }
             m.validate()?;
         }
-        for s in Stage::ALL.into_iter().chain([Stage::Mavlink]) {
+        if let Some(v) = &c.view {
+            v.validate()?;
+        }
+        for s in Stage::every() {
             let st = c.stages.get(s);
             if let Some(&bad) = st.cores.iter().find(|&&k| k >= ncpu) {
                 return Err(format!(

@@ -67,6 +67,15 @@ pub fn stream_frame_name(index: usize) -> String {
     format!("frame_{index:06}")
 }
 
+/// The name of frame `index` in outputs: its image's file name, else the stream name.
+pub fn frame_name(qs: &QuerySet, index: usize) -> String {
+    qs.images
+        .get(index)
+        .and_then(|p| p.file_name())
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| stream_frame_name(index))
+}
+
 impl Source {
     /// Opens the configured source.
     pub fn open(cfg: &PipelineConfig) -> Result<Self, StageError> {

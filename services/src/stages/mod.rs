@@ -1,7 +1,7 @@
 //! The onboard stages, one file per stage, named like its service, its process (`geoloc-<stage>`)
 //! and its module in `geoloc_core::localize`. Each is its transform ([`crate::runtime::Transform`]
-//! or [`crate::runtime::FrameSource`]); the runtime owns the loop. The sink and the mavlink bridge
-//! consume the fixes.
+//! or [`crate::runtime::FrameSource`]); the runtime owns the loop. The sink, the mavlink bridge and
+//! the live view consume the fixes.
 
 pub mod capture;
 pub mod global_encode;
@@ -10,6 +10,7 @@ pub mod mavlink;
 pub mod pnp;
 pub mod retrieve;
 pub mod sink;
+pub mod view;
 
 use geoloc_ipc_types::Stage;
 
@@ -25,5 +26,6 @@ pub fn run(ctx: Ctx) -> Result<(), StageError> {
         Stage::Pnp => run_transform::<pnp::Pnp>(ctx),
         Stage::Sink => sink::sink(ctx),
         Stage::Mavlink => mavlink::mavlink_stage(ctx),
+        Stage::View => view::view_stage(ctx),
     }
 }

@@ -22,12 +22,7 @@ fn ms(h: &geoloc_ipc_types::FrameHeader, s: Stage) -> f64 {
 
 /// The evaluation row of a pose message.
 fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&PoseMsg>) -> Row {
-    let name = qs
-        .images
-        .get(index)
-        .and_then(|p| p.file_name())
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_else(|| crate::source::stream_frame_name(index));
+    let name = crate::source::frame_name(qs, index);
     let truth_enu = qs.truth.get(&name).map(|t| {
         frame.to_enu(Geodetic {
             lat_deg: t.lat,

@@ -156,6 +156,16 @@ impl Health {
         }
     }
 
+    /// The condition's code in the autopilot service ([`geoloc_ipc_types::HEALTH_STATES`]).
+    pub fn code(&self) -> u32 {
+        match self.condition {
+            Condition::Starting => 0,
+            Condition::Active => 1,
+            Condition::Lost => 2,
+            Condition::NoFrames => 3,
+        }
+    }
+
     /// HEARTBEAT `system_status` of the current condition.
     pub fn system_status(&self) -> MavState {
         match self.condition {
@@ -230,6 +240,10 @@ mod tests {
         // Nothing at all for 3 s.
         h.tick(at(13.5));
         assert_eq!(h.condition(), Condition::NoFrames);
+        assert_eq!(
+            geoloc_ipc_types::HEALTH_STATES[h.code() as usize],
+            "no_frames"
+        );
         h.on_relocalised(42.4);
         let mut texts = Vec::new();
         for k in 0..20 {

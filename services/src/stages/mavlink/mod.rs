@@ -420,6 +420,12 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             snapshot.gnss_offset_m = c.offset_m as f32;
             snapshot.gnss_offset_sigma = c.offset_sigma as f32;
         }
+        snapshot.health = health.code();
+        if let Some(st) = filter.predict(t) {
+            snapshot.filter_ok = 1;
+            snapshot.filtered_enu = st.position();
+            snapshot.filtered_sigma_h_m = st.sigma_h_m();
+        }
         autopilot_out.send(snapshot)?;
         if let Some(port) = &gnss_port {
             let st = filter.predict(t);
