@@ -1,6 +1,8 @@
 //! Shared fixtures of the end-to-end tests: small area configs, paths to `../shared`, and the
 //! `geoloc` binary built by the workspace.
 
+pub mod cdp;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -630,4 +632,94 @@ pub fn ogr_read(path: &Path) -> Vec<OgrFeature> {
         }
     }
     out
+}
+
+/// Debian's Chromium (scripts/setup.sh --tests installs it), or a failure (a skip with
+/// `GEOLOC_TEST_ALLOW_SKIP`).
+pub fn chromium() -> Option<PathBuf> {
+    let p = PathBuf::from("/usr/bin/chromium");
+    if p.is_file() {
+        Some(p)
+    } else {
+        missing("/usr/bin/chromium (Debian's chromium package, scripts/setup.sh --tests) is needed for the browser tests");
+        None
+    }
+}
+
+/// Where the report and the live view must draw each accepted fix of a run's `poses.csv`: its
+/// position in the database's ENU frame on the database's overview (drawn 1:1 at the page's top
+/// left). Returns (image, x, y) per accepted fix and the overview's width.
+pub fn fix_pixels(db: &Path, poses_csv: &Path) -> (Vec<(String, f64, f64)>, usize) {
+    let db = geoloc_core::db::Database::open(db).expect("db");
+    let (ov, info) = db.overview().expect("the database has an overview");
+    let frame = geoloc_core::geodesy::EnuFrame::new(db.manifest.origin);
+    let m_per_px = (info.max_x - info.min_x) / ov.width as f64;
+    let text = std::fs::read_to_string(poses_csv).expect("poses");
+    let mut out = Vec::new();
+    for l in text.lines().skip(1) {
+        let f: Vec<&str> = l.split(',').collect();
+        if f.get(1) != Some(&"ok") {
+            continue;
+        }
+        let g = geoloc_core::geodesy::Geodetic {
+            lat_deg: f[2].parse().expect("lat"),
+            lon_deg: f[3].parse().expect("lon"),
+            alt_m: f[4].parse().expect("alt"),
+        };
+        let e = frame.to_enu(g);
+        out.push((
+            f[0].to_string(),
+            (e[0] - info.min_x) / m_per_px,
+            (info.max_y - e[1]) / m_per_px,
+        ));
+    }
+    (out, ov.width)
+}
+
+/// A screenshot has a red fix mark within 2 px of every expected place, and no red along the top
+/// row of the map away from them (red where the fixes are, not everywhere).
+pub fn assert_fixes_drawn(shot: &Path, expected: &[(String, f64, f64)], map_width: usize) {
+    use opencv::prelude::*;
+    let img =
+        opencv::imgcodecs::imread(s(shot), opencv::imgcodecs::IMREAD_COLOR).expect("screenshot");
+    assert!(img.cols() > 0, "no screenshot at {}", shot.display());
+    let red = |x: i32, y: i32| -> bool {
+        if x < 0 || y < 0 || x >= img.cols() || y >= img.rows() {
+            return false;
+        }
+        let p = img.at_2d::<opencv::core::Vec3b>(y, x).expect("pixel");
+        p[2] > 200 && p[1] < 70 && p[0] < 70
+    };
+    for (name, x, y) in expected {
+        let (cx, cy) = (x.round() as i32, y.round() as i32);
+        let found = (-2..=2).any(|dy| (-2..=2).any(|dx| red(cx + dx, cy + dy)));
+        assert!(
+            found,
+            "{name}: no fix drawn at ({cx}, {cy}) of the screenshot"
+        );
+    }
+    let far = (0..img.cols().min(map_width as i32))
+        .step_by(7)
+        .filter(|&x| {
+            expected
+                .iter()
+                .all(|(_, ex, ey)| (ex - x as f64).hypot(*ey - 3.0) > 20.0)
+        })
+        .filter(|&x| red(x, 3))
+        .count();
+    assert_eq!(far, 0, "red marks away from every fix");
+}
+
+/// A screenshot with contrast (the map and the text), not a blank page.
+pub fn assert_not_blank(shot: &Path) {
+    let img =
+        opencv::imgcodecs::imread(s(shot), opencv::imgcodecs::IMREAD_COLOR).expect("screenshot");
+    let mut mean = opencv::core::Scalar::default();
+    let mut dev = opencv::core::Scalar::default();
+    opencv::core::mean_std_dev(&img, &mut mean, &mut dev, &opencv::core::no_array())
+        .expect("stats");
+    assert!(
+        dev[0] + dev[1] + dev[2] > 30.0,
+        "a blank page: mean {mean:?}, deviation {dev:?}"
+    );
 }

@@ -22,3 +22,4 @@ mod slurm;
 mod soak;
 mod trust;
 mod uncertainty;
+mod view;
