@@ -77,10 +77,10 @@ pub struct PipelineSection {
     pub source_kind: SourceKind,
     /// Calibration (a camera.toml) for `video` and `v4l2` sources.
     pub camera: Option<PathBuf>,
-    /// Stop after this many frames.
+    /// Stop after this many frames (with `repeat`: frames sent in all, the images replayed).
     pub max_frames: Option<usize>,
-    /// Replay a `dir` source from its first image after its last, forever (soak tests and
-    /// benchmarks); sequence numbers keep increasing, image indices wrap.
+    /// Replay a `dir` source from its first image after its last, forever or until `max_frames`
+    /// (soak tests and benchmarks); sequence numbers keep increasing, image indices wrap.
     #[serde(default)]
     pub repeat: bool,
     /// `fast`: as fast as the pipeline goes, at most `max_in_flight` frames in the pipeline, none
