@@ -41,7 +41,11 @@ pub fn run_source<S: FrameSource>(mut ctx: Ctx) -> Result<(), StageError> {
     let images = src.total();
     let repeat = ctx.cfg.pipeline.repeat && images.is_some_and(|n| n > 0);
     // Replayed: `max_frames` frames in all (forever without it).
-    let total = if repeat { ctx.cfg.pipeline.max_frames } else { images };
+    let total = if repeat {
+        ctx.cfg.pipeline.max_frames
+    } else {
+        images
+    };
     let timeout = Duration::from_secs_f64(ctx.cfg.pipeline.frame_timeout_s);
     let mut in_flight: std::collections::BTreeMap<u64, Instant> = Default::default();
     let t0 = Instant::now();
