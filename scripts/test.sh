@@ -5,6 +5,19 @@ cd "$(dirname "$0")/.."
 ./scripts/setup.sh --tests
 export CARGO_TERM_COLOR=never
 cargo fmt --all -- --check
+# The build's artefacts are kept between runs, as CI systems keep target/: a fresh clone reuses the
+# compiled dependencies, and cargo's own fingerprints decide what is rebuilt (the workspace's crates
+# of a new checkout always are). GEOLOC_TEST_TARGET names the folder (GEOLOC_TEST_TARGET=target:
+# the checkout's own); CARGO_TARGET_DIR, when set, wins. Past 16 GB the folder starts over.
+if [ -z "${CARGO_TARGET_DIR:-}" ]; then
+  cache_dir=${GEOLOC_TEST_CACHE:-${XDG_CACHE_HOME:-${HOME:-/tmp}/.cache}/geoloc-tests}
+  export CARGO_TARGET_DIR=${GEOLOC_TEST_TARGET:-$cache_dir/target}
+  if [ -d "$CARGO_TARGET_DIR" ] && [ "$(du -sm "$CARGO_TARGET_DIR" | cut -f1)" -gt 16384 ]; then
+    echo "test: $CARGO_TARGET_DIR holds over 16 GB; starting it over" >&2
+    rm -rf "$CARGO_TARGET_DIR"
+  fi
+  echo "test: building in $CARGO_TARGET_DIR (kept between runs; GEOLOC_TEST_TARGET=target to build here)"
+fi
 # Clippy and the build are one compilation: clippy-driver compiles the workspace's own crates (with
 # its lints, every warning an error) as cargo clippy would, and produces the binaries and test
 # binaries the tests run; dependencies are compiled once, by rustc. (A separate `cargo clippy` would

@@ -356,8 +356,13 @@ fn fixes_of_their_own_frame(
                 (dn * dn + de * de).sqrt()
             );
         } else {
+            // A frame whose held features went with a killed process fails as stage_error (by
+            // design, never a pose of another frame); a frame lost in flight is dropped.
             assert!(
-                r.1 == "dropped" || r.1.starts_with("too_few") || r.1 == "correction_too_large",
+                r.1 == "dropped"
+                    || r.1 == "stage_error"
+                    || r.1.starts_with("too_few")
+                    || r.1 == "correction_too_large",
                 "{what}: status {}",
                 r.1
             );
