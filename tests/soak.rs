@@ -64,7 +64,13 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
         .filter_map(|e| std::fs::read_to_string(e.path()).ok())
         .flat_map(|t| {
             t.lines()
-                .filter(|l| l.contains("left after the stop"))
+                // What was left, and which stage died or hung when (a restart counted in the
+                // wrong window names itself here).
+                .filter(|l| {
+                    l.contains("left after the stop")
+                        || l.contains(" died (")
+                        || l.contains(" hung (")
+                })
                 .map(str::to_string)
                 .collect::<Vec<_>>()
         })
