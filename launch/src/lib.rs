@@ -3,7 +3,7 @@
 //! capture last, once every other stage has reported ready), restarts stages that die or hang
 //! (policy, back-off, limits per stage and time window), reaps children, shuts down in data-flow
 //! order, and reports (`OUT/launch.json`: starts, restarts, exits and restart times of every stage).
-//! (Just over 500 lines: the supervisor loop and its restart policy read one state; splitting the
+//! (Under 600 lines: the supervisor loop and its restart policy read one state; splitting the
 //! supervisor into a type with methods is open, see ARCHITECTURE.md.)
 //! Stages die with the launcher (the kernel's parent-death signal), so a supervisor that is killed
 //! leaves no orphans.

@@ -1,6 +1,6 @@
 //! The onboard pipeline stages as separate processes over iceoryx2 shared memory: capture,
-//! global-encode, retrieve, local-match, pnp and sink, and the optional mavlink bridge to the flight
-//! controller. Each binary in `src/bin` (`geoloc-<stage>`) is a thin `main` over [`stage_main`];
+//! global-encode, retrieve, local-match, pnp and sink, the optional mavlink bridge to the flight
+//! controller and the optional live view (`geoloc launch --view`). Each binary in `src/bin` (`geoloc-<stage>`) is a thin `main` over [`stage_main`];
 //! [`runtime`] owns every stage's loop, [`stages`] holds one file per stage, and the processing
 //! itself is `geoloc_core::localize`'s.
 
