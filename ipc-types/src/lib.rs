@@ -306,6 +306,19 @@ pub struct PoseMsg {
     pub candidate: u32,
 }
 
+impl PoseMsg {
+    /// The frame's status as poses.csv writes it: `ok`, the reject reason, or the error.
+    pub fn status(&self) -> &'static str {
+        if self.header.error != 0 {
+            ErrorCode::status(self.header.error)
+        } else if self.ok == 1 {
+            "ok"
+        } else {
+            reject_reason(self.reason)
+        }
+    }
+}
+
 /// mavlink bridge -> any program: the autopilot's state as the bridge last received it (fixed size).
 /// Every field group has the monotonic time it was received (`*_ns`, 0 = never received).
 #[repr(C)]

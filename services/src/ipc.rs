@@ -190,6 +190,14 @@ pub fn event_service(
         .map_err(|e| err(format!("event service {name}"), e))
 }
 
+/// A listener woken whenever the data service `name` publishes (its paired event service).
+pub fn wake_listener(node: &Node<Svc>, name: &str) -> Result<Listener<Svc>, IpcError> {
+    event_service(node, &ServiceNames::event_of(name))?
+        .listener_builder()
+        .create()
+        .map_err(|e| err(format!("listener on {name}"), e))
+}
+
 /// A slice publisher that wakes its subscribers.
 pub struct Out<H: std::fmt::Debug + ZeroCopySend + 'static> {
     pub publisher: Publisher<Svc, [u8], H>,
@@ -318,10 +326,7 @@ impl<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static> In<H> {
             .subscriber_builder()
             .create()
             .map_err(|e| err(format!("subscriber on {name}"), e))?;
-        let listener = event_service(node, &ServiceNames::event_of(name))?
-            .listener_builder()
-            .create()
-            .map_err(|e| err(format!("listener on {name}"), e))?;
+        let listener = wake_listener(node, name)?;
         Ok(Self {
             subscriber,
             listener,

@@ -10,9 +10,9 @@ use geoloc_core::eval::{write_outputs, Row};
 use geoloc_core::geodesy::{EnuFrame, Geodetic};
 use geoloc_core::localize::{Fix, StageTimes};
 use geoloc_core::queryset::QuerySet;
-use geoloc_ipc_types::{reject_reason, ErrorCode, PoseMsg, ServiceNames, Stage};
+use geoloc_ipc_types::{PoseMsg, Stage};
 
-use crate::ipc::{event_service, now_ns, IpcError};
+use crate::ipc::now_ns;
 use crate::profile::write_timings;
 use crate::runtime::{Ctx, PoseIn, StageError};
 
@@ -43,13 +43,7 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
         };
     };
     let h = &m.header;
-    let status = if h.error != 0 {
-        ErrorCode::status(h.error).to_string()
-    } else if m.ok == 1 {
-        "ok".to_string()
-    } else {
-        reject_reason(m.reason).to_string()
-    };
+    let status = m.status().to_string();
     let times = StageTimes {
         prepare_ms: ms(h, Stage::Capture),
         local_ms: ms(h, Stage::GlobalEncode),
@@ -295,13 +289,7 @@ impl Reorder {
 pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
     let qs = crate::source::source_set(&ctx.cfg)?;
     let sub = PoseIn::open(&ctx.node, &ctx.names.poses, &ctx.attrs)?;
-    let listener = event_service(&ctx.node, &ServiceNames::event_of(&ctx.names.poses))?
-        .listener_builder()
-        .create()
-        .map_err(|e| IpcError {
-            what: "pose listener".into(),
-            msg: format!("{e:?}"),
-        })?;
+    let listener = crate::ipc::wake_listener(&ctx.node, &ctx.names.poses)?;
     // Every fix is republished on the sink's own service for other programs.
     let fixes = crate::ipc::PoseOut::open(&ctx.node, &ctx.names.fixes, &ctx.attrs)?;
     let out = ctx.out_dir();

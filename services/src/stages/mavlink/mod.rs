@@ -34,11 +34,11 @@ use std::time::{Duration, Instant};
 
 use geoloc_core::filter::{FilterConfig, FixFilter, Measurement};
 use geoloc_core::geodesy::EnuFrame;
-use geoloc_ipc_types::{AutopilotMsg, PoseMsg, ServiceNames};
+use geoloc_ipc_types::{AutopilotMsg, PoseMsg};
 use mavlink::dialects::common::MavMessage;
 use mavlink::MavHeader;
 
-use crate::ipc::{event_service, now_ns, FixedOut, IpcError};
+use crate::ipc::{now_ns, FixedOut};
 use crate::runtime::{Ctx, FixedIn, StageError};
 
 use link::*;
@@ -105,13 +105,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut filter = FixFilter::new(fcfg);
     let mount = camera_to_body(mcfg.camera_pitch_deg, mcfg.camera_yaw_deg);
     let fixes: FixedIn<PoseMsg> = FixedIn::open(&ctx.node, &ctx.names.fixes, &ctx.attrs)?;
-    let wake = event_service(&ctx.node, &ServiceNames::event_of(&ctx.names.fixes))?
-        .listener_builder()
-        .create()
-        .map_err(|e| IpcError {
-            what: "fixes listener".into(),
-            msg: format!("{e:?}"),
-        })?;
+    let wake = crate::ipc::wake_listener(&ctx.node, &ctx.names.fixes)?;
     let autopilot_out: FixedOut<AutopilotMsg> =
         FixedOut::open(&ctx.node, &ctx.names.autopilot, &ctx.attrs)?;
     let out = ctx.out_dir();

@@ -17,13 +17,10 @@ use geoloc_core::export::lookup_truth;
 use geoloc_core::geodesy::{EnuFrame, Geodetic};
 use geoloc_core::queryset::QuerySet;
 use geoloc_core::report::{live_page, percentiles, MapFrame, ReportExtras};
-use geoloc_ipc_types::{
-    reject_reason, AutopilotMsg, ErrorCode, PoseMsg, ServiceNames, Stage, GNSS_STATES,
-    HEALTH_STATES,
-};
+use geoloc_ipc_types::{AutopilotMsg, PoseMsg, Stage, GNSS_STATES, HEALTH_STATES};
 use serde_json::json;
 
-use crate::ipc::{event_service, now_ns, IpcError};
+use crate::ipc::now_ns;
 use crate::runtime::{Ctx, FixedIn, StageError};
 
 /// The environment variable through which the launcher gives the view its address (`--view`),
@@ -77,13 +74,7 @@ pub fn view_stage(mut ctx: Ctx) -> Result<(), StageError> {
     tracing::info!(stage = "view", "live view on http://{addr}/");
 
     let fixes: FixedIn<PoseMsg> = FixedIn::open(&ctx.node, &ctx.names.fixes, &ctx.attrs)?;
-    let wake = event_service(&ctx.node, &ServiceNames::event_of(&ctx.names.fixes))?
-        .listener_builder()
-        .create()
-        .map_err(|e| IpcError {
-            what: "fixes listener".into(),
-            msg: format!("{e:?}"),
-        })?;
+    let wake = crate::ipc::wake_listener(&ctx.node, &ctx.names.fixes)?;
     let autopilot: FixedIn<AutopilotMsg> =
         FixedIn::open(&ctx.node, &ctx.names.autopilot, &ctx.attrs)?;
     let mut view = View {
@@ -138,13 +129,7 @@ impl View {
     fn fix_event(&mut self, m: &PoseMsg) -> String {
         let h = &m.header;
         let image = crate::source::frame_name(&self.qs, h.image_index as usize);
-        let status = if h.error != 0 {
-            ErrorCode::status(h.error).to_string()
-        } else if m.ok == 1 {
-            "ok".to_string()
-        } else {
-            reject_reason(m.reason).to_string()
-        };
+        let status = m.status().to_string();
         let ok = status == "ok";
         let latency_ms =
             h.stage_end_ns[Stage::Pnp as usize].saturating_sub(h.capture_ns) as f64 / 1e6;
