@@ -12,7 +12,9 @@ use std::sync::OnceLock;
 
 use geoloc_core::db::Database;
 use geoloc_core::localize::{CandidateMatcher, LocalizerConfig};
-use geoloc_ipc_types::{CandidatesMeta, FeaturesMeta, MatchesMeta, MAX_CANDIDATES};
+use geoloc_ipc_types::{
+    CandidatesMeta, FeaturesMeta, MatchesMeta, ViewCheck, MAX_CANDIDATES, MAX_EVIDENCE,
+};
 use geoloc_services::payload::{parse_candidates, parse_features, parse_matches};
 use geoloc_tests::*;
 use proptest::prelude::*;
@@ -327,8 +329,17 @@ fn features_meta(db: &Database) -> impl Strategy<Value = (FeaturesMeta, Candidat
         prop_oneof![0u32..300, any::<u32>()],
         prop_oneof![0u32..=MAX_CANDIDATES as u32, any::<u32>()],
         proptest::array::uniform8(prop_oneof![0..views.max(1), any::<u32>()]),
+        (
+            prop_oneof![0u32..=MAX_EVIDENCE as u32, any::<u32>()],
+            prop_oneof![
+                Just(0.0f64),
+                Just(f64::NAN),
+                Just(f64::INFINITY),
+                -1e4f64..1e4
+            ],
+        ),
     )
-        .prop_map(|(dim, binary, global_dim, n, k, c)| {
+        .prop_map(|(dim, binary, global_dim, n, k, c, (ne, x))| {
             let m = FeaturesMeta {
                 n,
                 dim,
@@ -342,6 +353,14 @@ fn features_meta(db: &Database) -> impl Strategy<Value = (FeaturesMeta, Candidat
             };
             for (i, v) in cm.candidates.iter_mut().enumerate() {
                 *v = c[i % c.len()];
+            }
+            cm.n_evidence = ne;
+            for (i, e) in cm.evidence.iter_mut().enumerate() {
+                *e = ViewCheck {
+                    view: c[(i + 3) % c.len()],
+                    inliers: c[i % c.len()],
+                    centre: [x, -x, 1.0],
+                };
             }
             (m, cm)
         })
@@ -384,11 +403,16 @@ fn fuzz_stage_messages() {
         }
         let views = parse_candidates(&cm, db.len());
         if let Some(v) = &views {
-            assert!(v.iter().all(|&c| c < db.len()));
+            assert!(v.candidates.iter().all(|&(c, _)| c < db.len()));
+            assert!(v.evidence.len() <= MAX_EVIDENCE);
+            assert!(v
+                .evidence
+                .iter()
+                .all(|e| e.view < db.len() && e.centre.iter().all(|c| c.is_finite())));
         }
         // What local-match does with an accepted message must not fail.
         if let (Some((kp, desc, _)), Some(views)) = (parsed, views) {
-            for &v in views.iter().take(2) {
+            for &(v, _) in views.candidates.iter().take(2) {
                 let c = matcher.borrow_mut().match_view(&db, &kp, &desc, v);
                 assert!(c.is_ok(), "match_view: {c:?}");
             }
@@ -628,6 +652,18 @@ fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
         };
         for c in cm.candidates.iter_mut() {
             *c = rng.u32(0..(db.len() as u32 + 5));
+        }
+        cm.n_evidence = rng.u32(0..(MAX_EVIDENCE as u32 + 3));
+        for e in cm.evidence.iter_mut() {
+            let x = match rng.u8(0..6) {
+                0 => f64::NAN,
+                _ => rng.f64() * 400.0 - 200.0,
+            };
+            *e = ViewCheck {
+                view: rng.u32(0..(db.len() as u32 + 5)),
+                inliers: rng.u32(0..200),
+                centre: [x, x, 70.0],
+            };
         }
         let len = fm.payload_len().unwrap_or(64).min(cap) + if rng.bool() { 0 } else { 4 };
         let mut payload: Vec<f32> = (0..len / 4)

@@ -212,6 +212,16 @@ enum Cmd {
         /// (default: try all top-n and keep the most inliers, as the published method).
         #[arg(long)]
         early_accept: Option<usize>,
+        /// Match every candidate with every query keypoint (the conservative path). By default the
+        /// matching cascade matches the first candidate with the strongest --cascade-keypoints
+        /// query keypoints and, when PnP accepts it and the re-ranking's geometry of another view
+        /// agrees (none disagreeing), skips the frame's other candidates; any doubt sends the frame
+        /// down the conservative path.
+        #[arg(long)]
+        no_cascade: bool,
+        /// Query keypoints of the cascade's first match (default: half the query's, at least 64).
+        #[arg(long, value_parser = parse_keypoint_budget)]
+        cascade_keypoints: Option<usize>,
         /// Acceptance rule: `geometric` (inlier evidence, footprint overlap, flight envelope of the
         /// database, uncertainty, ambiguity; see ARCHITECTURE.md) or `published` (most inliers with a
         /// correction of at most twice the grid spacing, the published method's rule).
@@ -859,6 +869,8 @@ fn run(cli: Cli) -> Result<()> {
             min_inliers,
             pnp,
             early_accept,
+            no_cascade,
+            cascade_keypoints,
             acceptance,
             max_correction_m,
             query_keypoints,
@@ -887,6 +899,8 @@ fn run(cli: Cli) -> Result<()> {
                 min_inliers,
                 pnp_method: pnp,
                 early_accept_inliers: early_accept,
+                cascade: !no_cascade,
+                cascade_keypoints,
                 acceptance,
                 max_correction_m,
                 query_max_keypoints: query_keypoints,

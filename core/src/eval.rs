@@ -427,16 +427,7 @@ pub fn run_query_set(
                 subset,
             )?;
             retrieve_ms += s.elapsed().as_secs_f64() * 1e3;
-            let mut res = Vec::new();
-            for &(v, _) in &cands {
-                let r = loc.try_candidate(&f, v, qs.attitude.get(&name))?;
-                let done = r.reject.is_none()
-                    && loc.cfg.early_accept_inliers.is_some_and(|n| r.inliers >= n);
-                res.push(r);
-                if done {
-                    break;
-                }
-            }
+            let (res, _) = loc.match_candidates(&f, &cands, qs.attitude.get(&name))?;
             let ok = res.iter().any(|r| r.reject.is_none());
             passes.push(res);
             if ok {

@@ -117,6 +117,22 @@ impl Descriptors<'_> {
         self.len() == 0
     }
 
+    /// The first `n` rows (all when there are fewer), borrowed: with features stored strongest
+    /// first, the strongest `n`.
+    pub fn head(&self, n: usize) -> Descriptors<'_> {
+        let n = n.min(self.len());
+        match self {
+            Descriptors::Float { dim, data } => Descriptors::Float {
+                dim: *dim,
+                data: Cow::Borrowed(&data[..n * dim]),
+            },
+            Descriptors::Binary { bytes, data } => Descriptors::Binary {
+                bytes: *bytes,
+                data: Cow::Borrowed(&data[..n * bytes]),
+            },
+        }
+    }
+
     /// Keeps the rows in `keep` (in that order).
     pub fn select(&self, keep: &[usize]) -> Descriptors<'static> {
         match self {
@@ -190,7 +206,9 @@ impl LocalFeatures {
     }
 }
 
-/// A local feature extractor.
+/// A local feature extractor. Features come strongest first (the ONNX models sort by score, the
+/// OpenCV ones are sorted here), so the first `n` rows are the strongest `n`: the matching cascade
+/// relies on it.
 pub trait LocalExtractor: Send {
     /// Extracts at most the configured number of keypoints; `mask` (row-major, true = usable) limits
     /// where keypoints may lie.

@@ -79,6 +79,9 @@ impl Stage {
 pub const STAGES: usize = 6;
 /// Most candidates a frame can carry.
 pub const MAX_CANDIDATES: usize = 64;
+/// Most re-ranking checks a candidates message carries (the strongest; re-ranking verifies top-n
+/// + 3 views).
+pub const MAX_EVIDENCE: usize = 16;
 /// Most query keypoints.
 pub const MAX_KEYPOINTS: usize = 4096;
 /// Most processes of one stage (`[stages.X] replicas`, for global-encode, local-match and pnp).
@@ -208,17 +211,31 @@ pub struct FeaturesMeta {
     pub global_dim: u32,
 }
 
-/// retrieve -> local-match: the frame's candidate views (no payload: local-match holds the frame's
-/// features from the features service in place until these arrive).
+/// The re-ranking's cheap solve of one view (`geoloc_core::localize::ViewEvidence`): its RANSAC
+/// PnP inliers and the camera centre it puts the frame at (ENU m).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("geoloc.CandidatesMeta.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("geoloc.ViewCheck.v1")]
+pub struct ViewCheck {
+    pub view: u32,
+    pub inliers: u32,
+    pub centre: [f64; 3],
+}
+
+/// retrieve -> local-match: the frame's candidate views and the re-ranking's evidence on the views
+/// it verified, for the matching cascade (no payload: local-match holds the frame's features from
+/// the features service in place until these arrive).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("geoloc.CandidatesMeta.v2")]
 pub struct CandidatesMeta {
     pub header: FrameHeader,
     pub n_candidates: u32,
     /// True when the candidates came from the tracking prior's neighbourhood.
     pub from_prior: u32,
     pub candidates: [u32; MAX_CANDIDATES],
+    pub n_evidence: u32,
+    pub evidence: [ViewCheck; MAX_EVIDENCE],
 }
 
 impl Default for CandidatesMeta {
@@ -228,6 +245,8 @@ impl Default for CandidatesMeta {
             n_candidates: 0,
             from_prior: 0,
             candidates: [0; MAX_CANDIDATES],
+            n_evidence: 0,
+            evidence: [ViewCheck::default(); MAX_EVIDENCE],
         }
     }
 }

@@ -114,6 +114,14 @@ pub struct PipelineSection {
     /// candidates once one passes PnP with at least N inliers (pnp then chooses among those
     /// matched). Default: every candidate is matched.
     pub early_accept: Option<usize>,
+    /// The matching cascade, as `geoloc localize` (default on; `false` = `--no-cascade`): the
+    /// first candidate is matched with the strongest `cascade_keypoints` query keypoints, and when
+    /// PnP accepts it and the re-ranking's geometry of other views corroborates it, the frame's
+    /// other candidates are not matched; otherwise every candidate is matched with every keypoint.
+    #[serde(default = "default_true")]
+    pub cascade: bool,
+    /// Query keypoints of the cascade's first match (default: half the frame's, at least 64).
+    pub cascade_keypoints: Option<usize>,
     /// Search near the last fix first.
     #[serde(default)]
     pub tracking: bool,
@@ -149,6 +157,10 @@ fn default_reorder_ms() -> u64 {
 
 fn default_retrieval() -> String {
     "auto".into()
+}
+
+fn default_true() -> bool {
+    true
 }
 
 fn default_rerank() -> usize {
@@ -639,6 +651,7 @@ impl PipelineConfig {
         for (key, v) in [
             ("query_keypoints", p.query_keypoints),
             ("view_keypoints", p.view_keypoints),
+            ("cascade_keypoints", p.cascade_keypoints),
         ] {
             if v.is_some_and(|k| !(16..=geoloc_ipc_types::MAX_KEYPOINTS).contains(&k)) {
                 return Err(format!(

@@ -9,10 +9,10 @@ use std::borrow::Cow;
 use geoloc_core::db::Database;
 use geoloc_core::features::{Descriptors, LocalFeatures};
 use geoloc_core::image::RgbView;
-use geoloc_core::localize::Correspondences;
+use geoloc_core::localize::{Correspondences, Retrieved, ViewEvidence};
 use geoloc_ipc_types::{
     CandidatesMeta, ErrorCode, FeaturesMeta, FrameHeader, FrameMeta, MatchesMeta, PoseMsg,
-    MAX_CANDIDATES, MAX_KEYPOINTS,
+    ViewCheck, MAX_CANDIDATES, MAX_EVIDENCE, MAX_KEYPOINTS,
 };
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -74,14 +74,14 @@ impl Message for FeaturesMeta {
 }
 
 impl Message for CandidatesMeta {
-    type View<'a> = Vec<usize>;
+    type View<'a> = Retrieved;
     fn header(&self) -> &FrameHeader {
         &self.header
     }
     fn header_mut(&mut self) -> &mut FrameHeader {
         &mut self.header
     }
-    fn view(&self, _payload: &[u8], db: &Database) -> Option<Vec<usize>> {
+    fn view(&self, _payload: &[u8], db: &Database) -> Option<Retrieved> {
         parse_candidates(self, db.len())
     }
 }
@@ -304,13 +304,49 @@ pub fn matches_copied(c: &[Correspondences<'_>]) -> usize {
         .sum()
 }
 
-/// The candidate view ids of a candidates message, `None` when one lies outside the database or
-/// there are more than `MAX_CANDIDATES`.
-pub fn parse_candidates(m: &CandidatesMeta, views: usize) -> Option<Vec<usize>> {
-    let k = m.n_candidates as usize;
-    if k > MAX_CANDIDATES {
+/// The candidate views (similarity not carried: 0) and the re-ranking's evidence of a candidates
+/// message, `None` when a view lies outside the database or a count exceeds its array.
+pub fn parse_candidates(m: &CandidatesMeta, views: usize) -> Option<Retrieved> {
+    let (k, e) = (m.n_candidates as usize, m.n_evidence as usize);
+    if k > MAX_CANDIDATES || e > MAX_EVIDENCE {
         return None;
     }
-    let v: Vec<usize> = m.candidates[..k].iter().map(|&c| c as usize).collect();
-    v.iter().all(|&c| c < views).then_some(v)
+    let candidates: Vec<(usize, f32)> = m.candidates[..k]
+        .iter()
+        .map(|&c| (c as usize, 0.0))
+        .collect();
+    let evidence: Vec<ViewEvidence> = m.evidence[..e]
+        .iter()
+        .map(|c| ViewEvidence {
+            view: c.view as usize,
+            inliers: c.inliers as usize,
+            centre: c.centre,
+        })
+        .collect();
+    let sound = |c: &ViewEvidence| c.view < views && c.centre.iter().all(|v| v.is_finite());
+    (candidates.iter().all(|&(c, _)| c < views) && evidence.iter().all(sound)).then_some(
+        Retrieved {
+            candidates,
+            evidence,
+        },
+    )
+}
+
+/// Writes retrieval's candidates and the strongest [`MAX_EVIDENCE`] re-ranking checks into `m`
+/// (at most [`MAX_CANDIDATES`] candidates).
+pub fn write_candidates(m: &mut CandidatesMeta, r: &Retrieved) {
+    let k = r.candidates.len().min(MAX_CANDIDATES);
+    m.n_candidates = k as u32;
+    for (slot, (v, _)) in m.candidates.iter_mut().zip(&r.candidates[..k]) {
+        *slot = *v as u32;
+    }
+    let e = r.evidence.len().min(MAX_EVIDENCE);
+    m.n_evidence = e as u32;
+    for (slot, c) in m.evidence.iter_mut().zip(&r.evidence[..e]) {
+        *slot = ViewCheck {
+            view: c.view as u32,
+            inliers: c.inliers as u32,
+            centre: c.centre,
+        };
+    }
 }

@@ -1,4 +1,5 @@
-//! Stage "local-match": query features matched against the stored features of candidate views.
+//! Stage "local-match": query features matched against the stored features of candidate views,
+//! and the matching cascade that decides how many candidates need the learned matcher.
 
 use std::borrow::Cow;
 use std::time::Instant;
@@ -8,7 +9,112 @@ use crate::features::{self};
 use crate::matcher::{matcher_file, matcher_for, MatchSide, Matcher};
 use crate::Error;
 
-use super::{model_path, resolve_threads, LocalizerConfig};
+use super::{
+    model_path, resolve_threads, CandidateResult, LocalizerConfig, Retrieved, ViewEvidence,
+};
+
+/// How the cascade ended a frame's matching.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CascadeExit {
+    /// The first candidate, matched at the cascade's budget, was accepted and corroborated.
+    Corroborated,
+    /// Every candidate was matched with every query keypoint (or `early_accept` stopped it).
+    Full,
+    /// Nothing to match.
+    NoCandidates,
+}
+
+/// The matching cascade over one frame's retrieved candidates, in one process and in the
+/// pipeline's local-match alike. `run(view, k, solve)` matches the strongest `k` query keypoints
+/// with `view` and, when `solve` is true (or whenever it likes), returns PnP's verdict.
+///
+/// 1. With a budget ([`LocalizerConfig::cascade_budget`]) the first candidate is matched at it and
+///    solved; accepted and [`corroborated`] by the re-ranking's independent geometry, it is the
+///    frame's only candidate.
+/// 2. Otherwise every candidate is matched with every query keypoint, the conservative path
+///    (`early_accept` may still stop it at a candidate with that many inliers): the first match is
+///    reused only when the budget already was every keypoint.
+pub fn match_cascade<T, E>(
+    cfg: &LocalizerConfig,
+    retrieved: &Retrieved,
+    query_n: usize,
+    mut run: impl FnMut(usize, usize, bool) -> Result<(T, Option<CandidateResult>), E>,
+) -> Result<(Vec<T>, CascadeExit), E> {
+    let views: Vec<usize> = retrieved.candidates.iter().map(|c| c.0).collect();
+    let Some(&first) = views.first() else {
+        return Ok((Vec::new(), CascadeExit::NoCandidates));
+    };
+    let mut out = Vec::with_capacity(views.len());
+    let mut rest = &views[..];
+    if let Some(k) = cfg.cascade_budget(query_n) {
+        let (t, r) = run(first, k, true)?;
+        if r.as_ref()
+            .is_some_and(|r| corroborated(cfg, r, &retrieved.evidence))
+        {
+            return Ok((vec![t], CascadeExit::Corroborated));
+        }
+        if k >= query_n {
+            let done = r.as_ref().is_some_and(|r| cfg.ends_matching(r));
+            out.push(t);
+            if done {
+                return Ok((out, CascadeExit::Full));
+            }
+            rest = &views[1..];
+        }
+    }
+    for &view in rest {
+        let (t, r) = run(view, query_n, cfg.early_accept_inliers.is_some())?;
+        let done = r.as_ref().is_some_and(|r| cfg.ends_matching(r));
+        out.push(t);
+        if done {
+            break;
+        }
+    }
+    Ok((out, CascadeExit::Full))
+}
+
+/// Whether the re-ranking's geometry backs an accepted candidate enough to skip the frame's other
+/// candidates. Each verified view's cheap solve (mutual nearest neighbours on stored keypoints,
+/// RANSAC PnP: [`ViewEvidence`]) is independent of the learned matcher; counted are those with at
+/// least `min_inliers` inliers. Corroborated: at least one *other* view's solve puts the camera
+/// within `accept.ambiguity_m` of the fix, and no counted solve (the candidate's own included)
+/// lies farther than that with at least `accept.ambiguity_ratio` of the agreeing evidence's
+/// inliers. That is the acceptance rule's own ambiguity test, asked of evidence that already
+/// exists, plus a second view that agrees; it uses no threshold of its own, and any doubt sends
+/// the frame down the conservative path.
+pub fn corroborated(cfg: &LocalizerConfig, r: &CandidateResult, evidence: &[ViewEvidence]) -> bool {
+    let Some(p) = r.pose.filter(|_| r.reject.is_none()) else {
+        return false;
+    };
+    let near = |e: &ViewEvidence| {
+        let d = (0..3)
+            .map(|k| (e.centre[k] - p.position[k]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        d <= cfg.accept.ambiguity_m
+    };
+    let counted = |e: &&ViewEvidence| e.inliers >= cfg.min_inliers;
+    let Some(support) = evidence
+        .iter()
+        .filter(counted)
+        .filter(|e| e.view != r.view && near(e))
+        .map(|e| e.inliers)
+        .max()
+    else {
+        return false;
+    };
+    let own = evidence
+        .iter()
+        .filter(|e| e.view == r.view && near(e))
+        .map(|e| e.inliers)
+        .max()
+        .unwrap_or(0);
+    let lead = support.max(own) as f64;
+    !evidence
+        .iter()
+        .filter(counted)
+        .any(|e| !near(e) && e.inliers as f64 >= cfg.accept.ambiguity_ratio * lead)
+}
 
 /// 2D query keypoints matched to the stored 3D points of one database view: owned (from the
 /// matcher) or borrowed in place from a matches message in shared memory.
@@ -128,5 +234,134 @@ impl CandidateMatcher {
                 .collect(),
             match_ms: s.elapsed().as_secs_f64() * 1e3,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Pose;
+
+    fn accepted(view: usize, at: [f64; 3]) -> CandidateResult {
+        CandidateResult {
+            view,
+            matches: 80,
+            inliers: 60,
+            pose: Some(Pose {
+                position: at,
+                heading_deg: 0.0,
+                tilt_deg: 45.0,
+                roll_deg: 0.0,
+            }),
+            correction_m: 1.0,
+            inlier_ratio: 0.75,
+            spread: 0.4,
+            overlap: 0.8,
+            height_above_ground_m: 70.0,
+            position_cov: None,
+            terms: None,
+            match_ms: 1.0,
+            pnp_ms: 1.0,
+            reject: None,
+        }
+    }
+
+    fn ev(view: usize, inliers: usize, centre: [f64; 3]) -> ViewEvidence {
+        ViewEvidence {
+            view,
+            inliers,
+            centre,
+        }
+    }
+
+    #[test]
+    fn a_fix_is_corroborated_only_by_another_view_that_agrees_and_none_that_disagrees() {
+        let cfg = LocalizerConfig::default();
+        let r = accepted(7, [100.0, 50.0, 70.0]);
+        // Another view 3 m away: corroborated.
+        let agree = ev(9, 40, [102.0, 52.0, 70.5]);
+        assert!(corroborated(
+            &cfg,
+            &r,
+            &[ev(7, 50, [100.5, 50.0, 70.0]), agree]
+        ));
+        // Only its own view agrees: not corroborated.
+        assert!(!corroborated(&cfg, &r, &[ev(7, 50, [100.5, 50.0, 70.0])]));
+        // The agreeing view is too weak to count (fewer than min_inliers).
+        assert!(!corroborated(&cfg, &r, &[ev(9, 10, [101.0, 50.0, 70.0])]));
+        // A strong view 30 m away contradicts it.
+        let far = ev(11, 38, [130.0, 50.0, 70.0]);
+        assert!(!corroborated(&cfg, &r, &[agree, far]));
+        // A weak far view (below ambiguity_ratio of the agreeing evidence) does not.
+        let weak_far = ev(11, 25, [130.0, 50.0, 70.0]);
+        assert!(corroborated(&cfg, &r, &[agree, weak_far]));
+        // Its own view's cheap solve far from the learned fix counts as a contradiction.
+        assert!(!corroborated(
+            &cfg,
+            &r,
+            &[agree, ev(7, 45, [120.0, 50.0, 70.0])]
+        ));
+        // A rejected candidate is never corroborated.
+        let mut rej = r.clone();
+        rej.reject = Some("too_few_inliers");
+        assert!(!corroborated(&cfg, &rej, &[agree]));
+    }
+
+    #[test]
+    fn the_cascade_skips_the_other_candidates_only_when_corroborated() {
+        let cfg = LocalizerConfig::default();
+        let retrieved = |evidence| Retrieved {
+            candidates: vec![(7, 0.9), (9, 0.8), (11, 0.7)],
+            evidence,
+        };
+        // Every candidate PnP accepts at the same place; returns the views kept, the exit and
+        // the (view, keypoints) of every match.
+        let trace = |cfg: &LocalizerConfig, r: &Retrieved, n: usize| {
+            let mut calls = Vec::new();
+            let (got, exit) = match_cascade(cfg, r, n, |view, k, _| {
+                calls.push((view, k));
+                Ok::<_, Error>((view, Some(accepted(view, [100.0, 50.0, 70.0]))))
+            })
+            .expect("cascade");
+            (got, exit, calls)
+        };
+        let good = retrieved(vec![ev(9, 40, [101.0, 50.0, 70.0])]);
+        assert_eq!(
+            trace(&cfg, &good, 512),
+            (vec![7], CascadeExit::Corroborated, vec![(7, 256)])
+        );
+        // No agreeing evidence: the first match is not reused (it saw half the keypoints) and
+        // every candidate is matched with all 512.
+        let none = retrieved(vec![ev(9, 40, [160.0, 50.0, 70.0])]);
+        assert_eq!(
+            trace(&cfg, &none, 512),
+            (
+                vec![7, 9, 11],
+                CascadeExit::Full,
+                vec![(7, 256), (7, 512), (9, 512), (11, 512)]
+            )
+        );
+        // Off: the conservative path only.
+        let off = LocalizerConfig {
+            cascade: false,
+            ..LocalizerConfig::default()
+        };
+        assert_eq!(
+            trace(&off, &good, 512),
+            (
+                vec![7, 9, 11],
+                CascadeExit::Full,
+                vec![(7, 512), (9, 512), (11, 512)]
+            )
+        );
+        // Few keypoints: the first match already saw them all and is reused.
+        assert_eq!(
+            trace(&cfg, &none, 40),
+            (
+                vec![7, 9, 11],
+                CascadeExit::Full,
+                vec![(7, 40), (9, 40), (11, 40)]
+            )
+        );
     }
 }

@@ -75,6 +75,14 @@ pub struct LocalizerConfig {
     /// Stop trying further candidates once one is accepted with at least this many inliers
     /// (latency option; `None` = try all top-n as the published method does).
     pub early_accept_inliers: Option<usize>,
+    /// The matching cascade ([`match_cascade`]): the first candidate is matched with the strongest
+    /// `cascade_keypoints` query keypoints; when PnP accepts it and the re-ranking's geometry of the
+    /// other views corroborates it ([`corroborated`]), the frame's other candidates are not matched.
+    /// Otherwise every candidate is matched with every query keypoint, exactly as with `false`.
+    /// Off under the "published" acceptance rule (which compares every top-n candidate).
+    pub cascade: bool,
+    /// Query keypoints of the cascade's first match (default: half the query's, at least 64).
+    pub cascade_keypoints: Option<usize>,
     /// Acceptance rule: "geometric" (default: evidence and flight envelope, see [`Acceptance`]) or
     /// "published" (most inliers with a correction of at most twice the grid spacing).
     pub acceptance: String,
@@ -116,6 +124,8 @@ impl Default for LocalizerConfig {
             min_inliers: 15,
             pnp_method: "epnp".into(),
             early_accept_inliers: None,
+            cascade: true,
+            cascade_keypoints: None,
             acceptance: "geometric".into(),
             max_correction_m: None,
             accept: Acceptance::default(),
@@ -135,6 +145,16 @@ impl LocalizerConfig {
     /// matching of its frame (in one process and in the pipeline's local-match alike).
     pub fn ends_matching(&self, r: &CandidateResult) -> bool {
         r.reject.is_none() && self.early_accept_inliers.is_some_and(|n| r.inliers >= n)
+    }
+
+    /// Query keypoints of the cascade's first match for a frame with `query_n` keypoints (`None`:
+    /// no cascade).
+    pub fn cascade_budget(&self, query_n: usize) -> Option<usize> {
+        (self.cascade && self.acceptance != "published").then(|| {
+            self.cascade_keypoints
+                .unwrap_or((query_n / 2).max(64))
+                .min(query_n)
+        })
     }
 }
 
@@ -390,35 +410,29 @@ impl Localizer {
             subset,
         )?;
         times.retrieve_ms = s.elapsed().as_secs_f64() * 1e3;
-        let mut results = Vec::with_capacity(cands.len());
-        for &(view, _) in &cands {
-            let r = self.try_candidate(f, view, attitude)?;
-            let done = self.cfg.ends_matching(&r);
-            results.push(r);
-            if done {
-                break;
-            }
-        }
+        let (results, _) = self.match_candidates(f, &cands, attitude)?;
         times.match_ms = results.iter().map(|r| r.match_ms).sum();
         times.pnp_ms = results.iter().map(|r| r.pnp_ms).sum();
         Ok(self.choose(results, times))
     }
 
+    /// Matches and solves a frame's candidates through the cascade ([`match_cascade`]).
+    pub fn match_candidates(
+        &mut self,
+        f: &LocalFeatures,
+        retrieved: &Retrieved,
+        attitude: Option<&AttitudePrior>,
+    ) -> Result<(Vec<CandidateResult>, CascadeExit), Error> {
+        let (db, cfg, matcher) = (&self.db, &self.cfg, &mut self.matcher);
+        match_cascade(cfg, retrieved, f.keypoints.len(), |view, k, _| {
+            let c = matcher.match_view(db, &f.keypoints[..k], &f.descriptors.head(k), view)?;
+            let r = solve_candidate(db, cfg, &c, attitude)?;
+            Ok((r.clone(), Some(r)))
+        })
+    }
+
     /// Picks the accepted candidate with the most inliers.
     pub fn choose(&self, results: Vec<CandidateResult>, times: StageTimes) -> Fix {
         choose(&self.db, &self.cfg, &self.frame, results, times)
-    }
-
-    /// Matches the query against one view and solves PnP.
-    pub fn try_candidate(
-        &mut self,
-        f: &LocalFeatures,
-        view: usize,
-        attitude: Option<&AttitudePrior>,
-    ) -> Result<CandidateResult, Error> {
-        let c = self
-            .matcher
-            .match_view(&self.db, &f.keypoints, &f.descriptors, view)?;
-        solve_candidate(&self.db, &self.cfg, &c, attitude)
     }
 }

@@ -1,8 +1,9 @@
 //! Stage "retrieve": global retrieval over the database (exact scan or the compact index), the
 //! geometric re-ranking of its list, and the views near a prior fix.
 
+use nalgebra::Vector6;
 use opencv::calib3d;
-use opencv::core::{Mat, Point2f, Point3f, Vector};
+use opencv::core::{Mat, Point2f, Point3f, Vector, CV_64F};
 use opencv::prelude::*;
 use rayon::prelude::*;
 
@@ -11,7 +12,28 @@ use crate::db::Database;
 use crate::features::{self};
 use crate::Error;
 
+use super::uncertainty::centre_of;
 use super::{k_mat, LocalizerConfig};
+
+/// The re-ranking's geometric check of one view, independent of the learned matcher: the RANSAC
+/// PnP inliers of the mutual nearest-neighbour matches on the view's stored 3D points, and where
+/// that solve puts the camera. The matching cascade uses it to corroborate (or contradict) a fix
+/// before it skips the other candidates ([`super::corroborated`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ViewEvidence {
+    pub view: usize,
+    pub inliers: usize,
+    /// Camera centre of the cheap solve (ENU m).
+    pub centre: [f64; 3],
+}
+
+/// What retrieval gives local matching: the candidate views, best first, as `(view, similarity)`,
+/// and the re-ranking's geometric evidence on the views it verified (empty without re-ranking).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Retrieved {
+    pub candidates: Vec<(usize, f32)>,
+    pub evidence: Vec<ViewEvidence>,
+}
 
 /// Top-`n` views by inner product of the (L2-normalised) global descriptors, most similar first,
 /// as `(view, similarity)`. Only the database's retrievable views take part (see
@@ -71,7 +93,8 @@ pub fn retrieve(
 /// then a RANSAC PnP on their stored 3D points; views are ordered by that inlier count (ties by
 /// retrieval similarity) and the first `keep` returned. Global descriptors of a real photo and a
 /// render are only loosely similar, so the right view is often in the top 30-50 but not the top 3;
-/// geometry sorts it to the front at a fraction of the learned matcher's cost.
+/// geometry sorts it to the front at a fraction of the learned matcher's cost. The verified views'
+/// solves come back as [`ViewEvidence`].
 pub fn rerank(
     db: &Database,
     cfg: &LocalizerConfig,
@@ -79,7 +102,7 @@ pub fn rerank(
     descriptors: &features::Descriptors,
     cands: &[(usize, f32)],
     keep: usize,
-) -> Result<Vec<(usize, f32)>, Error> {
+) -> Result<Retrieved, Error> {
     let nq = keypoints.len();
     let k = cfg.rerank_keypoints.max(16);
     let qi: Vec<usize> = if nq <= k {
@@ -118,36 +141,54 @@ pub fn rerank(
     tier1.sort_by(|a, b| b.2.len().cmp(&a.2.len()).then(b.1.total_cmp(&a.1)));
     // Tier 2 (the views with most mutual matches): RANSAC PnP inliers on their 3D points.
     let verify = (keep + 3).min(tier1.len());
-    let mut scored: Vec<(usize, f32, usize, usize)> = tier1[..verify]
+    // (view, similarity, inliers, mutual matches, solved camera centre)
+    type Scored = (usize, f32, usize, usize, Option<[f64; 3]>);
+    let mut scored: Vec<Scored> = tier1[..verify]
         .par_iter()
         .map(|(view, sim, p3, p2)| -> Result<_, Error> {
-            let inl = ransac_inliers(&cam, p3, p2, cfg.ransac_reproj_px, 100)?;
-            Ok((*view, *sim, inl, p3.len()))
+            let (inl, centre) = ransac_inliers(&cam, p3, p2, cfg.ransac_reproj_px, 100)?;
+            let o = db.pose(*view).position;
+            let centre = centre.map(|c| [c[0] + o[0], c[1] + o[1], c[2] + o[2]]);
+            Ok((*view, *sim, inl, p3.len(), centre))
         })
         .collect::<Result<_, _>>()?;
     scored.sort_by(|a, b| b.2.cmp(&a.2).then(b.3.cmp(&a.3)).then(b.1.total_cmp(&a.1)));
-    Ok(scored
-        .into_iter()
-        .map(|(v, s, _, _)| (v, s))
-        .chain(tier1[verify..].iter().map(|t| (t.0, t.1)))
-        .take(keep)
-        .collect())
+    let evidence = scored
+        .iter()
+        .filter_map(|&(view, _, inliers, _, centre)| {
+            centre.map(|centre| ViewEvidence {
+                view,
+                inliers,
+                centre,
+            })
+        })
+        .collect();
+    Ok(Retrieved {
+        candidates: scored
+            .into_iter()
+            .map(|(v, s, _, _, _)| (v, s))
+            .chain(tier1[verify..].iter().map(|t| (t.0, t.1)))
+            .take(keep)
+            .collect(),
+        evidence,
+    })
 }
 
 /// A view's mutual matches in re-ranking: view, similarity, 3D points (relative to the view's
 /// camera), query pixels.
 type Tier1 = (usize, f32, Vec<[f64; 3]>, Vec<[f64; 2]>);
 
-/// Inliers of a plain RANSAC PnP (EPnP, no refinement): the cheap geometric score of re-ranking.
+/// Inliers of a plain RANSAC PnP (AP3P, no refinement), the cheap geometric score of re-ranking,
+/// and the camera centre it solved (in the frame of `p3`; `None` without a finite solution).
 fn ransac_inliers(
     cam: &Camera,
     p3: &[[f64; 3]],
     p2: &[[f64; 2]],
     px: f64,
     iterations: i32,
-) -> Result<usize, Error> {
+) -> Result<(usize, Option<[f64; 3]>), Error> {
     if p3.len() < 6 || p3.len() != p2.len() {
-        return Ok(0);
+        return Ok((0, None));
     }
     let obj: Vector<Point3f> = p3
         .iter()
@@ -172,7 +213,18 @@ fn ransac_inliers(
         &mut inl,
         calib3d::SOLVEPNP_AP3P,
     )?;
-    Ok(if ok { inl.rows().max(0) as usize } else { 0 })
+    if !ok {
+        return Ok((0, None));
+    }
+    let (mut rv, mut tv) = (Mat::default(), Mat::default());
+    rvec.convert_to(&mut rv, CV_64F, 1.0, 0.0)?;
+    tvec.convert_to(&mut tv, CV_64F, 1.0, 0.0)?;
+    let (r, t) = (rv.data_typed::<f64>()?, tv.data_typed::<f64>()?);
+    let centre = (r.len() == 3 && t.len() == 3)
+        .then(|| centre_of(&Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2])))
+        .filter(|c| c.iter().all(|v| v.is_finite()))
+        .map(|c| [c.x, c.y, c.z]);
+    Ok((inl.rows().max(0) as usize, centre))
 }
 
 /// Mutual nearest neighbours with a ratio test. Float descriptors go through one matrix product
@@ -271,7 +323,8 @@ pub fn retrieve_global(
 }
 
 /// Retrieval as the localizer runs it: the top `n` by global similarity, or with re-ranking
-/// (`cfg.rerank_pool > n`) the best `n` of the top `rerank_pool` after [`rerank`].
+/// (`cfg.rerank_pool > n`) the best `n` of the top `rerank_pool` after [`rerank`], with its
+/// evidence.
 pub fn retrieve_candidates(
     db: &Database,
     cfg: &LocalizerConfig,
@@ -280,12 +333,15 @@ pub fn retrieve_candidates(
     global: &[f32],
     n: usize,
     subset: Option<&[usize]>,
-) -> Result<Vec<(usize, f32)>, Error> {
+) -> Result<Retrieved, Error> {
     if cfg.rerank_pool > n {
         let pool = retrieve_global(db, cfg, global, cfg.rerank_pool, subset)?;
         rerank(db, cfg, keypoints, descriptors, &pool, n)
     } else {
-        retrieve_global(db, cfg, global, n, subset)
+        Ok(Retrieved {
+            candidates: retrieve_global(db, cfg, global, n, subset)?,
+            evidence: Vec::new(),
+        })
     }
 }
 

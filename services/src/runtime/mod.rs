@@ -90,6 +90,8 @@ impl Env {
             query_max_keypoints: self.cfg.pipeline.query_keypoints,
             view_max_keypoints: self.cfg.pipeline.view_keypoints,
             early_accept_inliers: self.cfg.pipeline.early_accept,
+            cascade: self.cfg.pipeline.cascade,
+            cascade_keypoints: self.cfg.pipeline.cascade_keypoints,
             models_dir: self
                 .cfg
                 .pipeline

@@ -1,11 +1,15 @@
 //! Stage "local-match": matches each frame's features against its candidate views
 //! (`geoloc_core::localize::CandidateMatcher`) and sends the 2D-3D correspondences. The features
 //! are held in place from the features service until the frame's candidates arrive (encode sends
-//! them before retrieve can send the candidates); the early exit stops at a candidate PnP accepts.
+//! them before retrieve can send the candidates); the matching cascade (`match_cascade`) decides how
+//! many candidates the learned matcher sees, and the early exit stops at a candidate PnP accepts.
 
 use std::collections::VecDeque;
 
-use geoloc_core::localize::{solve_candidate, CandidateMatcher, Correspondences, LocalizerConfig};
+use geoloc_core::localize::{
+    match_cascade, solve_candidate, CandidateMatcher, CascadeExit, Correspondences,
+    LocalizerConfig, Retrieved,
+};
 use geoloc_ipc_types::{
     CandidatesMeta, ErrorCode, FeaturesMeta, MatchesMeta, ServiceNames, Stage, FEATURES_HELD,
     MAX_CANDIDATES,
@@ -23,10 +27,12 @@ pub struct LocalMatch {
     held: VecDeque<SliceSample<FeaturesMeta>>,
     /// The features of the frame being matched (borrowed by its correspondences until sent).
     current: Option<SliceSample<FeaturesMeta>>,
-    top_n: usize,
-    /// Candidates retrieve offered and candidates matched (fewer with the early exit).
+    /// Candidates retrieve offered and candidates matched (fewer with the early exit), frames,
+    /// and frames the cascade's first match decided.
     offered: usize,
     matched: usize,
+    frames: usize,
+    corroborated: usize,
 }
 
 impl LocalMatch {
@@ -71,9 +77,10 @@ impl Transform for LocalMatch {
             features: In::open(&ctx.node, &ctx.names.features, &ctx.attrs)?,
             held: VecDeque::new(),
             current: None,
-            top_n: ctx.cfg.pipeline.top_n.min(MAX_CANDIDATES),
             offered: 0,
             matched: 0,
+            frames: 0,
+            corroborated: 0,
         })
     }
 
@@ -99,7 +106,7 @@ impl Transform for LocalMatch {
         &'a mut self,
         ctx: &'a Env,
         meta: &CandidatesMeta,
-        views: Vec<usize>,
+        retrieved: Retrieved,
         mut out: MatchesMeta,
     ) -> Result<Emit<'a, MatchesMeta>, StageError> {
         self.hold(ctx)?;
@@ -123,39 +130,43 @@ impl Transform for LocalMatch {
             out.header.error = ErrorCode::Internal as u32;
             return Ok(Emit::meta(out));
         };
-        let mut found: Vec<Correspondences<'a>> = Vec::with_capacity(self.top_n);
-        for (k, &view) in views.iter().enumerate() {
-            let c = self.matcher.match_view(&ctx.db, &kp, &desc, view)?;
-            out.candidates[k] = view as u32;
+        let (db, lcfg, matcher) = (&ctx.db, &self.lcfg, &mut self.matcher);
+        // The cascade's first match and the early exit ask PnP's verdict (without the attitude:
+        // pnp decides as always, with it).
+        let (found, exit) = match_cascade(lcfg, &retrieved, kp.len(), |view, k, solve| {
+            let c = matcher.match_view(db, &kp[..k], &desc.head(k), view)?;
+            let r = if solve {
+                Some(solve_candidate(db, lcfg, &c, None)?)
+            } else {
+                None
+            };
+            Ok::<_, StageError>((c, r))
+        })?;
+        let found: Vec<Correspondences<'a>> = found;
+        for (k, c) in found.iter().enumerate() {
+            out.candidates[k] = c.view as u32;
             out.counts[k] = c.pts2.len() as u32;
             out.match_ms[k] = c.match_ms as f32;
-            // Early exit: a candidate PnP accepts with enough inliers ends the frame's matching
-            // (the same check as the single process; pnp decides as always).
-            let done = self.lcfg.early_accept_inliers.is_some()
-                && solve_candidate(&ctx.db, &self.lcfg, &c, None)
-                    .is_ok_and(|r| self.lcfg.ends_matching(&r));
-            found.push(c);
-            if done {
-                break;
-            }
         }
         out.n_candidates = found.len() as u32;
-        self.offered += views.len();
+        self.offered += retrieved.candidates.len();
         self.matched += found.len();
+        self.frames += 1;
+        self.corroborated += usize::from(exit == CascadeExit::Corroborated);
         let len = matches_len(&found);
         Ok(Emit::with(out, len, move |buf| write_matches(buf, &found)))
     }
 
     fn finish(&mut self, ctx: &Env) {
-        if let Some(n) = self.lcfg.early_accept_inliers {
-            tracing::info!(
-                stage = "local-match",
-                replica = ctx.replica,
-                "{}: early exit at {n} inliers: matched {} of the {} candidates offered",
-                ctx.label(),
-                self.matched,
-                self.offered
-            );
-        }
+        tracing::info!(
+            stage = "local-match",
+            replica = ctx.replica,
+            "{}: matched {} of the {} candidates offered; the cascade's first match decided {} of {} frames",
+            ctx.label(),
+            self.matched,
+            self.offered,
+            self.corroborated,
+            self.frames
+        );
     }
 }

@@ -1,12 +1,13 @@
 //! Stage "retrieve": the candidate views of each frame (`geoloc_core::localize::retrieve_candidates`:
 //! global retrieval, re-ranking), near the newest fix first (tracking), then over the whole database.
-//! Sends only the view ids: local-match reads the frame's features in place from the features service.
+//! Sends the view ids and the re-ranking's evidence (the cascade's corroboration): local-match reads
+//! the frame's features in place from the features service.
 
-use geoloc_core::localize::{retrieve_candidates, views_near, LocalizerConfig};
+use geoloc_core::localize::{retrieve_candidates, views_near, LocalizerConfig, Retrieved};
 use geoloc_ipc_types::{CandidatesMeta, FeaturesMeta, ServiceNames, Stage, MAX_CANDIDATES};
 
 use crate::ipc::Out;
-use crate::payload::QueryFeatures;
+use crate::payload::{write_candidates, QueryFeatures};
 use crate::runtime::{Ctx, Emit, Env, PoseIn, StageError, Transform};
 
 /// Retrieval settings and the tracking prior (the newest fix, from the poses service).
@@ -67,16 +68,13 @@ impl Transform for Retrieve {
             Some(v) if !v.is_empty() => {
                 retrieve_candidates(db, lcfg, &kp, &desc, &g, self.top_n, Some(v))?
             }
-            _ => Vec::new(),
+            _ => Retrieved::default(),
         };
-        out.from_prior = u32::from(!cands.is_empty());
-        if cands.is_empty() {
+        out.from_prior = u32::from(!cands.candidates.is_empty());
+        if cands.candidates.is_empty() {
             cands = retrieve_candidates(db, lcfg, &kp, &desc, &g, self.top_n, None)?;
         }
-        out.n_candidates = cands.len() as u32;
-        for (k, (v, _)) in cands.iter().enumerate() {
-            out.candidates[k] = *v as u32;
-        }
+        write_candidates(&mut out, &cands);
         Ok(Emit::meta(out))
     }
 }
