@@ -93,12 +93,28 @@ impl Grid<f32> {
     }
 }
 
+/// `x.floor()` for |x| < 1e15 without a call into libm (x86-64's baseline has no rounding
+/// instruction): truncation is exact there, and stepping down once for negative fractions gives
+/// the floor, bit for bit (-0.0 aside, which compares equal).
+#[inline(always)]
+fn floor_exact(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
 impl Grid<[u8; 4]> {
     /// Bilinear RGB (alpha 0 = masked); `None` outside the grid or next to a masked cell.
-    #[inline]
+    #[inline(always)]
     pub fn sample_rgb(&self, x: f64, y: f64) -> Option<[f32; 3]> {
         let (fc, fr) = self.frac(x, y);
-        let (c0, r0) = (fc.floor(), fr.floor());
+        if !(fc.abs() < 1e15 && fr.abs() < 1e15) {
+            return None; // NaN, infinite or far outside: never inside the grid
+        }
+        let (c0, r0) = (floor_exact(fc), floor_exact(fr));
         if c0 < 0.0 || r0 < 0.0 || c0 + 1.0 >= self.width as f64 || r0 + 1.0 >= self.height as f64 {
             return None;
         }

@@ -22,6 +22,10 @@ pub struct RenderOptions {
     pub max_range_m: f64,
     /// Most terrain cells rasterised per view; beyond it the mesh is decimated evenly.
     pub max_cells: usize,
+    /// The terrain's lowest and highest finite heights (`Grid::min_max`) when the caller knows
+    /// them: a build renders thousands of views of one map. `None`: found per view (a scan of
+    /// the whole grid).
+    pub height_range: Option<(f32, f32)>,
 }
 
 impl Default for RenderOptions {
@@ -29,6 +33,7 @@ impl Default for RenderOptions {
         Self {
             max_range_m: 1500.0,
             max_cells: 600_000,
+            height_range: None,
         }
     }
 }
@@ -103,7 +108,7 @@ pub fn render(map: &MapData, cam: &Camera, pose: &Pose, opts: &RenderOptions) ->
         depth: vec![f32::NAN; w * h],
     };
     let t = &map.terrain;
-    let Some((zmin, zmax)) = t.min_max() else {
+    let Some((zmin, zmax)) = opts.height_range.or_else(|| t.min_max()) else {
         return out;
     };
     let r_cw = pose.r_cam_from_world();
@@ -178,11 +183,38 @@ pub fn render(map: &MapData, cam: &Camera, pose: &Pose, opts: &RenderOptions) ->
         }
     }
 
+    // Cull to the frustum: tiles of TILE x TILE cells whose projected vertices all lie beside
+    // the image (or behind the camera, or beyond range) cannot cover a pixel, so their triangles
+    // are skipped. The others are rasterised in the same order as without culling (the z-buffer
+    // keeps the first of equal depths), so the output is the same to the bit.
+    const TILE: usize = 8;
+    let (tx, ty) = ((nc - 1).div_ceil(TILE), (nr - 1).div_ceil(TILE));
+    let mut visible = vec![false; tx * ty];
+    for (k, vis) in visible.iter_mut().enumerate() {
+        let (ti, tj) = (k % tx, k / tx);
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for j in tj * TILE..=((tj + 1) * TILE).min(nr - 1) {
+            for i in ti * TILE..=((ti + 1) * TILE).min(nc - 1) {
+                let v = verts[j * nc + i];
+                if !v[0].is_nan() {
+                    x0 = x0.min(v[0]);
+                    x1 = x1.max(v[0]);
+                    y0 = y0.min(v[1]);
+                    y1 = y1.max(v[1]);
+                }
+            }
+        }
+        *vis = x1 >= 0.0 && y1 >= 0.0 && x0 <= w as f64 - 1.0 && y0 <= h as f64 - 1.0;
+    }
+
     // Rasterise with a 1/z buffer; remember the winning triangle.
     let mut inv_z = vec![0f64; w * h];
     let mut tri = vec![u32::MAX; w * h];
     for j in 0..nr - 1 {
-        for i in 0..nc - 1 {
+        let cells = (0..tx)
+            .filter(|&ti| visible[(j / TILE) * tx + ti])
+            .flat_map(|ti| ti * TILE..((ti + 1) * TILE).min(nc - 1));
+        for i in cells {
             let a = j * nc + i;
             let quad = [a, a + 1, a + nc + 1, a + nc];
             for (half, idx) in [[quad[0], quad[1], quad[2]], [quad[0], quad[2], quad[3]]]
@@ -208,6 +240,9 @@ pub fn render(map: &MapData, cam: &Camera, pose: &Pose, opts: &RenderOptions) ->
         let (x, y) = t.centre(col, row);
         Vector3::new(x, y, t.at(col, row) as f64)
     };
+    // The plane of the last triangle met (neighbouring pixels mostly share one): its normal and
+    // the normal's dot product with (first vertex - camera).
+    let mut plane: Option<(u32, Vector3<f64>, f64)> = None;
     for v in 0..h {
         for u in 0..w {
             let pix = v * w + u;
@@ -215,25 +250,33 @@ pub fn render(map: &MapData, cam: &Camera, pose: &Pose, opts: &RenderOptions) ->
             if id == u32::MAX {
                 continue;
             }
-            let a = (id >> 1) as usize;
-            let quad = [a, a + 1, a + nc + 1, a + nc];
-            let idx = if id & 1 == 0 {
-                [quad[0], quad[1], quad[2]]
-            } else {
-                [quad[0], quad[2], quad[3]]
+            let (nrm, num) = match plane {
+                Some((last, nrm, num)) if last == id => (nrm, num),
+                _ => {
+                    let a = (id >> 1) as usize;
+                    let quad = [a, a + 1, a + nc + 1, a + nc];
+                    let idx = if id & 1 == 0 {
+                        [quad[0], quad[1], quad[2]]
+                    } else {
+                        [quad[0], quad[2], quad[3]]
+                    };
+                    let (p0, p1, p2) = (
+                        world_vertex(idx[0]),
+                        world_vertex(idx[1]),
+                        world_vertex(idx[2]),
+                    );
+                    let nrm = (p1 - p0).cross(&(p2 - p0));
+                    let num = nrm.dot(&(p0 - c));
+                    plane = Some((id, nrm, num));
+                    (nrm, num)
+                }
             };
-            let (p0, p1, p2) = (
-                world_vertex(idx[0]),
-                world_vertex(idx[1]),
-                world_vertex(idx[2]),
-            );
-            let nrm = (p1 - p0).cross(&(p2 - p0));
             let d = r_wc * cam.ray(u as f64, v as f64);
             let denom = nrm.dot(&d);
             if denom.abs() < 1e-12 {
                 continue;
             }
-            let depth = nrm.dot(&(p0 - c)) / denom;
+            let depth = num / denom;
             if depth.is_nan() || depth <= 0.0 {
                 continue;
             }
@@ -241,12 +284,22 @@ pub fn render(map: &MapData, cam: &Camera, pose: &Pose, opts: &RenderOptions) ->
             if let Some(rgb) = map.texture.sample_rgb(p.x, p.y) {
                 out.depth[pix] = depth as f32;
                 for k in 0..3 {
-                    out.rgb[pix * 3 + k] = rgb[k].round().clamp(0.0, 255.0) as u8;
+                    out.rgb[pix * 3 + k] = to_u8(rgb[k]);
                 }
             }
         }
     }
     out
+}
+
+/// `v.round().clamp(0.0, 255.0) as u8` for a colour channel (finite, >= 0: a bilinear mix of
+/// bytes) without libm's `roundf`: the fraction above the truncation is exact, and rounding half
+/// away from zero is stepping up from 0.5.
+#[inline(always)]
+fn to_u8(v: f32) -> u8 {
+    let t = v as u32; // truncates; saturates at 0 below (and for NaN)
+    let up = u32::from(v - t as f32 >= 0.5);
+    (t + up).min(255) as u8
 }
 
 #[allow(clippy::too_many_arguments)]

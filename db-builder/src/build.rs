@@ -312,14 +312,14 @@ pub(crate) struct ViewMaker<'a> {
     pub backends: Backends,
     pub enc: features::DescEncoding,
     pub steps: StepTimes,
+    /// Views rendered and described for the VLAD codebook that this build also stores: kept
+    /// (depth and features; the colour is not needed once described) until their chunk comes,
+    /// so that no view is rendered and described twice.
+    kept: Vec<(Pose, Rendered, LocalFeatures)>,
 }
 
 /// The pose grid of a config over its loaded map.
-pub(crate) fn pose_grid(
-    cfg: &AreaConfig,
-    map: &MapData,
-    cam: &Camera,
-) -> Result<PoseGrid, BuildError> {
+pub fn pose_grid(cfg: &AreaConfig, map: &MapData, cam: &Camera) -> Result<PoseGrid, BuildError> {
     let g = &cfg.grid;
     make_grid(
         map,
@@ -346,16 +346,47 @@ impl<'a> ViewMaker<'a> {
             cam,
             ropts: RenderOptions {
                 max_range_m: cfg.render.max_range_m,
+                height_range: map.terrain.min_max(),
                 ..RenderOptions::default()
             },
             backends,
             enc,
             steps: StepTimes::default(),
+            kept: Vec::new(),
         }
     }
 
-    /// Rendered views (parallel) with their local features.
+    /// Rendered views with their local features: those kept from the codebook's sample, the
+    /// others rendered (in parallel) and described now.
     pub fn local(&mut self, poses: &[Pose]) -> Result<Vec<(Rendered, LocalFeatures)>, BuildError> {
+        let mut have: Vec<Option<(Rendered, LocalFeatures)>> = poses
+            .iter()
+            .map(|p| {
+                let k = self.kept.iter().position(|(q, _, _)| q == p)?;
+                let (_, r, f) = self.kept.swap_remove(k);
+                Some((r, f))
+            })
+            .collect();
+        let missing: Vec<Pose> = poses
+            .iter()
+            .zip(&have)
+            .filter(|(_, h)| h.is_none())
+            .map(|(p, _)| *p)
+            .collect();
+        let mut made = self.local_new(&missing)?.into_iter();
+        for h in have.iter_mut().filter(|h| h.is_none()) {
+            *h = made.next();
+        }
+        have.into_iter()
+            .map(|h| h.ok_or_else(|| BuildError::State("a view was not made".into())))
+            .collect()
+    }
+
+    /// Renders `poses` (in parallel) and extracts their local features.
+    fn local_new(&mut self, poses: &[Pose]) -> Result<Vec<(Rendered, LocalFeatures)>, BuildError> {
+        if poses.is_empty() {
+            return Ok(Vec::new());
+        }
         let t = Instant::now();
         let (map, cam, ropts) = (self.map, self.cam, &self.ropts);
         let views: Vec<(Rendered, Vec<bool>)> = poses
@@ -374,19 +405,25 @@ impl<'a> ViewMaker<'a> {
     }
 
     /// Renders `poses` and appends their local descriptors, as f32 rows, to `rows` (the VLAD
-    /// codebook's training data); returns the row width (None without any keypoint).
+    /// codebook's training data); returns the row width (None without any keypoint). The views
+    /// for which `stored` holds are kept for [`ViewMaker::records`].
     pub fn descriptor_rows(
         &mut self,
         poses: &[Pose],
         rows: &mut Vec<f32>,
+        stored: impl Fn(&Pose) -> bool,
     ) -> Result<Option<usize>, BuildError> {
         let mut dim = None;
         let mut row = Vec::new();
-        for (_, f) in self.local(poses)? {
+        for (p, (mut r, f)) in poses.iter().zip(self.local(poses)?) {
             for i in 0..f.descriptors.len() {
                 f.descriptors.row_f32(i, &mut row);
                 dim = Some(row.len());
                 rows.extend_from_slice(&row);
+            }
+            if stored(p) {
+                r.rgb = Vec::new();
+                self.kept.push((*p, r, f));
             }
         }
         Ok(dim)
@@ -674,7 +711,10 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 if stopped() {
                     return Err(interrupted(0));
                 }
-                dim = maker.descriptor_rows(part, &mut rows)?.unwrap_or(dim);
+                let mine = &grid.poses[first..last];
+                dim = maker
+                    .descriptor_rows(part, &mut rows, |p| mine.contains(p))?
+                    .unwrap_or(dim);
                 pb.inc(part.len() as u64);
             }
             pb.finish();

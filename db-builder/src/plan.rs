@@ -129,7 +129,9 @@ pub fn plan(cfg: &AreaConfig, opts: &PlanOptions) -> Result<Plan, BuildError> {
         let mut rows = Vec::new();
         let mut dim = 0;
         for part in sample.chunks(CHUNK) {
-            dim = maker.descriptor_rows(part, &mut rows)?.unwrap_or(dim);
+            dim = maker
+                .descriptor_rows(part, &mut rows, |_| false)?
+                .unwrap_or(dim);
         }
         let c = cpu_s();
         let cb = train_codebook(&rows, dim, fc.vlad_clusters)?;

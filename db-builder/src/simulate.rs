@@ -339,6 +339,7 @@ pub fn simulate_flight(
     std::fs::create_dir_all(&images).map_err(|e| geoloc_core::Error::io(&images, e))?;
     let ropts = RenderOptions {
         max_range_m: cfg.render.max_range_m,
+        height_range: map.terrain.min_max(),
         ..RenderOptions::default()
     };
     let seeds: Vec<u64> = (0..poses.len())
