@@ -11,11 +11,14 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use geoloc_core::db::Database;
-use geoloc_core::localize::{CandidateMatcher, LocalizerConfig};
+use geoloc_core::localize::{solve_candidate, CandidateMatcher, LocalizerConfig};
 use geoloc_ipc_types::{
-    CandidatesMeta, FeaturesMeta, MatchesMeta, ViewCheck, MAX_CANDIDATES, MAX_EVIDENCE,
+    CandidatesMeta, FeaturesMeta, MatchesMeta, SolvedCandidate, ViewCheck, MAX_CANDIDATES,
+    MAX_EVIDENCE,
 };
-use geoloc_services::payload::{parse_candidates, parse_features, parse_matches};
+use geoloc_services::payload::{
+    parse_candidates, parse_features, parse_matches, parse_solved, solved_of,
+};
 use geoloc_tests::*;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed, TestRunner};
@@ -453,6 +456,33 @@ fn fuzz_matches_messages() {
             mm.candidates[i] = cands[i % 8];
             mm.counts[i] = counts[i % 8];
         }
+        // A verdict of garbage: accepted by parse_solved only when it fits candidate 0 and is
+        // finite, and then choose must take it without a panic.
+        mm.solved = counts[1] % 3;
+        mm.first = SolvedCandidate {
+            view: cands[counts[2] as usize % 8],
+            matches: counts[3],
+            inliers: counts[4],
+            reject: counts[5] % 20,
+            has: counts[6] % 10,
+            pose: [rows.first().copied().unwrap_or(0.0); 6],
+            cov: [rows.get(1).copied().unwrap_or(1.0); 9],
+            ..Default::default()
+        };
+        if let Some(r) = parse_solved(&mm) {
+            assert_eq!(r.view as u32, mm.candidates[0]);
+            assert!(r
+                .pose
+                .iter()
+                .all(|p| p.position.iter().all(|v| v.is_finite())));
+            let _ = geoloc_core::localize::choose(
+                &db,
+                &cfg,
+                &geoloc_core::geodesy::EnuFrame::new(db.manifest.origin),
+                vec![r],
+                Default::default(),
+            );
+        }
         let payload: Vec<u8> = bytemuck::cast_slice(&rows).to_vec();
         if let Some(cs) = parse_matches(&mm, &payload, db.len()) {
             for c in &cs {
@@ -739,4 +769,39 @@ fn garbage_on_the_stage_services_never_kills_a_stage_or_makes_a_fix() {
         garbage > 20,
         "only {garbage} garbage messages reached the sink"
     );
+}
+
+/// A candidate's verdict survives the trip through a matches message unchanged (what pnp then
+/// chooses from is what local-match solved).
+#[test]
+fn a_solved_candidate_round_trips_through_a_matches_message() {
+    let dbh = Database::open(database()).expect("db");
+    let cfg = LocalizerConfig::default();
+    let mut matcher = CandidateMatcher::new(&dbh, &cfg).expect("matcher");
+    // A view matched with itself: its stored features as the query.
+    let view = dbh.retrievable()[0];
+    let kps: Vec<[f32; 2]> = dbh.keypoints(view).iter().map(|k| [k.u, k.v]).collect();
+    let all: Vec<usize> = (0..kps.len()).collect();
+    let desc = dbh.descriptor_rows(view, &all);
+    let c = matcher.match_view(&dbh, &kps, &desc, view).expect("match");
+    let r = solve_candidate(&dbh, &cfg, &c, None).expect("solve");
+    assert!(r.pose.is_some(), "the view solves against itself: {r:?}");
+    let mut mm = MatchesMeta {
+        n_candidates: 1,
+        solved: 1,
+        first: solved_of(&r),
+        ..Default::default()
+    };
+    mm.candidates[0] = view as u32;
+    // Debug text: NaN fields (no attitude prior) compare equal there.
+    assert_eq!(
+        format!("{:?}", parse_solved(&mm)),
+        format!("{:?}", Some(r.clone()))
+    );
+    // Another first candidate, or no flag: not taken.
+    mm.candidates[0] = view as u32 + 1;
+    assert_eq!(parse_solved(&mm), None);
+    mm.candidates[0] = view as u32;
+    mm.solved = 0;
+    assert_eq!(parse_solved(&mm), None);
 }

@@ -256,16 +256,24 @@ fn pipeline_gives_the_same_poses_as_one_process() {
     for stage in ["capture", "global-encode", "retrieve", "local-match", "pnp"] {
         assert_eq!(copied(stage), Some(0), "{stage} copies payloads:\n{err}");
     }
+    // The matching cascade is on by default: on this easy flight its first match decides frames
+    // (the pipeline's poses equal the single process's, which runs the same cascade).
+    let [matched, offered, decided, frames] = local_match_counts(&err);
+    assert!(
+        decided >= 1 && decided <= frames && matched < offered,
+        "the cascade decided {decided} of {frames} frames, {matched} of {offered} candidates matched"
+    );
 }
 
 #[test]
 fn early_exit_and_keypoint_budget_in_the_pipeline_give_the_same_poses() {
-    // 10 inliers: the first accepted candidate of a frame on this easy flight ends its matching.
-    // The matcher sees 120 of each view's stored keypoints and 200 of the frame's, in both runs:
-    // a pipeline that dropped either budget would match other keypoints and give other poses.
+    // Without the cascade, 10 inliers: the first accepted candidate of a frame on this easy flight
+    // ends its matching. The matcher sees 120 of each view's stored keypoints and 200 of the
+    // frame's, in both runs: a pipeline that dropped either budget would match other keypoints
+    // and give other poses.
     let err = same_poses_as_one_process(
         "early",
-        "early_accept = 10\nview_keypoints = 120\nquery_keypoints = 200",
+        "early_accept = 10\nview_keypoints = 120\nquery_keypoints = 200\ncascade = false",
         &[
             "--early-accept",
             "10",
@@ -273,22 +281,25 @@ fn early_exit_and_keypoint_budget_in_the_pipeline_give_the_same_poses() {
             "120",
             "--query-keypoints",
             "200",
+            "--no-cascade",
         ],
     );
+    let [matched, offered, decided, _] = local_match_counts(&err);
+    assert!(matched < offered && matched >= 6, "{matched} of {offered}");
+    assert_eq!(decided, 0, "the cascade is off");
+}
+
+/// [matched, offered, decided by the cascade's first match, frames] from local-match's report.
+fn local_match_counts(err: &str) -> [usize; 4] {
     let line = err
         .lines()
-        .find_map(|l| {
-            l.find("local-match: early exit at 10 inliers: matched ")
-                .map(|i| &l[i..])
-        })
-        .unwrap_or_else(|| panic!("no early-exit report:\n{err}"));
+        .find_map(|l| l.find("local-match: matched ").map(|i| &l[i..]))
+        .unwrap_or_else(|| panic!("no local-match report:\n{err}"));
     let n: Vec<usize> = line
         .split_whitespace()
         .filter_map(|w| w.parse().ok())
         .collect();
-    // [10, matched, offered]
-    assert_eq!(n.len(), 3, "{line}");
-    assert!(n[1] < n[2] && n[1] >= 6, "{line}");
+    n.try_into().unwrap_or_else(|n| panic!("{line}: {n:?}"))
 }
 
 fn pid_of(binary: &str, cfg: &Path) -> Option<i32> {

@@ -270,18 +270,46 @@ impl FeaturesMeta {
     }
 }
 
+/// PnP's verdict on one candidate (`geoloc_core::localize::CandidateResult`) as plain data.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("geoloc.SolvedCandidate.v1")]
+pub struct SolvedCandidate {
+    pub view: u32,
+    pub matches: u32,
+    pub inliers: u32,
+    /// 0 = accepted, else a [`REJECT_REASONS`] code.
+    pub reject: u32,
+    /// Bits: 1 = `pose` holds a solution, 2 = `cov`, 4 = `terms`.
+    pub has: u32,
+    pub _pad: u32,
+    /// x, y, z (ENU m), heading, tilt, roll (deg).
+    pub pose: [f64; 6],
+    /// correction_m, inlier_ratio, spread, overlap, height_above_ground_m.
+    pub evidence: [f64; 5],
+    /// Position covariance, row-major (ENU m^2).
+    pub cov: [f64; 9],
+    /// The error model's terms in `ErrorTerms` field order.
+    pub terms: [f64; 7],
+    /// match_ms, pnp_ms.
+    pub ms: [f64; 2],
+}
+
 /// local-match -> pnp: per candidate its correspondences. Payload: for each candidate in order,
-/// `counts[i]` rows of 5 x f64 (u, v, x, y, z).
+/// `counts[i]` rows of 5 x f64 (u, v, x, y, z). With `solved` = 1, `first` is local-match's PnP
+/// verdict on candidate 0 without an attitude prior (the cascade's first match, which decided the
+/// frame): pnp uses it instead of solving the same correspondences again when it has no prior.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("geoloc.MatchesMeta.v1")]
+#[type_name("geoloc.MatchesMeta.v2")]
 pub struct MatchesMeta {
     pub header: FrameHeader,
     pub n_candidates: u32,
-    pub _pad: u32,
+    pub solved: u32,
     pub candidates: [u32; MAX_CANDIDATES],
     pub counts: [u32; MAX_CANDIDATES],
     pub match_ms: [f32; MAX_CANDIDATES],
+    pub first: SolvedCandidate,
 }
 
 impl Default for MatchesMeta {
@@ -289,10 +317,11 @@ impl Default for MatchesMeta {
         Self {
             header: FrameHeader::default(),
             n_candidates: 0,
-            _pad: 0,
+            solved: 0,
             candidates: [0; MAX_CANDIDATES],
             counts: [0; MAX_CANDIDATES],
             match_ms: [0.0; MAX_CANDIDATES],
+            first: SolvedCandidate::default(),
         }
     }
 }

@@ -6,13 +6,17 @@
 
 use std::borrow::Cow;
 
+use geoloc_core::camera::Pose;
 use geoloc_core::db::Database;
 use geoloc_core::features::{Descriptors, LocalFeatures};
 use geoloc_core::image::RgbView;
-use geoloc_core::localize::{Correspondences, Retrieved, ViewEvidence};
+use geoloc_core::localize::{
+    CandidateResult, Correspondences, ErrorTerms, Retrieved, ViewEvidence,
+};
 use geoloc_ipc_types::{
-    CandidatesMeta, ErrorCode, FeaturesMeta, FrameHeader, FrameMeta, MatchesMeta, PoseMsg,
-    ViewCheck, MAX_CANDIDATES, MAX_EVIDENCE, MAX_KEYPOINTS,
+    reject_code, reject_reason, CandidatesMeta, ErrorCode, FeaturesMeta, FrameHeader, FrameMeta,
+    MatchesMeta, PoseMsg, SolvedCandidate, ViewCheck, MAX_CANDIDATES, MAX_EVIDENCE, MAX_KEYPOINTS,
+    REJECT_REASONS,
 };
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -349,4 +353,95 @@ pub fn write_candidates(m: &mut CandidatesMeta, r: &Retrieved) {
             centre: c.centre,
         };
     }
+}
+
+/// A candidate's PnP verdict as plain data for a matches message ([`parse_solved`] reads it).
+pub fn solved_of(r: &CandidateResult) -> SolvedCandidate {
+    let mut s = SolvedCandidate {
+        view: r.view as u32,
+        matches: r.matches as u32,
+        inliers: r.inliers as u32,
+        reject: r.reject.map_or(0, reject_code),
+        evidence: [
+            r.correction_m,
+            r.inlier_ratio,
+            r.spread,
+            r.overlap,
+            r.height_above_ground_m,
+        ],
+        ms: [r.match_ms, r.pnp_ms],
+        ..Default::default()
+    };
+    if let Some(p) = r.pose {
+        s.has |= 1;
+        let [x, y, z] = p.position;
+        s.pose = [x, y, z, p.heading_deg, p.tilt_deg, p.roll_deg];
+    }
+    if let Some(c) = r.position_cov {
+        s.has |= 2;
+        for (k, v) in s.cov.iter_mut().enumerate() {
+            *v = c[(k / 3, k % 3)];
+        }
+    }
+    if let Some(t) = r.terms {
+        s.has |= 4;
+        s.terms = [
+            t.pnp_h_m,
+            t.design_effect,
+            t.map_h_m,
+            t.split_h_m,
+            t.alternatives_h_m,
+            t.alternative_m,
+            t.attitude_deg,
+        ];
+    }
+    s
+}
+
+/// local-match's verdict on a matches message's first candidate, when it carries one that fits
+/// (the same view as candidate 0, a known reject code, a finite pose and covariance); `None`
+/// otherwise, and pnp solves the candidate itself.
+pub fn parse_solved(m: &MatchesMeta) -> Option<CandidateResult> {
+    let s = &m.first;
+    if m.solved != 1 || m.n_candidates == 0 || s.view != m.candidates[0] {
+        return None;
+    }
+    if s.reject as usize > REJECT_REASONS.len() || s.has > 7 {
+        return None;
+    }
+    let pose = (s.has & 1 != 0).then_some(Pose {
+        position: [s.pose[0], s.pose[1], s.pose[2]],
+        heading_deg: s.pose[3],
+        tilt_deg: s.pose[4],
+        roll_deg: s.pose[5],
+    });
+    let cov = (s.has & 2 != 0).then(|| nalgebra::Matrix3::from_row_slice(&s.cov));
+    if !s.pose.iter().chain(&s.cov).all(|v| v.is_finite()) {
+        return None;
+    }
+    let t = &s.terms;
+    Some(CandidateResult {
+        view: s.view as usize,
+        matches: s.matches as usize,
+        inliers: s.inliers as usize,
+        pose,
+        correction_m: s.evidence[0],
+        inlier_ratio: s.evidence[1],
+        spread: s.evidence[2],
+        overlap: s.evidence[3],
+        height_above_ground_m: s.evidence[4],
+        position_cov: cov,
+        terms: (s.has & 4 != 0).then_some(ErrorTerms {
+            pnp_h_m: t[0],
+            design_effect: t[1],
+            map_h_m: t[2],
+            split_h_m: t[3],
+            alternatives_h_m: t[4],
+            alternative_m: t[5],
+            attitude_deg: t[6],
+        }),
+        match_ms: s.ms[0],
+        pnp_ms: s.ms[1],
+        reject: (s.reject != 0).then(|| reject_reason(s.reject)),
+    })
 }

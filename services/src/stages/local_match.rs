@@ -16,7 +16,7 @@ use geoloc_ipc_types::{
 };
 
 use crate::ipc::{In, Out};
-use crate::payload::{matches_len, write_matches, Message};
+use crate::payload::{matches_len, solved_of, write_matches, Message};
 use crate::runtime::{Ctx, Emit, Env, SliceSample, StageError, Transform};
 
 /// The matcher, the held features and the early exit's counts.
@@ -140,9 +140,14 @@ impl Transform for LocalMatch {
             } else {
                 None
             };
-            Ok::<_, StageError>((c, r))
+            Ok::<_, StageError>(((c, r.clone()), r))
         })?;
-        let found: Vec<Correspondences<'a>> = found;
+        // The verdict that decided the frame goes along: pnp need not solve it again.
+        if let (CascadeExit::Corroborated, Some((_, Some(r)))) = (exit, found.first()) {
+            out.solved = 1;
+            out.first = solved_of(r);
+        }
+        let found: Vec<Correspondences<'a>> = found.into_iter().map(|(c, _)| c).collect();
         for (k, c) in found.iter().enumerate() {
             out.candidates[k] = c.view as u32;
             out.counts[k] = c.pts2.len() as u32;

@@ -13,6 +13,7 @@ use geoloc_ipc_types::{reject_code, AutopilotMsg, MatchesMeta, PoseMsg, ServiceN
 use nalgebra::Matrix3;
 
 use crate::ipc::PoseOut;
+use crate::payload::parse_solved;
 use crate::runtime::{Ctx, Emit, Env, FixedIn, StageError, Transform};
 use crate::stages::mavlink::{camera_tilt_roll, camera_to_body, ATTITUDE_MAX_AGE_NS};
 
@@ -130,7 +131,13 @@ impl Transform for Pnp {
             .as_ref()
             .and_then(|a| a.at(meta.header.capture_ns));
         let mut results = Vec::with_capacity(cands.len());
+        // local-match's verdict on the first candidate (solved without a prior), when it sent one.
+        let mut solved = prior.is_none().then(|| parse_solved(meta)).flatten();
         for c in &cands {
+            if let Some(r) = solved.take().filter(|r| r.view == c.view) {
+                results.push(r);
+                continue;
+            }
             // A candidate whose solve fails (degenerate points) is one rejected candidate, never
             // the end of the stage.
             match solve_candidate(&ctx.db, &self.lcfg, c, prior.as_ref()) {
