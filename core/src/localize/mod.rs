@@ -177,7 +177,8 @@ pub struct Acceptance {
     pub height_factor: [f64; 2],
     /// Solved tilt at most this far below the database's lowest tilt (deg; tilt is at most 90).
     pub max_tilt_below_db_deg: f64,
-    /// Largest 1-sigma horizontal uncertainty of the error model (m).
+    /// Largest 1-sigma horizontal uncertainty of the error model (m): of each candidate, and of the
+    /// fix with the spread between the accepted candidates (`choose`).
     pub max_sigma_h_m: f64,
     /// Two accepted candidates farther apart than this (m) with inlier counts within
     /// `ambiguity_ratio` of each other make the frame ambiguous: no fix.

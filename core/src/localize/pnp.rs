@@ -236,7 +236,8 @@ pub fn choose(
                     && dist3(p.position, q.position) > cfg.accept.ambiguity_m
             })
     });
-    let best = if ambiguous { None } else { best };
+    let uncertain = best.is_some_and(|b| fix_uncertain(cfg, &results, b));
+    let best = if ambiguous || uncertain { None } else { best };
     let mut fix = Fix {
         status: String::new(),
         pose: None,
@@ -269,6 +270,8 @@ pub fn choose(
                 "no_candidates".into()
             } else if ambiguous {
                 "ambiguous".into()
+            } else if uncertain {
+                "uncertain".into()
             } else {
                 // The reason of the candidate that came closest.
                 results
@@ -283,6 +286,17 @@ pub fn choose(
     }
     fix.candidates = results;
     fix
+}
+
+/// The geometric rule's bound on the uncertainty applied to what the fix would claim, the spread
+/// between the accepted candidates included: accepted candidates that disagree widely make the
+/// frame uncertain even when each alone was certain enough.
+fn fix_uncertain(cfg: &LocalizerConfig, results: &[CandidateResult], best: usize) -> bool {
+    cfg.acceptance != "published"
+        && results[best]
+            .position_cov
+            .map(|c| sigma_h(&(c + candidate_spread(results, best))))
+            .is_some_and(|s| s > cfg.accept.max_sigma_h_m)
 }
 
 /// The measured spread between the chosen candidate and the other accepted candidates that agree
@@ -525,6 +539,44 @@ pub fn assess(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn accepted_candidates_that_disagree_widely_leave_the_fix_uncertain() {
+        let cand = |x: f64, inliers: usize| CandidateResult {
+            view: inliers,
+            matches: 60,
+            inliers,
+            pose: Some(Pose {
+                position: [x, 0.0, 70.0],
+                heading_deg: 0.0,
+                tilt_deg: 45.0,
+                roll_deg: 0.0,
+            }),
+            correction_m: 1.0,
+            inlier_ratio: 0.7,
+            spread: 0.2,
+            overlap: 0.5,
+            height_above_ground_m: 70.0,
+            position_cov: Some(Matrix3::identity()),
+            terms: None,
+            match_ms: 0.0,
+            pnp_ms: 0.0,
+            reject: None,
+        };
+        let cfg = LocalizerConfig::default();
+        // The most inliers 11.5 m from two that agree: not ambiguous (33 < 0.8 x 43), but the
+        // fix's spread is 11.5 / sqrt(2) m per axis.
+        let split = [cand(11.5, 43), cand(0.0, 33), cand(0.4, 26)];
+        assert!(fix_uncertain(&cfg, &split, 0));
+        // Candidates that agree within a metre: certain (sigma_h 1.4 m with the identity cov).
+        let agree = [cand(0.8, 43), cand(0.0, 33), cand(0.4, 26)];
+        assert!(!fix_uncertain(&cfg, &agree, 0));
+        let published = LocalizerConfig {
+            acceptance: "published".into(),
+            ..LocalizerConfig::default()
+        };
+        assert!(!fix_uncertain(&published, &split, 0));
+    }
 
     #[test]
     fn pnp_recovers_a_known_pose_with_outliers() {
