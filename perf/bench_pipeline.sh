@@ -3,7 +3,8 @@
 #! bench_pipeline.sh DB QUERYSET [MODELS_DIR] [THREADS]
 #! Environment: EP=cpu|cuda|tensorrt (execution provider of the network stages and of the single
 #! process), REPLICAS=N (processes of local-match; the one knob integrators turn first),
-#! ENCODE_REPLICAS=N, MODE=fast|realtime (realtime: capture at RATE_HZ, default 2), GEOLOC=path,
+#! ENCODE_REPLICAS=N, TRT_FP16=1 (TensorRT's fp16 kernels in the pipeline; GEOLOC_TRT_FP16=true for the
+#! single process), MODE=fast|realtime (realtime: capture at RATE_HZ, default 2), GEOLOC=path,
 #! QUERY_KEYPOINTS=N (keypoints per frame, both runs; default the database's), VIEW_KEYPOINTS=N
 #! (stored keypoints per view given to the matcher, both runs; default all), EARLY_ACCEPT=N (early
 #! exit at N inliers, both runs), KEEP=DIR (keep the pipeline's poses.csv and the single process's as
@@ -43,11 +44,13 @@ $( [ -n "$models" ] && echo "models_dir = \"$(realpath "$models")\"" )
 threads = $threads
 replicas = $encode_replicas
 execution_provider = "$ep"
+$( [ "${TRT_FP16:-0}" = 1 ] && echo "trt_fp16 = true" )
 [stages.retrieve]
 [stages.local-match]
 threads = $threads
 replicas = $replicas
 execution_provider = "$ep"
+$( [ "${TRT_FP16:-0}" = 1 ] && echo "trt_fp16 = true" )
 [stages.pnp]
 [stages.sink]
 TOML

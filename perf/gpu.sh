@@ -43,7 +43,7 @@ G="$PWD/target/release/geoloc"
   --frames "$FRAMES" --seed 7 --out "$W/autzen-off")
 
 # 4. Benchmarks.
-eps="cpu cuda"; [ "${SKIP_TRT:-0}" = 1 ] || eps="$eps tensorrt"
+eps="cpu cuda"; [ "${SKIP_TRT:-0}" = 1 ] || eps="$eps tensorrt tensorrt-fp16"
 {
   echo "# GPU run $(date -u +%FT%TZ)"
   echo
@@ -53,15 +53,18 @@ eps="cpu cuda"; [ "${SKIP_TRT:-0}" = 1 ] || eps="$eps tensorrt"
   echo
   echo "## Single process (\`geoloc localize --no-tracking --top-n 3\`) and pipeline (\`perf/bench_pipeline.sh\`)"
   echo
-  for ep in $eps; do
-    export GEOLOC_TRT_CACHE="$W/trt-cache"
+  for row in $eps; do
+    # tensorrt-fp16: TensorRT with fp16 kernels (--trt-fp16, [stages.X] trt_fp16), its own engines.
+    ep=${row%-fp16}; fp16=0; [ "$row" = "$ep" ] || fp16=1
+    export GEOLOC_TRT_FP16=$([ $fp16 = 1 ] && echo true || echo false) TRT_FP16=$fp16
+    export GEOLOC_TRT_CACHE="$W/trt-cache-$row"
     mkdir -p "$GEOLOC_TRT_CACHE"
     # Warm-up (TensorRT builds its engines once; the cache makes later runs fair).
-    "$G" localize --db "$W/autzen10.db" --queries "$W/autzen-off" --out "$W/warm-$ep" --no-tracking \
-      --models-dir "$SHARED/models" --execution-provider "$ep" > /dev/null 2>&1 || { echo "- $ep: did not run (see $W/warm-$ep)"; continue; }
-    "$G" localize --db "$W/autzen10.db" --queries "$W/autzen-off" --out "$W/single-$ep" --no-tracking \
-      --models-dir "$SHARED/models" --execution-provider "$ep" > "$W/single-$ep.log"
-    python3 - "$W/single-$ep/summary.json" "$ep" <<'PY'
+    "$G" localize --db "$W/autzen10.db" --queries "$W/autzen-off" --out "$W/warm-$row" --no-tracking \
+      --models-dir "$SHARED/models" --execution-provider "$ep" > /dev/null 2>&1 || { echo "- $ep: did not run (see $W/warm-$row)"; continue; }
+    "$G" localize --db "$W/autzen10.db" --queries "$W/autzen-off" --out "$W/single-$row" --no-tracking \
+      --models-dir "$SHARED/models" --execution-provider "$ep" > "$W/single-$row.log"
+    python3 - "$W/single-$row/summary.json" "$row" <<'PY'
 import json, sys
 s = json.load(open(sys.argv[1]))
 t = s.get("mean_stage_ms", {})
@@ -70,7 +73,7 @@ print(f"- **{sys.argv[2]}** single process: {s['mean_latency_ms']:.1f} ms per fr
       f"stages {json.dumps(t)}")
 PY
     for rep in 1 2; do
-      echo "- $ep pipeline, local-match replicas $rep:"
+      echo "- $row pipeline, local-match replicas $rep:"
       EP=$ep REPLICAS=$rep GEOLOC="$G" perf/bench_pipeline.sh "$W/autzen10.db" "$W/autzen-off" "$SHARED/models" 4 \
         | sed 's/^/    /'
     done

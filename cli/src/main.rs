@@ -257,6 +257,11 @@ enum Cmd {
         /// TensorRT engine cache folder (with --execution-provider tensorrt).
         #[arg(long, env = "GEOLOC_TRT_CACHE")]
         trt_cache: Option<PathBuf>,
+        /// Let TensorRT use fp16 kernels (with --execution-provider tensorrt). Off by default: the
+        /// query's features then differ from the database's fp32 ones by fp16 rounding; measure
+        /// it on your data first (perf/gpu.sh).
+        #[arg(long, env = "GEOLOC_TRT_FP16")]
+        trt_fp16: bool,
         /// GPU (CUDA device id) of --execution-provider cuda or tensorrt.
         #[arg(long, env = "GEOLOC_GPU", default_value_t = 0)]
         gpu: u32,
@@ -880,6 +885,7 @@ fn run(cli: Cli) -> Result<()> {
             nprobe,
             execution_provider,
             trt_cache,
+            trt_fp16,
             gpu,
             threads,
             attitude,
@@ -887,6 +893,7 @@ fn run(cli: Cli) -> Result<()> {
             coregistration_sigma_m,
             dsm_sigma_m,
         } => {
+            geoloc_core::onnx::set_tensorrt_fp16(trt_fp16);
             geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache, gpu)?;
             let cfg = LocalizerConfig {
                 retrieval,

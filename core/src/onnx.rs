@@ -21,6 +21,14 @@ use crate::Error;
 
 static CONFIGURED: Mutex<Option<PathBuf>> = Mutex::new(None);
 static PROVIDER: Mutex<Option<(String, Option<PathBuf>, u32)>> = Mutex::new(None);
+/// TensorRT's fp16 kernels (off by default: the features then differ from the fp32 ones the
+/// database was built with by fp16 rounding; measure before use, `perf/gpu.sh` does).
+static TRT_FP16: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Lets TensorRT use fp16 kernels in this process's later sessions (with the "tensorrt" provider).
+pub fn set_tensorrt_fp16(on: bool) {
+    TRT_FP16.store(on, std::sync::atomic::Ordering::Relaxed);
+}
 
 /// Selects the ONNX Runtime execution provider of this process: "cpu" (default), "cuda", or
 /// "tensorrt" (with its engine cache in `trt_cache`), on GPU `device` (the CUDA device id; ignored
@@ -181,9 +189,13 @@ pub(crate) fn open_session(
         Some(("tensorrt", cache, dev)) => {
             let mut trt = ort::ep::TensorRT::default()
                 .with_device_id(dev)
-                .with_engine_cache(true);
+                .with_engine_cache(true)
+                .with_timing_cache(true)
+                .with_fp16(TRT_FP16.load(std::sync::atomic::Ordering::Relaxed));
             if let Some(c) = cache {
-                trt = trt.with_engine_cache_path(c.display());
+                trt = trt
+                    .with_engine_cache_path(c.display())
+                    .with_timing_cache_path(c.display());
             }
             vec![
                 trt.build().error_on_failure(),

@@ -269,6 +269,10 @@ pub struct StageSection {
     pub execution_provider: String,
     /// TensorRT engine cache folder (relative to the config); engines are built once and reused.
     pub trt_cache_dir: Option<PathBuf>,
+    /// Let TensorRT use fp16 kernels (`tensorrt` stages; off by default: the features then differ
+    /// from the database's fp32 ones by fp16 rounding, so measure it first, `perf/gpu.sh`).
+    #[serde(default)]
+    pub trt_fp16: bool,
     /// GPUs (CUDA device ids) of a `cuda` or `tensorrt` stage; replica k runs on `gpus[k % len]`
     /// (`replicas = 2`, `gpus = [0, 1]`: one GPU each). Default: device 0.
     #[serde(default)]
@@ -315,6 +319,7 @@ impl Default for StageSection {
             hang_timeout_s: default_hang(),
             execution_provider: default_ep(),
             trt_cache_dir: None,
+            trt_fp16: false,
             gpus: Vec::new(),
             realtime_priority: None,
             threads: None,

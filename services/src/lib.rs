@@ -142,6 +142,7 @@ pub fn stage_main(stage: Stage) -> ExitCode {
     }
     let cache = st.trt_cache_dir.as_ref().map(|p| cfg.resolve(p));
     let gpu = cfg.replica_gpu(stage, replica);
+    geoloc_core::onnx::set_tensorrt_fp16(st.trt_fp16);
     if let Err(e) = geoloc_core::onnx::set_execution_provider(&st.execution_provider, cache, gpu) {
         eprintln!("{}: error: {e}", stage.name());
         return ExitCode::from(2);
