@@ -1,7 +1,7 @@
 //! Stage "retrieve": global retrieval over the database (exact scan or the compact index), the
 //! geometric re-ranking of its list, and the views near a prior fix.
 
-use nalgebra::Vector6;
+use nalgebra::{Vector3, Vector6};
 use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Point3f, Vector, CV_64F};
 use opencv::prelude::*;
@@ -12,7 +12,7 @@ use crate::db::Database;
 use crate::features::{self};
 use crate::Error;
 
-use super::uncertainty::centre_of;
+use super::uncertainty::{centre_of, rot_from_rvec};
 use super::{k_mat, LocalizerConfig};
 
 /// The re-ranking's geometric check of one view, independent of the learned matcher: the RANSAC
@@ -219,10 +219,25 @@ fn ransac_inliers(
     let (mut rv, mut tv) = (Mat::default(), Mat::default());
     rvec.convert_to(&mut rv, CV_64F, 1.0, 0.0)?;
     tvec.convert_to(&mut tv, CV_64F, 1.0, 0.0)?;
+    let idx: Vec<usize> = (0..inl.rows())
+        .filter_map(|i| inl.at_2d::<i32>(i, 0).ok().map(|&k| k as usize))
+        .filter(|&k| k < p3.len())
+        .collect();
     let (r, t) = (rv.data_typed::<f64>()?, tv.data_typed::<f64>()?);
-    let centre = (r.len() == 3 && t.len() == 3)
-        .then(|| centre_of(&Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2])))
-        .filter(|c| c.iter().all(|v| v.is_finite()))
+    if r.len() != 3 || t.len() != 3 {
+        return Ok((inl.rows().max(0) as usize, None));
+    }
+    let pose = Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2]);
+    // A pose is a camera that has its inliers in front of it: RANSAC's minimal solver also
+    // returns mirrored solutions whose points lie behind the camera and still reproject. Such a
+    // solve says nothing about where the camera is.
+    let rot = rot_from_rvec(&Vector3::new(r[0], r[1], r[2]));
+    let tv3 = Vector3::new(t[0], t[1], t[2]);
+    let in_front = idx
+        .iter()
+        .all(|&k| (rot * Vector3::new(p3[k][0], p3[k][1], p3[k][2]) + tv3).z > 0.0);
+    let centre = Some(centre_of(&pose))
+        .filter(|c| in_front && c.iter().all(|v| v.is_finite()))
         .map(|c| [c.x, c.y, c.z]);
     Ok((inl.rows().max(0) as usize, centre))
 }
@@ -359,6 +374,40 @@ pub fn views_near(db: &Database, p: [f64; 3], radius: f64) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_cheap_solve_puts_the_camera_where_it_is() {
+        use crate::camera::Pose;
+        let cam = Camera::from_hfov(640, 480, 80.0).expect("camera");
+        let pose = Pose {
+            position: [0.0, 0.0, 70.0],
+            heading_deg: 30.0,
+            tilt_deg: 50.0,
+            roll_deg: 0.0,
+        };
+        let (r_cw, c) = (pose.r_cam_from_world(), Vector3::from(pose.position));
+        let (mut p3, mut p2) = (Vec::new(), Vec::new());
+        for i in 0..60 {
+            let (u, v) = ((i * 37 % 600) as f64 + 20.0, (i * 53 % 440) as f64 + 20.0);
+            let d = pose.r_world_from_cam() * cam.ray(u, v);
+            let t = -c.z / d.z; // the ground plane z = 0
+            let w = c + d * t;
+            let q = r_cw * (w - c);
+            p3.push([w.x, w.y, w.z + (i % 5) as f64 * 0.2]);
+            p2.push([cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy]);
+        }
+        let (inl, centre) = ransac_inliers(&cam, &p3, &p2, 3.0, 100).expect("solve");
+        assert!(inl >= 50, "{inl} inliers");
+        let centre = centre.expect("a camera with its points in front");
+        let d = (0..3)
+            .map(|k| (centre[k] - pose.position[k]).powi(2))
+            .sum::<f64>();
+        assert!(
+            d.sqrt() < 0.5,
+            "centre {centre:?} against {:?}",
+            pose.position
+        );
+    }
 
     #[test]
     fn fast_mutual_nn_equals_the_reference_matcher() {
