@@ -21,6 +21,7 @@ fn build_small(
             shard,
             progress: false,
             stop: None,
+            codebook: None,
         },
     )
     .expect("build");
@@ -127,6 +128,60 @@ fn shards_merge_into_the_same_database_as_one_build() {
         "merged files must equal the single build's"
     );
     assert_eq!(w.manifest.db_id, m.manifest.db_id);
+}
+
+#[test]
+fn shards_reading_one_shared_codebook_merge_into_the_same_database_and_a_foreign_one_is_refused() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let whole = build_small(tmp.path(), "sift", None, "whole");
+    let cfg =
+        AreaConfig::from_str(&small_synthetic_config("sift", ""), tmp.path()).expect("config");
+    let cb = tmp.path().join("codebook.bin");
+    assert!(geoloc_db_builder::train_shared_codebook(&cfg, &cb, false).expect("codebook"));
+    let shard = |i: usize, codebook: &std::path::Path| {
+        let stem = codebook
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string());
+        let out = tmp
+            .path()
+            .join(format!("part-{i}-{}", stem.unwrap_or_default()));
+        build(
+            &cfg,
+            &BuildOptions {
+                out: out.clone(),
+                shard: Some((i, 2)),
+                codebook: Some(codebook.to_path_buf()),
+                ..Default::default()
+            },
+        )
+        .map(|_| out)
+    };
+    let parts: Vec<_> = (0..2).map(|i| shard(i, &cb).expect("shard")).collect();
+    let merged = tmp.path().join("merged");
+    geoloc_db_builder::merge::merge(&parts, &merged).expect("merge");
+    let (w, m) = (
+        Database::open(&whole).expect("whole"),
+        Database::open(&merged).expect("merged"),
+    );
+    assert_eq!(
+        w.manifest.files, m.manifest.files,
+        "a shared codebook must give the single build's files"
+    );
+    assert_eq!(w.manifest.db_id, m.manifest.db_id);
+    // The codebook of another config (ORB features) is refused, and so is a cut one.
+    let orb = AreaConfig::from_str(&small_synthetic_config("orb", ""), tmp.path()).expect("config");
+    let foreign = tmp.path().join("orb-codebook.bin");
+    assert!(geoloc_db_builder::train_shared_codebook(&orb, &foreign, false).expect("codebook"));
+    let e = shard(0, &foreign)
+        .err()
+        .expect("foreign codebook")
+        .to_string();
+    assert!(e.contains("another config"), "{e}");
+    let cut = tmp.path().join("cut.bin");
+    let bytes = std::fs::read(&cb).expect("read");
+    std::fs::write(&cut, &bytes[..bytes.len() - 8]).expect("write");
+    let e = shard(1, &cut).err().expect("cut codebook").to_string();
+    assert!(e.contains("damaged"), "{e}");
 }
 
 #[test]

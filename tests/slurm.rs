@@ -1,5 +1,5 @@
 //! Sharded database builds on a real Slurm cluster (munged, slurmctld and slurmd from Debian's packages,
-//! started for the test by `deploy/slurm/cluster.sh`): a 4-task job array plus its merge gives the same
+//! started for the test by `deploy/slurm/cluster.sh`): a codebook job, a 4-task job array after it and their merge give the same
 //! bytes as one build, also after a task is cancelled mid-way and resubmitted.
 
 use std::path::{Path, PathBuf};
@@ -70,8 +70,9 @@ impl Cluster {
         String::from_utf8_lossy(&o.stdout).to_string()
     }
 
-    /// Submits with deploy/slurm/submit.sh; returns (array job id, merge job id).
-    fn submit(&self, config: &Path, out: &Path, extra: &[&str]) -> (String, String) {
+    /// Submits with deploy/slurm/submit.sh; returns (codebook job id or "kept", array job id,
+    /// merge job id).
+    fn submit(&self, config: &Path, out: &Path, extra: &[&str]) -> (String, String, String) {
         let script = repo_root().join("deploy/slurm/submit.sh");
         let mut args = vec![
             "--config",
@@ -91,10 +92,10 @@ impl Cluster {
         let o = self.run(script.to_str().expect("utf8"), &args);
         let f: Vec<&str> = o.split_whitespace().collect();
         assert!(
-            f.len() == 4 && f[0] == "array" && f[2] == "merge",
+            f.len() == 6 && f[0] == "codebook" && f[2] == "array" && f[4] == "merge",
             "submit.sh said: {o}"
         );
-        (f[1].to_string(), f[3].to_string())
+        (f[1].to_string(), f[3].to_string(), f[5].to_string())
     }
 
     /// Waits until none of `jobs` is pending or running.
@@ -223,14 +224,26 @@ fn a_slurm_job_array_builds_the_same_database_as_one_process_also_after_a_cancel
 
     // 1. Four array tasks and the merge that waits for them.
     let out = tmp.path().join("array.db");
-    let (array, merge) = cluster.submit(&config, &out, &[]);
-    cluster.wait(&[&array, &merge], limit);
+    let (codebook, array, merge) = cluster.submit(&config, &out, &[]);
+    cluster.wait(&[&codebook, &array, &merge], limit);
+    assert_eq!(cluster.state(&codebook), "COMPLETED", "{}", cluster.logs());
     assert_eq!(cluster.state(&merge), "COMPLETED", "{}", cluster.logs());
+    // The codebook was trained once, by its job; no shard trained one.
+    let cb_log = std::fs::read_to_string(format!(
+        "{}.shards/logs/codebook-{codebook}.log",
+        out.display()
+    ))
+    .expect("codebook log");
+    assert!(cb_log.contains("codebook: "), "{cb_log}");
     for t in 0..4 {
         let log = log_of(&out, &array, t);
         assert!(
             log.contains(&format!("shard {t}/4")) && log.contains("exit 0"),
             "{log}"
+        );
+        assert!(
+            !log.contains("codebook: "),
+            "shard {t} trained a codebook: {log}"
         );
     }
     assert_same_tree(&whole, &out);
@@ -241,7 +254,7 @@ fn a_slurm_job_array_builds_the_same_database_as_one_process_also_after_a_cancel
 
     // 2. Task 2 cancelled once its first checkpoint exists, then resubmitted alone.
     let out = tmp.path().join("cancelled.db");
-    let (array, merge) = cluster.submit(&config, &out, &[]);
+    let (_, array, merge) = cluster.submit(&config, &out, &[]);
     let partial = PathBuf::from(format!("{}.shards/part-2.db.partial", out.display()));
     let t0 = Instant::now();
     while !partial.join("chunk-000000.bin").exists() {
@@ -266,7 +279,8 @@ fn a_slurm_job_array_builds_the_same_database_as_one_process_also_after_a_cancel
     assert!(!out.exists(), "no database from an incomplete array");
     cluster.wait(&[&merge], limit);
     assert_ne!(cluster.state(&merge), "COMPLETED");
-    let (again, merge2) = cluster.submit(&config, &out, &["--only", "2"]);
+    let (kept, again, merge2) = cluster.submit(&config, &out, &["--only", "2"]);
+    assert_eq!(kept, "kept", "a resubmission reuses the area's codebook");
     cluster.wait(&[&again, &merge2], limit);
     assert_eq!(cluster.state(&merge2), "COMPLETED", "{}", cluster.logs());
     let log = log_of(&out, &again, 2);

@@ -66,6 +66,15 @@ enum Cmd {
         /// GEOLOC_SHARD_COUNT), so one command line serves both engines.
         #[arg(long, value_parser = parse_shard_arg)]
         shard: Option<ShardArg>,
+        /// Train only the area's VLAD codebook, exactly as a build would, and write it to --out (a
+        /// file): the shards of a cluster build then read it with --codebook instead of each training
+        /// its own. Writes nothing for a config whose global descriptor needs none (EffNet).
+        #[arg(long, conflicts_with_all = ["shard", "resume", "codebook"])]
+        codebook_only: bool,
+        /// The VLAD codebook written by --codebook-only for this same config (refused for another
+        /// config, map, models or grid); the database is the same, byte for byte.
+        #[arg(long)]
+        codebook: Option<PathBuf>,
         /// Plan instead of building: pose count, database bytes, CPU-hours measured on a sample of
         /// views on this machine, memory, and the shard count for --target-hours.
         #[arg(long)]
@@ -675,6 +684,8 @@ fn run(cli: Cli) -> Result<()> {
             out,
             resume,
             shard,
+            codebook_only,
+            codebook,
             plan,
             target_hours,
             cpus_per_task,
@@ -705,6 +716,17 @@ fn run(cli: Cli) -> Result<()> {
                 return Ok(());
             }
             let out = out.context("--out is required")?;
+            if codebook_only {
+                if out.exists() {
+                    anyhow::bail!("{} already exists; choose another --out", out.display());
+                }
+                if geoloc_db_builder::train_shared_codebook(&cfg, &out, true)? {
+                    println!("codebook: {}", out.display());
+                } else {
+                    println!("codebook: none needed (the global descriptor is not VLAD); nothing written");
+                }
+                return Ok(());
+            }
             let (shard, auto) = match shard {
                 None => (None, false),
                 Some(ShardArg::Fixed(i, n)) => (Some((i, n)), false),
@@ -739,6 +761,7 @@ fn run(cli: Cli) -> Result<()> {
                     shard,
                     progress: true,
                     stop: Some(stop),
+                    codebook,
                 },
             )?;
             print_build(&r);
@@ -1445,6 +1468,7 @@ fn demo(out: &Path, features: LocalKind, pipeline: bool, mavlink: Option<&str>) 
             shard: None,
             progress: true,
             stop: None,
+            codebook: None,
         },
     )?;
     print_build(&r);

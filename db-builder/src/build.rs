@@ -43,6 +43,10 @@ pub struct BuildOptions {
     pub progress: bool,
     /// Set (by a signal handler) to stop at the next checkpoint with [`BuildError::Interrupted`].
     pub stop: Option<Arc<AtomicBool>>,
+    /// The area's VLAD codebook, trained once by [`train_shared_codebook`] (`build-db
+    /// --codebook-only`) and read by every shard instead of trained by each; refused unless it was
+    /// trained for this config, map, models and grid.
+    pub codebook: Option<PathBuf>,
 }
 
 /// Where a build's time went, summed over views (seconds of wall time per step; steps run one after
@@ -468,6 +472,111 @@ impl<'a> ViewMaker<'a> {
     }
 }
 
+/// The SHA-256 of every model file a feature config names, by file name.
+fn model_hashes(
+    fc: &FeatureConfig,
+) -> Result<std::collections::BTreeMap<String, String>, BuildError> {
+    let mut models = std::collections::BTreeMap::new();
+    for p in [&fc.local_model, &fc.global_model].into_iter().flatten() {
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default();
+        models.insert(name, file_sha256(p)?);
+    }
+    Ok(models)
+}
+
+/// First line of a shared codebook file; the build hash, the clusters and the width follow it,
+/// then the centroids as little-endian f32.
+const SHARED_CODEBOOK_MAGIC: &str = "geoloc-codebook 1";
+
+/// Trains an area's VLAD codebook alone, exactly as a build would, and writes it to `out` with
+/// the build hash it belongs to (`geoloc build-db --codebook-only`): the shards of a cluster build
+/// read it (`--codebook`) instead of each rendering and describing the sample views and running
+/// k-means. `Ok(false)`, and nothing written, when the config's global descriptor needs no
+/// codebook (EffNet).
+pub fn train_shared_codebook(
+    cfg: &AreaConfig,
+    out: &Path,
+    progress: bool,
+) -> Result<bool, BuildError> {
+    let cam = cfg.camera()?;
+    let fc = cfg.feature_config()?;
+    if fc.global != GlobalKind::Vlad {
+        return Ok(false);
+    }
+    let models = model_hashes(&fc)?;
+    let backends = Backends::new(&fc)?;
+    let map = load_map(cfg, &cam)?;
+    let grid = pose_grid(cfg, &map, &cam)?;
+    let hash = build_hash(cfg, &fc, &cam, &map, &grid, &models);
+    let (enc, _) = fc.local.encoding();
+    let mut maker = ViewMaker::new(cfg, &map, &cam, backends, enc);
+    let sample = codebook_sample(&grid.poses);
+    let mut pb = Progress::new(progress, sample.len() as u64, "codebook");
+    let (mut rows, mut dim) = (Vec::new(), 0);
+    for part in sample.chunks(CHUNK) {
+        dim = maker
+            .descriptor_rows(part, &mut rows, |_| false)?
+            .unwrap_or(dim);
+        pb.inc(part.len() as u64);
+    }
+    pb.finish();
+    let cb = train_codebook(&rows, dim, fc.vlad_clusters)?;
+    let mut bytes = format!("{SHARED_CODEBOOK_MAGIC} {hash} {} {}\n", cb.k, cb.dim).into_bytes();
+    bytes.extend_from_slice(bytemuck::cast_slice(&cb.centroids));
+    let tmp = out.with_extension("tmp");
+    std::fs::write(&tmp, &bytes).map_err(|e| geoloc_core::Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, out).map_err(|e| geoloc_core::Error::io(out, e))?;
+    Ok(true)
+}
+
+/// Reads a codebook written by [`train_shared_codebook`], refusing one of another build (config,
+/// map, models or grid: the hash differs) or a damaged one.
+fn read_shared_codebook(path: &Path, hash: &str, k: usize) -> Result<Codebook, BuildError> {
+    let bad = |why: &str| {
+        BuildError::Config(format!(
+            "--codebook {}: {why}; train it with `geoloc build-db --config <this config> --codebook-only --out FILE`",
+            path.display()
+        ))
+    };
+    // Unreadable is bad input too (exit 2, not a transient I/O error to retry).
+    let bytes = std::fs::read(path).map_err(|e| bad(&format!("cannot read it ({e})")))?;
+    let nl = bytes
+        .iter()
+        .position(|&b| b == b'\n')
+        .ok_or_else(|| bad("not a codebook file"))?;
+    let head = String::from_utf8_lossy(&bytes[..nl]).to_string();
+    let fields: Vec<&str> = head.split_whitespace().collect();
+    let [m0, m1, h, kk, dd] = fields[..] else {
+        return Err(bad("not a codebook file"));
+    };
+    if format!("{m0} {m1}") != SHARED_CODEBOOK_MAGIC {
+        return Err(bad("not a codebook file"));
+    }
+    if h != hash {
+        return Err(bad(
+            "trained for another config, map, models or grid than this build's",
+        ));
+    }
+    let (Ok(fk), Ok(dim)) = (kk.parse::<usize>(), dd.parse::<usize>()) else {
+        return Err(bad("damaged header"));
+    };
+    let data = &bytes[nl + 1..];
+    if fk != k || dim == 0 || data.len() != k * dim * 4 {
+        return Err(bad("damaged: its size does not match its header"));
+    }
+    let centroids: Vec<f32> = data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    if !centroids.iter().all(|v| v.is_finite()) {
+        return Err(bad("damaged: non-finite centroids"));
+    }
+    Ok(Codebook { k, dim, centroids })
+}
+
 fn build_hash(
     cfg: &AreaConfig,
     fc: &FeatureConfig,
@@ -569,14 +678,7 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
             opts.out.display()
         )));
     }
-    let mut models = std::collections::BTreeMap::new();
-    for p in [&fc.local_model, &fc.global_model].into_iter().flatten() {
-        let name = p
-            .file_name()
-            .map(|n| n.to_string_lossy().to_string())
-            .unwrap_or_default();
-        models.insert(name, file_sha256(p)?);
-    }
+    let models = model_hashes(&fc)?;
     // Load backends before the (possibly long) map step, so a bad model fails fast.
     let backends = Backends::new(&fc)?;
     let t = Instant::now();
@@ -702,6 +804,13 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 dim: c.len() / fc.vlad_clusters,
                 centroids: c,
             }
+        } else if let Some(shared) = &opts.codebook {
+            let cb = read_shared_codebook(shared, &hash, fc.vlad_clusters)?;
+            let tmp = cb_path.with_extension("tmp");
+            std::fs::write(&tmp, bytemuck::cast_slice(&cb.centroids))
+                .map_err(|e| geoloc_core::Error::io(&tmp, e))?;
+            std::fs::rename(&tmp, &cb_path).map_err(|e| geoloc_core::Error::io(&cb_path, e))?;
+            cb
         } else {
             let sample = codebook_sample(&grid.poses);
             let mut pb = Progress::new(opts.progress, sample.len() as u64, "codebook");

@@ -12,7 +12,7 @@ pub mod plan;
 pub mod shard;
 pub mod simulate;
 
-pub use build::{build, load_map, BuildOptions, BuildReport};
+pub use build::{build, load_map, train_shared_codebook, BuildOptions, BuildReport};
 pub use config::AreaConfig;
 pub use plan::{plan, Plan, PlanOptions};
 

@@ -16,8 +16,10 @@ done
 # Feature extraction and rendering use the CPUs Slurm gave this task, no more.
 export RAYON_NUM_THREADS="${SLURM_CPUS_PER_TASK:-1}"
 echo "geoloc-build: array task ${SLURM_ARRAY_TASK_ID:-?} of ${GEOLOC_SHARD_COUNT} on $(hostname -s), restart ${SLURM_RESTART_COUNT:-0}, ${RAYON_NUM_THREADS} CPUs"
+# The area's codebook, trained once by submit.sh's codebook job (none for an EffNet config).
+codebook=(); [ -f "$GEOLOC_OUT.shards/codebook.bin" ] && codebook=(--codebook "$GEOLOC_OUT.shards/codebook.bin")
 "$GEOLOC_BIN" build-db --config "$GEOLOC_CONFIG" --out "$GEOLOC_OUT.shards/part-{index}.db" \
-  --shard auto --resume &
+  --shard auto --resume "${codebook[@]}" &
 pid=$!
 # Pass SIGTERM/SIGINT on and keep waiting: the builder needs a moment to close its checkpoint.
 trap 'kill -TERM "$pid" 2>/dev/null' TERM INT

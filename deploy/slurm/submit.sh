@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-#! Submits a sharded database build to Slurm: a job array (one task per shard) and a merge job that
-#! runs after every task succeeded (afterok) and verifies the result. Prints the two job ids.
+#! Submits a sharded database build to Slurm: a codebook job (the area's VLAD codebook, trained once
+#! and read by every shard), a job array after it (one task per shard) and a merge job that runs after
+#! every task succeeded (afterok) and verifies the result. Prints the job ids.
 # Usage: deploy/slurm/submit.sh --config AREA.toml --out DB [--shards N] [--cpus-per-task C] [--mem MB]
 #          [--target-hours H] [--partition P] [--time T] [--only I[,J..]] [--no-merge] [--geoloc BIN]
 # Without --shards (or --mem), `geoloc build-db --plan` measures a sample of views here and picks the
@@ -49,7 +50,16 @@ mkdir -p "$out.shards/logs"
 common=(--parsable --chdir "$out.shards" --export "ALL,GEOLOC_BIN=$geoloc,GEOLOC_CONFIG=$config,GEOLOC_OUT=$out,GEOLOC_SHARD_COUNT=$shards")
 [ -n "$partition" ] && common+=(--partition "$partition")
 [ -n "$time_limit" ] && common+=(--time "$time_limit")
-array_id="$(sbatch "${common[@]}" --array "$array" --cpus-per-task "$cpus" --mem "$mem" \
+# The codebook once (kept for resubmissions with --only); the shards wait for it.
+codebook_id="" after=()
+if [ ! -f "$out.shards/codebook.bin" ]; then
+  codebook_id="$(sbatch "${common[@]}" --job-name geoloc-codebook --cpus-per-task "$cpus" --mem "$mem" \
+    --output "$out.shards/logs/codebook-%j.log" \
+    --wrap "RAYON_NUM_THREADS=$cpus '$geoloc' build-db --config '$config' --codebook-only --out '$out.shards/codebook.bin'")"
+  codebook_id="${codebook_id%%;*}"
+  after=(--dependency "afterok:$codebook_id" --kill-on-invalid-dep=yes)
+fi
+array_id="$(sbatch "${common[@]}" "${after[@]}" --array "$array" --cpus-per-task "$cpus" --mem "$mem" \
   --output "$out.shards/logs/build-%A_%a.log" "$here/build-shard.sbatch")"
 array_id="${array_id%%;*}"
 merge_id=""
@@ -58,4 +68,4 @@ if [ "$merge" = 1 ]; then
     --cpus-per-task 1 --mem "$mem" --output "$out.shards/logs/merge-%j.log" "$here/merge.sbatch")"
   merge_id="${merge_id%%;*}"
 fi
-echo "array $array_id merge ${merge_id:-none}"
+echo "codebook ${codebook_id:-kept} array $array_id merge ${merge_id:-none}"

@@ -159,6 +159,7 @@ fn main() -> Result<()> {
                 shard: None,
                 progress: false,
                 stop: None,
+                codebook: None,
             },
         )
         .context(name)?;
