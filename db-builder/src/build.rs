@@ -322,6 +322,16 @@ pub(crate) struct ViewMaker<'a> {
     kept: Vec<(Pose, Rendered, LocalFeatures)>,
 }
 
+/// The renderer's settings for every view of a config's loaded map: its range, and the terrain's
+/// height range found once instead of per view.
+pub fn render_options(cfg: &AreaConfig, map: &MapData) -> RenderOptions {
+    RenderOptions {
+        max_range_m: cfg.render.max_range_m,
+        height_range: map.terrain.min_max(),
+        ..RenderOptions::default()
+    }
+}
+
 /// The pose grid of a config over its loaded map.
 pub fn pose_grid(cfg: &AreaConfig, map: &MapData, cam: &Camera) -> Result<PoseGrid, BuildError> {
     let g = &cfg.grid;
@@ -348,11 +358,7 @@ impl<'a> ViewMaker<'a> {
         Self {
             map,
             cam,
-            ropts: RenderOptions {
-                max_range_m: cfg.render.max_range_m,
-                height_range: map.terrain.min_max(),
-                ..RenderOptions::default()
-            },
+            ropts: render_options(cfg, map),
             backends,
             enc,
             steps: StepTimes::default(),
@@ -431,6 +437,34 @@ impl<'a> ViewMaker<'a> {
             }
         }
         Ok(dim)
+    }
+
+    /// Trains the area's VLAD codebook of `k` words on the fixed sample of `grid` (the same for
+    /// every shard, [`codebook_sample`]); the sample views for which `stored` holds are kept for
+    /// [`ViewMaker::records`]. `None` when `stopped` says so between chunks.
+    pub fn train_area_codebook(
+        &mut self,
+        grid: &[Pose],
+        k: usize,
+        progress: bool,
+        stopped: impl Fn() -> bool,
+        stored: impl Fn(&Pose) -> bool,
+    ) -> Result<Option<Codebook>, BuildError> {
+        let sample = codebook_sample(grid);
+        let mut pb = Progress::new(progress, sample.len() as u64, "codebook");
+        let (mut rows, mut dim) = (Vec::new(), 0);
+        for part in sample.chunks(CHUNK) {
+            if stopped() {
+                pb.finish();
+                return Ok(None);
+            }
+            dim = self
+                .descriptor_rows(part, &mut rows, &stored)?
+                .unwrap_or(dim);
+            pb.inc(part.len() as u64);
+        }
+        pb.finish();
+        train_codebook(&rows, dim, k).map(Some)
     }
 
     /// Complete database records of `poses`.
@@ -513,17 +547,9 @@ pub fn train_shared_codebook(
     let hash = build_hash(cfg, &fc, &cam, &map, &grid, &models);
     let (enc, _) = fc.local.encoding();
     let mut maker = ViewMaker::new(cfg, &map, &cam, backends, enc);
-    let sample = codebook_sample(&grid.poses);
-    let mut pb = Progress::new(progress, sample.len() as u64, "codebook");
-    let (mut rows, mut dim) = (Vec::new(), 0);
-    for part in sample.chunks(CHUNK) {
-        dim = maker
-            .descriptor_rows(part, &mut rows, |_| false)?
-            .unwrap_or(dim);
-        pb.inc(part.len() as u64);
-    }
-    pb.finish();
-    let cb = train_codebook(&rows, dim, fc.vlad_clusters)?;
+    let cb = maker
+        .train_area_codebook(&grid.poses, fc.vlad_clusters, progress, || false, |_| false)?
+        .ok_or_else(|| BuildError::State("codebook training stopped".into()))?;
     let mut bytes = format!("{SHARED_CODEBOOK_MAGIC} {hash} {} {}\n", cb.k, cb.dim).into_bytes();
     bytes.extend_from_slice(bytemuck::cast_slice(&cb.centroids));
     let tmp = out.with_extension("tmp");
@@ -804,30 +830,22 @@ pub fn build(cfg: &AreaConfig, opts: &BuildOptions) -> Result<BuildReport, Build
                 dim: c.len() / fc.vlad_clusters,
                 centroids: c,
             }
-        } else if let Some(shared) = &opts.codebook {
-            let cb = read_shared_codebook(shared, &hash, fc.vlad_clusters)?;
-            let tmp = cb_path.with_extension("tmp");
-            std::fs::write(&tmp, bytemuck::cast_slice(&cb.centroids))
-                .map_err(|e| geoloc_core::Error::io(&tmp, e))?;
-            std::fs::rename(&tmp, &cb_path).map_err(|e| geoloc_core::Error::io(&cb_path, e))?;
-            cb
         } else {
-            let sample = codebook_sample(&grid.poses);
-            let mut pb = Progress::new(opts.progress, sample.len() as u64, "codebook");
-            let mut rows = Vec::new();
-            let mut dim = 0;
-            for part in sample.chunks(CHUNK) {
-                if stopped() {
-                    return Err(interrupted(0));
+            let cb = match &opts.codebook {
+                Some(shared) => read_shared_codebook(shared, &hash, fc.vlad_clusters)?,
+                None => {
+                    let mine = &grid.poses[first..last];
+                    maker
+                        .train_area_codebook(
+                            &grid.poses,
+                            fc.vlad_clusters,
+                            opts.progress,
+                            stopped,
+                            |p| mine.contains(p),
+                        )?
+                        .ok_or_else(|| interrupted(0))?
                 }
-                let mine = &grid.poses[first..last];
-                dim = maker
-                    .descriptor_rows(part, &mut rows, |p| mine.contains(p))?
-                    .unwrap_or(dim);
-                pb.inc(part.len() as u64);
-            }
-            pb.finish();
-            let cb = train_codebook(&rows, dim, fc.vlad_clusters)?;
+            };
             let tmp = cb_path.with_extension("tmp");
             std::fs::write(&tmp, bytemuck::cast_slice(&cb.centroids))
                 .map_err(|e| geoloc_core::Error::io(&tmp, e))?;

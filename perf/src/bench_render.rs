@@ -8,8 +8,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use geoloc_core::render::{render, RenderOptions};
-use geoloc_db_builder::build::{load_map, pose_grid};
+use geoloc_core::render::render;
+use geoloc_db_builder::build::{load_map, pose_grid, render_options};
 use geoloc_db_builder::config::AreaConfig;
 
 #[derive(Parser)]
@@ -38,11 +38,7 @@ fn main() -> Result<()> {
     let poses: Vec<_> = (0..n)
         .filter_map(|i| grid.poses.get(i * grid.poses.len() / n).copied())
         .collect();
-    let ropts = RenderOptions {
-        max_range_m: cfg.render.max_range_m,
-        height_range: map.terrain.min_max(),
-        ..RenderOptions::default()
-    };
+    let ropts = render_options(&cfg, &map);
     let mut rounds = Vec::new();
     let mut hash = 0u64;
     for _ in 0..args.rounds.max(1) {

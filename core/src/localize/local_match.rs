@@ -9,6 +9,7 @@ use crate::features::{self};
 use crate::matcher::{matcher_file, matcher_for, MatchSide, Matcher};
 use crate::Error;
 
+use super::pnp::dist3;
 use super::{
     model_path, resolve_threads, CandidateResult, LocalizerConfig, Retrieved, ViewEvidence,
 };
@@ -24,9 +25,13 @@ pub enum CascadeExit {
     NoCandidates,
 }
 
+/// One candidate's match and, when it was solved, PnP's verdict on it.
+pub type Tried<T> = (T, Option<CandidateResult>);
+
 /// The matching cascade over one frame's retrieved candidates, in one process and in the
 /// pipeline's local-match alike. `run(view, k, solve)` matches the strongest `k` query keypoints
-/// with `view` and, when `solve` is true (or whenever it likes), returns PnP's verdict.
+/// with `view` and, when `solve` is true (or whenever it likes), returns PnP's verdict; the
+/// matches kept come back with their verdicts.
 ///
 /// 1. With a budget ([`LocalizerConfig::cascade_budget`]) the first candidate is matched at it and
 ///    solved; accepted and [`corroborated`] by the re-ranking's independent geometry, it is the
@@ -38,8 +43,8 @@ pub fn match_cascade<T, E>(
     cfg: &LocalizerConfig,
     retrieved: &Retrieved,
     query_n: usize,
-    mut run: impl FnMut(usize, usize, bool) -> Result<(T, Option<CandidateResult>), E>,
-) -> Result<(Vec<T>, CascadeExit), E> {
+    mut run: impl FnMut(usize, usize, bool) -> Result<Tried<T>, E>,
+) -> Result<(Vec<Tried<T>>, CascadeExit), E> {
     let views: Vec<usize> = retrieved.candidates.iter().map(|c| c.0).collect();
     let Some(&first) = views.first() else {
         return Ok((Vec::new(), CascadeExit::NoCandidates));
@@ -47,15 +52,17 @@ pub fn match_cascade<T, E>(
     let mut out = Vec::with_capacity(views.len());
     let mut rest = &views[..];
     if let Some(k) = cfg.cascade_budget(query_n) {
-        let (t, r) = run(first, k, true)?;
-        if r.as_ref()
+        let tried = run(first, k, true)?;
+        if tried
+            .1
+            .as_ref()
             .is_some_and(|r| corroborated(cfg, r, &retrieved.evidence))
         {
-            return Ok((vec![t], CascadeExit::Corroborated));
+            return Ok((vec![tried], CascadeExit::Corroborated));
         }
         if k >= query_n {
-            let done = r.as_ref().is_some_and(|r| cfg.ends_matching(r));
-            out.push(t);
+            let done = tried.1.as_ref().is_some_and(|r| cfg.ends_matching(r));
+            out.push(tried);
             if done {
                 return Ok((out, CascadeExit::Full));
             }
@@ -63,9 +70,9 @@ pub fn match_cascade<T, E>(
         }
     }
     for &view in rest {
-        let (t, r) = run(view, query_n, cfg.early_accept_inliers.is_some())?;
-        let done = r.as_ref().is_some_and(|r| cfg.ends_matching(r));
-        out.push(t);
+        let tried = run(view, query_n, cfg.early_accept_inliers.is_some())?;
+        let done = tried.1.as_ref().is_some_and(|r| cfg.ends_matching(r));
+        out.push(tried);
         if done {
             break;
         }
@@ -86,13 +93,7 @@ pub fn corroborated(cfg: &LocalizerConfig, r: &CandidateResult, evidence: &[View
     let Some(p) = r.pose.filter(|_| r.reject.is_none()) else {
         return false;
     };
-    let near = |e: &ViewEvidence| {
-        let d = (0..3)
-            .map(|k| (e.centre[k] - p.position[k]).powi(2))
-            .sum::<f64>()
-            .sqrt();
-        d <= cfg.accept.ambiguity_m
-    };
+    let near = |e: &ViewEvidence| dist3(e.centre, p.position) <= cfg.accept.ambiguity_m;
     let counted = |e: &&ViewEvidence| e.inliers >= cfg.min_inliers;
     let Some(support) = evidence
         .iter()
@@ -323,6 +324,7 @@ mod tests {
                 Ok::<_, Error>((view, Some(accepted(view, [100.0, 50.0, 70.0]))))
             })
             .expect("cascade");
+            let got: Vec<usize> = got.into_iter().map(|(view, _)| view).collect();
             (got, exit, calls)
         };
         let good = retrieved(vec![ev(9, 40, [101.0, 50.0, 70.0])]);

@@ -425,11 +425,12 @@ impl Localizer {
         attitude: Option<&AttitudePrior>,
     ) -> Result<(Vec<CandidateResult>, CascadeExit), Error> {
         let (db, cfg, matcher) = (&self.db, &self.cfg, &mut self.matcher);
-        match_cascade(cfg, retrieved, f.keypoints.len(), |view, k, _| {
+        let (tried, exit) = match_cascade(cfg, retrieved, f.keypoints.len(), |view, k, _| {
             let c = matcher.match_view(db, &f.keypoints[..k], &f.descriptors.head(k), view)?;
-            let r = solve_candidate(db, cfg, &c, attitude)?;
-            Ok((r.clone(), Some(r)))
-        })
+            Ok::<_, Error>(((), Some(solve_candidate(db, cfg, &c, attitude)?)))
+        })?;
+        // Every candidate is solved here: each match has its verdict.
+        Ok((tried.into_iter().filter_map(|(_, r)| r).collect(), exit))
     }
 
     /// Picks the accepted candidate with the most inliers.

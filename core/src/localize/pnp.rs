@@ -326,7 +326,8 @@ pub fn candidate_spread(results: &[CandidateResult], best: usize) -> Matrix3<f64
     }
 }
 
-fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
+/// Distance between two ENU points (m).
+pub(super) fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 

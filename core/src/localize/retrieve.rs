@@ -1,7 +1,7 @@
 //! Stage "retrieve": global retrieval over the database (exact scan or the compact index), the
 //! geometric re-ranking of its list, and the views near a prior fix.
 
-use nalgebra::{Vector3, Vector6};
+use nalgebra::Vector3;
 use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Point3f, Vector, CV_64F};
 use opencv::prelude::*;
@@ -12,7 +12,7 @@ use crate::db::Database;
 use crate::features::{self};
 use crate::Error;
 
-use super::uncertainty::{centre_of, rot_from_rvec};
+use super::uncertainty::rot_from_rvec;
 use super::{k_mat, LocalizerConfig};
 
 /// The re-ranking's geometric check of one view, independent of the learned matcher: the RANSAC
@@ -227,7 +227,6 @@ fn ransac_inliers(
     if r.len() != 3 || t.len() != 3 {
         return Ok((inl.rows().max(0) as usize, None));
     }
-    let pose = Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2]);
     // A pose is a camera that has its inliers in front of it: RANSAC's minimal solver also
     // returns mirrored solutions whose points lie behind the camera and still reproject. Such a
     // solve says nothing about where the camera is.
@@ -236,9 +235,8 @@ fn ransac_inliers(
     let in_front = idx
         .iter()
         .all(|&k| (rot * Vector3::new(p3[k][0], p3[k][1], p3[k][2]) + tv3).z > 0.0);
-    let centre = Some(centre_of(&pose))
-        .filter(|c| in_front && c.iter().all(|v| v.is_finite()))
-        .map(|c| [c.x, c.y, c.z]);
+    let c = -(rot.transpose() * tv3);
+    let centre = (in_front && c.iter().all(|v| v.is_finite())).then_some([c.x, c.y, c.z]);
     Ok((inl.rows().max(0) as usize, centre))
 }
 

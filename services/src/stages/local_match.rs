@@ -140,7 +140,7 @@ impl Transform for LocalMatch {
             } else {
                 None
             };
-            Ok::<_, StageError>(((c, r.clone()), r))
+            Ok::<_, StageError>((c, r))
         })?;
         // The verdict that decided the frame goes along: pnp need not solve it again.
         if let (CascadeExit::Corroborated, Some((_, Some(r)))) = (exit, found.first()) {
