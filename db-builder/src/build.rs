@@ -552,6 +552,9 @@ pub fn train_shared_codebook(
         .ok_or_else(|| BuildError::State("codebook training stopped".into()))?;
     let mut bytes = format!("{SHARED_CODEBOOK_MAGIC} {hash} {} {}\n", cb.k, cb.dim).into_bytes();
     bytes.extend_from_slice(bytemuck::cast_slice(&cb.centroids));
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| geoloc_core::Error::io(dir, e))?;
+    }
     let tmp = out.with_extension("tmp");
     std::fs::write(&tmp, &bytes).map_err(|e| geoloc_core::Error::io(&tmp, e))?;
     std::fs::rename(&tmp, out).map_err(|e| geoloc_core::Error::io(out, e))?;

@@ -1,7 +1,9 @@
 # One database build as a Kubernetes Indexed Job: one pod per shard (JOB_COMPLETION_INDEX is the shard
 # index, `geoloc build-db --shard auto`), all writing their own part-<index>.db onto one ReadWriteMany
-# volume. Then apply merge-job.yaml. Validated by deploy/k8s/validate.py (field names against the
-# Kubernetes API models, and the rules below); not yet run on a live cluster.
+# volume. Apply codebook-job.yaml first and this once it is complete (every pod reads its codebook with
+# --codebook; without the file a pod fails with exit 2), then merge-job.yaml. Validated by
+# deploy/k8s/validate.py (field names against the Kubernetes API models, and the rules below) and run on
+# one machine by deploy/k8s/run_local.py; not yet run on a live cluster.
 #
 # Set the shard count in three places that validate.py checks agree: completions, parallelism (at most
 # completions) and GEOLOC_SHARD_COUNT. `geoloc build-db --config area.toml --plan --cpus-per-task 4`
@@ -52,6 +54,8 @@ spec:
             - --shard
             - auto
             - --resume
+            - --codebook
+            - /data/area.db.shards/codebook.bin
           env:
             - name: GEOLOC_SHARD_COUNT
               value: "16"

@@ -1,7 +1,8 @@
 # Joins the shards of build-job.yaml into one database and verifies its checksums. Apply once the build
 # Job is complete:  kubectl wait --for=condition=complete --timeout=24h job/geoloc-build && \
 #                   kubectl apply -f deploy/k8s/merge-job.yaml
-# Validated by deploy/k8s/validate.py; not yet run on a live cluster.
+# Validated by deploy/k8s/validate.py and run on one machine by deploy/k8s/run_local.py; not yet run on
+# a live cluster.
 apiVersion: batch/v1
 kind: Job
 metadata:

@@ -3,11 +3,14 @@
 
 Every field name is checked against the Kubernetes API models of the official Python client (pinned by
 scripts/setup.sh; it knows batch/v1 up to backoffLimitPerIndex), so a typo or a misplaced field fails;
-then the rules the build depends on: an Indexed Job whose completions, parallelism and GEOLOC_SHARD_COUNT
-agree, `--shard auto` with `{index}` in --out, a retry limit per index, exit 2 failing the index, resource
-requests, restartPolicy Never, and a merge Job on the same volume with the same count.
+then the rules the build depends on: a codebook Job (`build-db --codebook-only`) on the build's config
+and volume whose output every shard reads with --codebook, exit 2 failing it; an Indexed Job whose
+completions, parallelism and GEOLOC_SHARD_COUNT agree, `--shard auto` with `{index}` in --out, a retry
+limit per index, exit 2 failing the index, resource requests, restartPolicy Never; and a merge Job on the
+same volume with the same count.
 
-Usage: .venv/bin/python deploy/k8s/validate.py [build-job.yaml merge-job.yaml]   (exit 1 on any problem)
+Usage: .venv/bin/python deploy/k8s/validate.py [codebook-job.yaml build-job.yaml merge-job.yaml]
+(exit 1 on any problem)
 """
 import re
 import sys
@@ -64,10 +67,62 @@ def volume_claims(spec):
     return {v["name"]: v.get("persistentVolumeClaim", {}).get("claimName") for v in spec.get("volumes", [])}
 
 
-def check(build_path, merge_path):
+def command_of(container):
+    return container.get("command", []) + container.get("args", [])
+
+
+def arg_of(cmd, flag):
+    """The value after `flag` in a command line, or None."""
+    return cmd[cmd.index(flag) + 1] if flag in cmd and cmd.index(flag) + 1 < len(cmd) else None
+
+
+def config_maps(spec):
+    return {v.get("configMap", {}).get("name") for v in spec.get("volumes", [])} - {None}
+
+
+def fails_on_exit_2(spec, actions):
+    rules = spec.get("podFailurePolicy", {}).get("rules", [])
+    return any(r.get("action") in actions and 2 in r.get("onExitCodes", {}).get("values", [])
+               and r["onExitCodes"].get("operator") == "In" for r in rules)
+
+
+def check_codebook(cb_path, cb, build_pod, build_cmd, problems):
+    """The codebook Job against the build Job that reads its output."""
+    where = Path(cb_path).name
+    spec = cb["spec"]
+    pod = spec["template"]["spec"]
+    if pod.get("restartPolicy") != "Never":
+        problems.append(f"{where}: restartPolicy must be Never (podFailurePolicy needs it)")
+    if not fails_on_exit_2(spec, ("FailJob",)):
+        problems.append(f"{where}: exit code 2 (bad input) must fail the Job, not be retried")
+    cs = pod.get("containers", [])
+    if len(cs) != 1:
+        problems.append(f"{where}: one container expected")
+        return
+    cmd = command_of(cs[0])
+    if cmd[:2] != ["geoloc", "build-db"] or "--codebook-only" not in cmd:
+        problems.append(f"{where}: the container must run `geoloc build-db --codebook-only`")
+    out = arg_of(cmd, "--out")
+    if arg_of(build_cmd, "--codebook") != out:
+        problems.append(f"{where}: the build's --codebook ({arg_of(build_cmd, '--codebook')}) must be "
+                        f"this Job's --out ({out})")
+    if arg_of(cmd, "--config") != arg_of(build_cmd, "--config"):
+        problems.append(f"{where}: --config must be the build's ({arg_of(build_cmd, '--config')}): a "
+                        "codebook of another config is refused by the shards")
+    claims = set(volume_claims(pod).values()) - {None}
+    build_claims = set(volume_claims(build_pod).values()) - {None}
+    if claims != build_claims or config_maps(pod) != config_maps(build_pod):
+        problems.append(f"{where}: must mount the build's volume and config map "
+                        f"({sorted(build_claims)}, {sorted(config_maps(build_pod))})")
+    req = cs[0].get("resources", {}).get("requests", {})
+    if "cpu" not in req or "memory" not in req:
+        problems.append(f"{where}: resources.requests needs cpu and memory")
+
+
+def check(codebook_path, build_path, merge_path):
     problems = []
     docs = {}
-    for p in (build_path, merge_path):
+    for p in (codebook_path, build_path, merge_path):
         try:
             d = yaml.safe_load(Path(p).read_text())
         except (OSError, yaml.YAMLError) as e:
@@ -93,20 +148,18 @@ def check(build_path, merge_path):
     pod = b["template"]["spec"]
     if pod.get("restartPolicy") != "Never":
         problems.append(f"{where}: restartPolicy must be Never (podFailurePolicy needs it)")
-    rules = b.get("podFailurePolicy", {}).get("rules", [])
-    if not any(r.get("action") in ("FailIndex", "FailJob") and 2 in r.get("onExitCodes", {}).get("values", [])
-               and r["onExitCodes"].get("operator") == "In" for r in rules):
+    if not fails_on_exit_2(b, ("FailIndex", "FailJob")):
         problems.append(f"{where}: exit code 2 (bad input) must fail the index, not be retried")
     cs = pod.get("containers", [])
     if len(cs) != 1:
         problems.append(f"{where}: one container expected")
         return problems
     c = cs[0]
-    cmd = c.get("command", []) + c.get("args", [])
+    cmd = command_of(c)
     if cmd[:2] != ["geoloc", "build-db"]:
         problems.append(f"{where}: the container must run `geoloc build-db`")
     def arg(flag):
-        return cmd[cmd.index(flag) + 1] if flag in cmd and cmd.index(flag) + 1 < len(cmd) else None
+        return arg_of(cmd, flag)
     if arg("--shard") != "auto":
         problems.append(f"{where}: --shard auto (the index from JOB_COMPLETION_INDEX)")
     if "{index}" not in (arg("--out") or ""):
@@ -122,7 +175,7 @@ def check(build_path, merge_path):
     mwhere = Path(merge_path).name
     if env_of(mc).get("GEOLOC_SHARD_COUNT") != str(n):
         problems.append(f"{mwhere}: GEOLOC_SHARD_COUNT must equal the build's completions ({n})")
-    if "merge-db" not in " ".join(mc.get("command", []) + mc.get("args", [])):
+    if "merge-db" not in " ".join(command_of(mc)):
         problems.append(f"{mwhere}: the merge Job must run geoloc merge-db")
     claims_b, claims_m = set(volume_claims(pod).values()) - {None}, set(volume_claims(m["template"]["spec"]).values()) - {None}
     if not claims_b or claims_b != claims_m:
@@ -130,20 +183,21 @@ def check(build_path, merge_path):
     out_dir = str(Path(arg("--out") or "").parent)
     if out_dir not in " ".join(mc.get("command", [])):
         problems.append(f"{mwhere}: must read the shards from {out_dir}")
+    check_codebook(codebook_path, docs[codebook_path], pod, cmd, problems)
     return problems
 
 
 def main():
     here = Path(__file__).resolve().parent
-    args = sys.argv[1:] or [str(here / "build-job.yaml"), str(here / "merge-job.yaml")]
-    if len(args) != 2:
+    args = sys.argv[1:] or [str(here / n) for n in ("codebook-job.yaml", "build-job.yaml", "merge-job.yaml")]
+    if len(args) != 3:
         print(__doc__, file=sys.stderr)
         return 2
     problems = check(*args)
     for p in problems:
         print(f"validate.py: {p}", file=sys.stderr)
     if not problems:
-        print(f"validate.py: {args[0]} and {args[1]} are valid")
+        print(f"validate.py: {', '.join(args)} are valid")
     return 1 if problems else 0
 
 
