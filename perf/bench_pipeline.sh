@@ -3,7 +3,7 @@
 #! bench_pipeline.sh DB QUERYSET [MODELS_DIR] [THREADS]
 #! Environment: EP=cpu|cuda|tensorrt (execution provider of the network stages and of the single
 #! process), REPLICAS=N (processes of local-match; the one knob integrators turn first),
-#! ENCODE_REPLICAS=N, TRT_FP16=1 (TensorRT's fp16 kernels in the pipeline; GEOLOC_TRT_FP16=true for the
+#! ENCODE_REPLICAS=N, MAX_IN_FLIGHT=N (fast mode; default 4), TRT_FP16=1 (TensorRT's fp16 kernels in the pipeline; GEOLOC_TRT_FP16=true for the
 #! single process), MODE=fast|realtime (realtime: capture at RATE_HZ, default 2), GEOLOC=path,
 #! QUERY_KEYPOINTS=N (keypoints per frame, both runs; default the database's), VIEW_KEYPOINTS=N
 #! (stored keypoints per view given to the matcher, both runs; default all), EARLY_ACCEPT=N (early
@@ -34,7 +34,7 @@ out = "$work/pipe"
 instance = "bench$$"
 mode = "$mode"
 $( [ "$mode" = realtime ] && echo "rate_hz = ${RATE_HZ:-2}" )
-max_in_flight = 4
+max_in_flight = ${MAX_IN_FLIGHT:-4}
 $( [ -n "${QUERY_KEYPOINTS:-}" ] && echo "query_keypoints = $QUERY_KEYPOINTS" )
 $( [ -n "${VIEW_KEYPOINTS:-}" ] && echo "view_keypoints = $VIEW_KEYPOINTS" )
 $( [ -n "${EARLY_ACCEPT:-}" ] && echo "early_accept = $EARLY_ACCEPT" )

@@ -35,7 +35,8 @@ pub type Tried<T> = (T, Option<CandidateResult>);
 ///
 /// 1. With a budget ([`LocalizerConfig::cascade_budget`]) the first candidate is matched at it and
 ///    solved; accepted and [`corroborated`] by the re-ranking's independent geometry, it is the
-///    frame's only candidate.
+///    frame's only candidate. When the evidence rules that out for any fix
+///    ([`can_be_corroborated`]), this match is skipped: it could not have ended the frame.
 /// 2. Otherwise every candidate is matched with every query keypoint, the conservative path
 ///    (`early_accept` may still stop it at a candidate with that many inliers): the first match is
 ///    reused only when the budget already was every keypoint.
@@ -51,7 +52,10 @@ pub fn match_cascade<T, E>(
     };
     let mut out = Vec::with_capacity(views.len());
     let mut rest = &views[..];
-    if let Some(k) = cfg.cascade_budget(query_n) {
+    let budget = cfg
+        .cascade_budget(query_n)
+        .filter(|_| can_be_corroborated(cfg, first, &retrieved.evidence));
+    if let Some(k) = budget {
         let tried = run(first, k, true)?;
         if tried
             .1
@@ -115,6 +119,38 @@ pub fn corroborated(cfg: &LocalizerConfig, r: &CandidateResult, evidence: &[View
         .iter()
         .filter(counted)
         .any(|e| !near(e) && e.inliers as f64 >= cfg.accept.ambiguity_ratio * lead)
+}
+
+/// Whether [`corroborated`] can hold for `first` at all, wherever its fix lies: asked before the
+/// first match, so that a frame the evidence already sends down the conservative path does not pay
+/// for it. A necessary condition only (false means corroborated is false for every fix; true
+/// decides nothing). With `ambiguity_ratio` <= 1, the counted solve with the most inliers (M)
+/// contradicts any fix farther than `ambiguity_m` (a) from it, since the agreeing evidence never
+/// has more than M; so a fix that can be corroborated lies within a of it, another view's counted
+/// solve must lie within 2a of it (the support), and none with ratio x M inliers may lie farther
+/// than 2a from it (it would be farther than a from the fix). Distances get 1 um of slack, so that
+/// rounding never turns a frame the full rule would corroborate into a conservative one.
+pub fn can_be_corroborated(cfg: &LocalizerConfig, first: usize, evidence: &[ViewEvidence]) -> bool {
+    let counted: Vec<&ViewEvidence> = evidence
+        .iter()
+        .filter(|e| e.inliers >= cfg.min_inliers)
+        .collect();
+    if !counted.iter().any(|e| e.view != first) {
+        return false;
+    }
+    let ratio = cfg.accept.ambiguity_ratio;
+    if ratio.is_nan() || ratio > 1.0 {
+        return true;
+    }
+    let Some(top) = counted.iter().max_by_key(|e| e.inliers) else {
+        return false;
+    };
+    let reach = 2.0 * cfg.accept.ambiguity_m + 1e-6;
+    let within = |e: &&&ViewEvidence| dist3(e.centre, top.centre) <= reach;
+    counted.iter().filter(within).any(|e| e.view != first)
+        && !counted.iter().any(|e| {
+            dist3(e.centre, top.centre) > reach && e.inliers as f64 >= ratio * top.inliers as f64
+        })
 }
 
 /// 2D query keypoints matched to the stored 3D points of one database view: owned (from the
@@ -309,6 +345,51 @@ mod tests {
     }
 
     #[test]
+    fn a_frame_is_never_sent_down_the_conservative_path_that_the_full_rule_would_corroborate() {
+        // Random evidence (clustered, so that agreements and contradictions both occur) and
+        // random fixes: wherever `corroborated` holds, the check made before the match must too;
+        // and it must rule out some frames, or it saves nothing.
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut corroborated_n, mut ruled_out) = (0, 0);
+        for ratio in [0.5, 0.8, 1.0] {
+            let mut cfg = LocalizerConfig::default();
+            cfg.accept.ambiguity_ratio = ratio;
+            for _ in 0..4000 {
+                let spread = [3.0, 12.0, 40.0][(next() * 3.0) as usize % 3];
+                let evidence: Vec<ViewEvidence> = (0..1 + (next() * 6.0) as usize)
+                    .map(|_| {
+                        ev(
+                            (next() * 4.0) as usize,
+                            (next() * 60.0) as usize,
+                            [next() * spread, next() * spread, 70.0],
+                        )
+                    })
+                    .collect();
+                let first = (next() * 4.0) as usize;
+                let possible = can_be_corroborated(&cfg, first, &evidence);
+                ruled_out += usize::from(!possible);
+                for _ in 0..8 {
+                    let r = accepted(first, [next() * spread, next() * spread, 70.0]);
+                    if corroborated(&cfg, &r, &evidence) {
+                        corroborated_n += 1;
+                        assert!(possible, "{evidence:?} {:?}", r.pose);
+                    }
+                }
+            }
+        }
+        assert!(
+            corroborated_n > 100 && ruled_out > 100,
+            "{corroborated_n} {ruled_out}"
+        );
+    }
+
+    #[test]
     fn the_cascade_skips_the_other_candidates_only_when_corroborated() {
         let cfg = LocalizerConfig::default();
         let retrieved = |evidence| Retrieved {
@@ -356,6 +437,28 @@ mod tests {
                 vec![(7, 512), (9, 512), (11, 512)]
             )
         );
+        // Evidence that rules out corroboration for any fix (only the first view's own solve
+        // counts; two strong solves 60 m apart): the first match at half is not even made.
+        for evidence in [
+            vec![
+                ev(7, 40, [101.0, 50.0, 70.0]),
+                ev(9, 10, [101.0, 50.0, 70.0]),
+            ],
+            vec![
+                ev(9, 40, [101.0, 50.0, 70.0]),
+                ev(11, 38, [161.0, 50.0, 70.0]),
+            ],
+        ] {
+            assert!(!can_be_corroborated(&cfg, 7, &evidence));
+            assert_eq!(
+                trace(&cfg, &retrieved(evidence), 512),
+                (
+                    vec![7, 9, 11],
+                    CascadeExit::Full,
+                    vec![(7, 512), (9, 512), (11, 512)]
+                )
+            );
+        }
         // Few keypoints: the first match already saw them all and is reused.
         assert_eq!(
             trace(&cfg, &none, 40),

@@ -275,25 +275,64 @@ fn mutual_nn(
     let nb: Vec<f32> = mb.rows().into_iter().map(|r| r.dot(&r)).collect();
     let r2 = ratio * ratio;
     // Walk `dots` row by row (view descriptor j), keeping each query row's best two and each view
-    // descriptor's best query row.
-    let (mut b1, mut b2, mut bj) = (vec![f32::MAX; m], vec![f32::MAX; m], vec![0usize; m]);
+    // descriptor's best query row: branch-free in lanes of 8 (so it vectorises), the row padded
+    // with f32::MAX, which never wins; the same values and ties (first index wins) as a scan with
+    // `<`. Indices are u32 to keep the selects one lane wide (n is a few thousand at most).
+    const L: usize = 8;
+    let m8 = m.div_ceil(L) * L;
+    let (mut b1, mut b2, mut bj) = (vec![f32::MAX; m8], vec![f32::MAX; m8], vec![0u32; m8]);
     let mut best_b = vec![(f32::MAX, 0usize); n];
+    let mut row = vec![f32::MAX; m8];
     for (j, col) in dots.rows().into_iter().enumerate() {
-        for (i, &dot) in col.iter().enumerate() {
-            let x = na[i] + nb[j] - 2.0 * dot;
-            if x < b1[i] {
-                b2[i] = b1[i];
-                b1[i] = x;
-                bj[i] = j;
-            } else if x < b2[i] {
-                b2[i] = x;
+        let strided: Vec<f32>;
+        let col = match col.as_slice() {
+            Some(c) => c,
+            None => {
+                strided = col.to_vec();
+                &strided
             }
-            if x < best_b[j].0 {
-                best_b[j] = (x, i);
+        };
+        let (nbj, ju) = (nb[j], j as u32);
+        for ((x, &dot), &a) in row.iter_mut().zip(col).zip(&na) {
+            *x = a + nbj - 2.0 * dot;
+        }
+        // Per lane: the row's smallest value and its first index.
+        let (mut lmin, mut larg) = ([f32::MAX; L], [0u32; L]);
+        let lanes = row
+            .chunks_exact(L)
+            .zip(b1.chunks_exact_mut(L))
+            .zip(b2.chunks_exact_mut(L).zip(bj.chunks_exact_mut(L)));
+        for (c, ((xs, b1s), (b2s, bjs))) in lanes.enumerate() {
+            let base = (c * L) as u32;
+            for l in 0..L {
+                let x = xs[l];
+                let better = x < b1s[l];
+                b2s[l] = if better {
+                    b1s[l]
+                } else if x < b2s[l] {
+                    x
+                } else {
+                    b2s[l]
+                };
+                b1s[l] = if better { x } else { b1s[l] };
+                bjs[l] = if better { ju } else { bjs[l] };
+                let low = x < lmin[l];
+                lmin[l] = if low { x } else { lmin[l] };
+                larg[l] = if low { base + l as u32 } else { larg[l] };
+            }
+        }
+        let min = lmin
+            .iter()
+            .fold(f32::MAX, |acc, &x| if x < acc { x } else { acc });
+        if min < f32::MAX {
+            // The first index holding the minimum: the smallest first index of the lanes that hold it.
+            let first = (0..L).filter(|&l| lmin[l] == min).map(|l| larg[l]).min();
+            if let Some(i) = first {
+                best_b[j] = (min, i as usize);
             }
         }
     }
-    let fwd: Vec<(usize, f32, f32)> = (0..m).map(|i| (bj[i], b1[i], b2[i])).collect();
+    let fwd: Vec<(usize, f32, f32)> = (0..m).map(|i| (bj[i] as usize, b1[i], b2[i])).collect();
     Ok(fwd
         .iter()
         .enumerate()
@@ -441,5 +480,27 @@ mod tests {
             "the noisy copies match back: {} pairs",
             fast.len()
         );
+        // Query counts that are not a multiple of the walk's 8 lanes, and a query row repeated
+        // (a tie: the first index wins, as in a plain scan).
+        let features::Descriptors::Float { data: a, .. } = &da else {
+            unreachable!("float descriptors")
+        };
+        for rows in [117usize, 61, 3] {
+            let mut q: Vec<f32> = a[..rows * dim].to_vec();
+            q.extend_from_slice(&a[..dim]);
+            let dq = features::Descriptors::Float {
+                dim,
+                data: q.into(),
+            };
+            let fast = mutual_nn(&dq, &db, 0.9).expect("fast");
+            let reference = crate::matcher::NearestNeighbourMatcher { ratio: 0.9 }
+                .match_descriptors(&dq, &db)
+                .expect("reference");
+            assert_eq!(fast, reference, "{rows} query rows");
+            assert!(
+                fast.iter().all(|&(i, _)| i != rows),
+                "the repeat of row 0 never wins"
+            );
+        }
     }
 }
