@@ -13,23 +13,29 @@ fn manifests(dir: &Path) -> [PathBuf; 3] {
     ["codebook-job.yaml", "build-job.yaml", "merge-job.yaml"].map(|n| dir.join(n))
 }
 
-fn validate(files: &[PathBuf; 3]) -> (bool, String) {
+/// Runs a deploy/k8s script with the project's .venv Python; returns (exit status, output).
+fn k8s_script(script: &str, args: &[std::ffi::OsString]) -> (bool, String) {
     let py = repo_root().join(".venv/bin/python");
     assert!(
         py.exists(),
         "run scripts/setup.sh first (.venv with the kubernetes client)"
     );
     let o = Command::new(py)
-        .arg(repo_root().join("deploy/k8s/validate.py"))
-        .args(files)
+        .arg(repo_root().join("deploy/k8s").join(script))
+        .args(args)
         .output()
-        .expect("run validate.py");
+        .unwrap_or_else(|e| panic!("run {script}: {e}"));
     let text = format!(
         "{}{}",
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     );
     (o.status.success(), text)
+}
+
+fn validate(files: &[PathBuf; 3]) -> (bool, String) {
+    let args: Vec<_> = files.iter().map(|f| f.as_os_str().to_owned()).collect();
+    k8s_script("validate.py", &args)
 }
 
 #[test]
@@ -96,22 +102,13 @@ fn the_three_jobs_are_valid_and_broken_copies_are_caught() {
 /// Runs deploy/k8s/run_local.py on `files` with the volumes in `root` (data/, config/); returns
 /// (exit status, output).
 fn run_local(files: &[PathBuf], root: &Path) -> (bool, String) {
-    let o = Command::new(repo_root().join(".venv/bin/python"))
-        .arg(repo_root().join("deploy/k8s/run_local.py"))
-        .arg("--geoloc")
-        .arg(geoloc_bin())
-        .arg(format!("--volume=data={}", root.join("data").display()))
-        .arg(format!("--volume=config={}", root.join("config").display()))
-        .arg(format!("--logs={}", root.join("logs").display()))
-        .args(files)
-        .output()
-        .expect("run run_local.py");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    (o.status.success(), text)
+    let mut args: Vec<std::ffi::OsString> = vec!["--geoloc".into(), geoloc_bin().into()];
+    for (flag, dir) in [("--volume=data=", "data"), ("--volume=config=", "config")] {
+        args.push(format!("{flag}{}", root.join(dir).display()).into());
+    }
+    args.push(format!("--logs={}", root.join("logs").display()).into());
+    args.extend(files.iter().map(|f| f.as_os_str().to_owned()));
+    k8s_script("run_local.py", &args)
 }
 
 #[test]
