@@ -7,7 +7,7 @@ mounts is a folder here (--volume NAME=DIR, NAME as in the pod's `volumes`); its
 that folder in the command and the env values. The container's env is added to this one's, and `geoloc`
 is the binary given with --geoloc (first on PATH). Each pod's output goes to LOGS/<job>-<index>.log (the
 `kubectl logs` of a cluster). A pod that exits non-zero stops the run with its exit code, as a failed
-index stops the Job before the merge.
+index stops the Job before the merge. A manifest it cannot read, or a volume without a folder, exits 2.
 
 Usage: deploy/k8s/run_local.py --geoloc BIN --volume data=DIR --volume config=DIR [--logs DIR]
          [codebook-job.yaml build-job.yaml merge-job.yaml]
@@ -20,6 +20,12 @@ import sys
 from pathlib import Path
 
 import yaml
+
+
+def fail(msg):
+    """Bad input: the message on stderr, exit 2."""
+    print(f"run_local.py: {msg}", file=sys.stderr)
+    sys.exit(2)
 
 
 def remap(text, mounts):
@@ -40,15 +46,18 @@ def pods(job):
 
 
 def run_job(path, geoloc, volumes, logs):
-    job = yaml.safe_load(Path(path).read_text())
-    pod = job["spec"]["template"]["spec"]
+    try:
+        job = yaml.safe_load(Path(path).read_text())
+        pod = job["spec"]["template"]["spec"]
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+        fail(f"{path}: not a readable Job manifest ({type(e).__name__}: {e})")
     containers = pod.get("containers", [])
     if len(containers) != 1:
-        raise SystemExit(f"run_local.py: {path}: one container expected")
+        fail(f"{path}: one container expected")
     c = containers[0]
     missing = [v["name"] for v in pod.get("volumes", []) if v["name"] not in volumes]
     if missing:
-        raise SystemExit(f"run_local.py: {path}: give a folder for volume(s) {missing} with --volume NAME=DIR")
+        fail(f"{path}: give a folder for volume(s) {missing} with --volume NAME=DIR")
     mounts = sorted(((m["mountPath"].rstrip("/"), volumes[m["name"]]) for m in c.get("volumeMounts", [])),
                     key=lambda m: -len(m[0]))
     cmd = [remap(a, mounts) for a in c.get("command", []) + c.get("args", [])]
