@@ -152,14 +152,7 @@ fn the_jobs_run_in_order_give_the_bytes_of_one_build_with_one_codebook() {
     }
     // One build of the same config, by the same binary, gives the same database.
     let whole = tmp.path().join("whole.db");
-    let o = geoloc(&[
-        "build-db",
-        "--config",
-        config.to_str().expect("utf8"),
-        "--out",
-        whole.to_str().expect("utf8"),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    run_ok(&["build-db", "--config", s(&config), "--out", s(&whole)]);
     let (w, m) = (
         Database::open(&whole).expect("whole"),
         Database::open(&tmp.path().join("data/area.db")).expect("merged"),

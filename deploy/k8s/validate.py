@@ -86,20 +86,32 @@ def fails_on_exit_2(spec, actions):
                and r["onExitCodes"].get("operator") == "In" for r in rules)
 
 
-def check_codebook(cb_path, cb, build_pod, build_cmd, problems):
-    """The codebook Job against the build Job that reads its output."""
-    where = Path(cb_path).name
-    spec = cb["spec"]
+def check_job(where, spec, fail_actions, what, problems):
+    """What every build Job needs: restartPolicy Never, exit 2 failing `what` (through one of
+    `fail_actions`), one container, and resource requests; returns that container or None."""
     pod = spec["template"]["spec"]
     if pod.get("restartPolicy") != "Never":
         problems.append(f"{where}: restartPolicy must be Never (podFailurePolicy needs it)")
-    if not fails_on_exit_2(spec, ("FailJob",)):
-        problems.append(f"{where}: exit code 2 (bad input) must fail the Job, not be retried")
+    if not fails_on_exit_2(spec, fail_actions):
+        problems.append(f"{where}: exit code 2 (bad input) must fail the {what}, not be retried")
     cs = pod.get("containers", [])
     if len(cs) != 1:
         problems.append(f"{where}: one container expected")
+        return None
+    req = cs[0].get("resources", {}).get("requests", {})
+    if "cpu" not in req or "memory" not in req:
+        problems.append(f"{where}: resources.requests needs cpu and memory (build-db --plan gives them)")
+    return cs[0]
+
+
+def check_codebook(cb_path, cb, build_pod, build_cmd, problems):
+    """The codebook Job against the build Job that reads its output."""
+    where = Path(cb_path).name
+    pod = cb["spec"]["template"]["spec"]
+    c = check_job(where, cb["spec"], ("FailJob",), "Job", problems)
+    if c is None:
         return
-    cmd = command_of(cs[0])
+    cmd = command_of(c)
     if cmd[:2] != ["geoloc", "build-db"] or "--codebook-only" not in cmd:
         problems.append(f"{where}: the container must run `geoloc build-db --codebook-only`")
     out = arg_of(cmd, "--out")
@@ -114,9 +126,6 @@ def check_codebook(cb_path, cb, build_pod, build_cmd, problems):
     if claims != build_claims or config_maps(pod) != config_maps(build_pod):
         problems.append(f"{where}: must mount the build's volume and config map "
                         f"({sorted(build_claims)}, {sorted(config_maps(build_pod))})")
-    req = cs[0].get("resources", {}).get("requests", {})
-    if "cpu" not in req or "memory" not in req:
-        problems.append(f"{where}: resources.requests needs cpu and memory")
 
 
 def check(codebook_path, build_path, merge_path):
@@ -146,15 +155,9 @@ def check(codebook_path, build_path, merge_path):
     if not isinstance(b.get("backoffLimitPerIndex"), int):
         problems.append(f"{where}: backoffLimitPerIndex must limit retries per shard")
     pod = b["template"]["spec"]
-    if pod.get("restartPolicy") != "Never":
-        problems.append(f"{where}: restartPolicy must be Never (podFailurePolicy needs it)")
-    if not fails_on_exit_2(b, ("FailIndex", "FailJob")):
-        problems.append(f"{where}: exit code 2 (bad input) must fail the index, not be retried")
-    cs = pod.get("containers", [])
-    if len(cs) != 1:
-        problems.append(f"{where}: one container expected")
+    c = check_job(where, b, ("FailIndex", "FailJob"), "index", problems)
+    if c is None:
         return problems
-    c = cs[0]
     cmd = command_of(c)
     if cmd[:2] != ["geoloc", "build-db"]:
         problems.append(f"{where}: the container must run `geoloc build-db`")
@@ -168,9 +171,6 @@ def check(codebook_path, build_path, merge_path):
         problems.append(f"{where}: --resume, so that a retried pod continues from its checkpoints")
     if env_of(c).get("GEOLOC_SHARD_COUNT") != str(n):
         problems.append(f"{where}: GEOLOC_SHARD_COUNT must equal completions ({n})")
-    req = c.get("resources", {}).get("requests", {})
-    if "cpu" not in req or "memory" not in req:
-        problems.append(f"{where}: resources.requests needs cpu and memory (build-db --plan gives them)")
     mc = m["template"]["spec"]["containers"][0]
     mwhere = Path(merge_path).name
     if env_of(mc).get("GEOLOC_SHARD_COUNT") != str(n):

@@ -271,6 +271,10 @@ fn mutual_nn(
     };
     // n x m, row j = view descriptor j against every query row (contiguous).
     let dots = mb.dot(&ma.t());
+    let dots = dots.as_standard_layout();
+    let Some(dots) = dots.as_slice() else {
+        return Ok(Vec::new()); // unreachable: a standard-layout array is one slice
+    };
     let na: Vec<f32> = ma.rows().into_iter().map(|r| r.dot(&r)).collect();
     let nb: Vec<f32> = mb.rows().into_iter().map(|r| r.dot(&r)).collect();
     let r2 = ratio * ratio;
@@ -283,15 +287,7 @@ fn mutual_nn(
     let (mut b1, mut b2, mut bj) = (vec![f32::MAX; m8], vec![f32::MAX; m8], vec![0u32; m8]);
     let mut best_b = vec![(f32::MAX, 0usize); n];
     let mut row = vec![f32::MAX; m8];
-    for (j, col) in dots.rows().into_iter().enumerate() {
-        let strided: Vec<f32>;
-        let col = match col.as_slice() {
-            Some(c) => c,
-            None => {
-                strided = col.to_vec();
-                &strided
-            }
-        };
+    for (j, col) in dots.chunks_exact(m).enumerate() {
         let (nbj, ju) = (nb[j], j as u32);
         for ((x, &dot), &a) in row.iter_mut().zip(col).zip(&na) {
             *x = a + nbj - 2.0 * dot;
@@ -460,21 +456,21 @@ mod tests {
         // b holds noisy copies of the first 60 rows of a, then unrelated rows.
         let mut b: Vec<f32> = a[..60 * dim].iter().map(|x| x + 0.05 * rnd()).collect();
         b.extend((0..40 * dim).map(|_| rnd()));
-        let (da, db) = (
-            features::Descriptors::Float {
-                dim,
-                data: a.into(),
-            },
-            features::Descriptors::Float {
-                dim,
-                data: b.into(),
-            },
-        );
-        let fast = mutual_nn(&da, &db, 0.9).expect("fast");
-        let reference = crate::matcher::NearestNeighbourMatcher { ratio: 0.9 }
-            .match_descriptors(&da, &db)
-            .expect("reference");
-        assert_eq!(fast, reference);
+        let float = |data: Vec<f32>| features::Descriptors::Float {
+            dim,
+            data: data.into(),
+        };
+        let db = float(b);
+        // The fast matcher's pairs, checked equal to the reference matcher's.
+        let alike = |q: &features::Descriptors, what: &str| {
+            let fast = mutual_nn(q, &db, 0.9).expect("fast");
+            let reference = crate::matcher::NearestNeighbourMatcher { ratio: 0.9 }
+                .match_descriptors(q, &db)
+                .expect("reference");
+            assert_eq!(fast, reference, "{what}");
+            fast
+        };
+        let fast = alike(&float(a.clone()), "120 query rows");
         assert!(
             fast.len() >= 50 && fast.iter().filter(|(i, j)| i == j).count() >= 50,
             "the noisy copies match back: {} pairs",
@@ -482,21 +478,10 @@ mod tests {
         );
         // Query counts that are not a multiple of the walk's 8 lanes, and a query row repeated
         // (a tie: the first index wins, as in a plain scan).
-        let features::Descriptors::Float { data: a, .. } = &da else {
-            unreachable!("float descriptors")
-        };
         for rows in [117usize, 61, 3] {
             let mut q: Vec<f32> = a[..rows * dim].to_vec();
             q.extend_from_slice(&a[..dim]);
-            let dq = features::Descriptors::Float {
-                dim,
-                data: q.into(),
-            };
-            let fast = mutual_nn(&dq, &db, 0.9).expect("fast");
-            let reference = crate::matcher::NearestNeighbourMatcher { ratio: 0.9 }
-                .match_descriptors(&dq, &db)
-                .expect("reference");
-            assert_eq!(fast, reference, "{rows} query rows");
+            let fast = alike(&float(q), &format!("{rows} query rows"));
             assert!(
                 fast.iter().all(|&(i, _)| i != rows),
                 "the repeat of row 0 never wins"
