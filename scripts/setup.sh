@@ -9,9 +9,10 @@ if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
 
 # munge, slurmctld, slurmd, slurm-client: the real single-node Slurm cluster of tests/slurm.rs
 # (deploy/slurm/cluster.sh starts it in a state folder; nothing is enabled system-wide); systemd: its
-# systemd-analyze verifies the Jetson unit (tests/jetson.rs).
+# systemd-analyze verifies the Jetson unit (tests/jetson.rs); g++: PX4's EKF2 compiled from
+# ../shared/autopilot for tests/px4_ekf2.rs (tests/ekf2/build.rs).
 need_pkgs=()
-for p in libopencv-dev clang libclang-dev libgdal-dev pkg-config socat munge slurmctld slurmd slurm-client systemd; do
+for p in libopencv-dev clang libclang-dev libgdal-dev pkg-config g++ socat munge slurmctld slurmd slurm-client systemd; do
   dpkg -s "$p" >/dev/null 2>&1 || need_pkgs+=("$p")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then
