@@ -18,13 +18,13 @@ use geoloc_services::ipc::{fixed_service, now_ns, Attrs, PoseOut};
 use geoloc_tests::*;
 use serde_json::Value;
 
-struct Fixture {
-    dir: PathBuf,
+pub(crate) struct Fixture {
+    pub(crate) dir: PathBuf,
 }
 
 /// One database (and an 80-frame flight, 7 m/s when replayed at 4 Hz) for every test of this module,
 /// made once per test run ([`once_per_run`]); the tests only read it.
-fn fixture() -> &'static Fixture {
+pub(crate) fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
         let dir = once_per_run("mavlink-fixture", |dir| {
@@ -123,7 +123,7 @@ fn peer(endpoint: &str, out: &Path, seconds: f64, extra: &[&str]) -> Child {
 
 /// Two linked pseudo-terminals at `a` and `b` (socat, installed by the set-up script), as a serial
 /// line between the bridge and the flight controller; kill the child to close them.
-fn pty_pair(a: &Path, b: &Path) -> Child {
+pub(crate) fn pty_pair(a: &Path, b: &Path) -> Child {
     let socat = Command::new("socat")
         .arg(format!("pty,raw,echo=0,link={}", a.display()))
         .arg(format!("pty,raw,echo=0,link={}", b.display()))
@@ -202,7 +202,7 @@ fn of_type<'a>(msgs: &'a [Value], t: &str) -> Vec<&'a Value> {
 }
 
 /// `filtered.csv` rows as maps of column -> text.
-fn filtered(out: &Path) -> Vec<HashMap<String, String>> {
+pub(crate) fn filtered(out: &Path) -> Vec<HashMap<String, String>> {
     let text = std::fs::read_to_string(out.join("filtered.csv")).expect("filtered.csv");
     let mut lines = text.lines();
     let head: Vec<String> = lines
@@ -221,7 +221,7 @@ fn filtered(out: &Path) -> Vec<HashMap<String, String>> {
         .collect()
 }
 
-fn num(row: &HashMap<String, String>, k: &str) -> f64 {
+pub(crate) fn num(row: &HashMap<String, String>, k: &str) -> f64 {
     row.get(k).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN)
 }
 
@@ -368,6 +368,8 @@ fn run_kind(autopilot: &str, output: &str, judge: &str) -> KindRun {
     );
     let out = tmp.path().join("out");
     let report: Value = serde_json::from_slice(&o.stdout).expect("peer report");
+    // Every byte the bridge sent parsed as a frame with a good CRC.
+    assert_eq!(report["bad_data"], 0, "the peer could not parse: {report}");
     KindRun {
         report,
         msgs: messages(&jsonl),
@@ -942,7 +944,9 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
         nix::unistd::Pid::from_raw(p.id() as i32),
         nix::sys::signal::Signal::SIGTERM,
     );
-    let _ = p.wait_with_output();
+    let po = p.wait_with_output().expect("peer");
+    let report: Value = serde_json::from_slice(&po.stdout).expect("peer report");
+    assert_eq!(report["bad_data"], 0, "the peer could not parse: {report}");
     let out = tmp.path().join("out");
     let sum = summary(&out);
     eprintln!("{log}\n{sum}");

@@ -12,13 +12,15 @@ With --profile ardupilot|px4|generic it also judges every message as that autopi
 (the rules and where they were read: services/src/stages/mavlink/profile.rs): each message it would
 drop is counted under its reason in `drops`, each estimator rule broken (an interval too short or
 too long) in `violations`, and the intervals between messages of each kind are measured here, from
-the message's own time field and from the receive times. Printed on stdout at the end, one JSON line.
+the message's own time field and from the receive times. Printed on stdout at the end, one JSON line,
+with `bad_data`: what pymavlink could not parse as a frame (a bad CRC, stray bytes).
 """
 import argparse
 import json
 import math
 import os
 import random
+import signal
 import sys
 import time
 
@@ -221,11 +223,17 @@ def main():
             next(f)
             gnss = [[float(x) for x in line.split(",")] for line in f if line.strip()]
     gnss_next = 0
+    bad_data = 0
     nxt = {"hb": 0.0, "att": 0.0, "alt": 0.0, "time": 0.0, "junk": 0.0}
     sent = {"hb": 0, "att": 0, "alt": 0, "time": 0, "junk": 0}
     with open(a.out, "w") as out:
-        while time.time() - t0 < a.seconds:
+        # SIGTERM ends the run early, with the report still written.
+        stopping = []
+        signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
+        while time.time() - t0 < a.seconds and not stopping:
             msg = m.recv_match(blocking=True, timeout=0.01)
+            if msg is not None and msg.get_type() == "BAD_DATA":
+                bad_data += 1  # a frame with a bad CRC, or bytes that are no frame
             if msg is not None and msg.get_type() != "BAD_DATA":
                 heard = True
                 d = {k: clean(v) for k, v in msg.to_dict().items()}
@@ -287,7 +295,7 @@ def main():
                     sent["junk"] += 1
             except OSError:
                 pass  # the bridge went away; keep listening
-    sys.stdout.write(json.dumps({"sent": sent, "profile": a.profile, "drops": judge.drops,
+    sys.stdout.write(json.dumps({"sent": sent, "bad_data": bad_data, "profile": a.profile, "drops": judge.drops,
                                  "violations": judge.violations,
                                  "intervals": judge.intervals}) + "\n")
 

@@ -14,6 +14,7 @@ mod maps;
 mod mavlink;
 mod models;
 mod pipeline;
+mod px4_ekf2;
 mod report;
 mod retrieval;
 mod runtime;

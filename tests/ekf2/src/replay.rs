@@ -286,7 +286,7 @@ mod tests {
             .map(|k| {
                 let t = t0 + k * 100_000;
                 let p = traj.at(t).pos;
-                let (n, e) = (p.x + g.next(), p.y + g.next());
+                let (n, e) = (p.x + g.sample(), p.y + g.sample());
                 let (n, e) = if swap { (e, n) } else { (n, e) };
                 EvSample {
                     time_us: t,

@@ -258,13 +258,13 @@ impl Gauss {
         Gauss(fastrand::Rng::with_seed(seed))
     }
     /// A standard normal draw (Box-Muller).
-    pub fn next(&mut self) -> f64 {
+    pub fn sample(&mut self) -> f64 {
         let u1 = self.0.f64().max(1e-300);
         let u2 = self.0.f64();
         (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
     }
     fn vec3(&mut self, s: f64) -> Vector3<f64> {
-        Vector3::new(self.next() * s, self.next() * s, self.next() * s)
+        Vector3::new(self.sample() * s, self.sample() * s, self.sample() * s)
     }
 }
 
@@ -309,14 +309,14 @@ pub fn simulate(
             dt: dt as f32,
         });
         k += 1;
-        if k % baro_every == 0 {
-            let hgt = alt0_m - now.pos.z + noise.baro_offset_m + g.next() * noise.baro;
+        if k.is_multiple_of(baro_every) {
+            let hgt = alt0_m - now.pos.z + noise.baro_offset_m + g.sample() * noise.baro;
             out.push(Sample::Baro {
                 t_us: t,
                 hgt: hgt as f32,
             });
         }
-        if k % mag_every == 0 {
+        if k.is_multiple_of(mag_every) {
             let m = now.q_nb.inverse() * field_ned + g.vec3(noise.mag);
             out.push(Sample::Mag {
                 t_us: t,
