@@ -9,6 +9,7 @@
 
 use std::collections::HashMap;
 use std::net::UdpSocket;
+use std::path::Path;
 use std::process::Command;
 
 use geoloc_core::camera::Pose;
@@ -23,17 +24,19 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::mavlink::{filtered, fixture, num, pty_pair};
 
-/// The flight's replay rate (80 frames: 32 s, ~4.4 m/s) and the camera mount the bridge is told.
+/// The flight's replay rate (80 frames: 32 s at ~4.4 m/s) and the camera mount the bridge is told.
 const RATE_HZ: f64 = 2.5;
 const MOUNT_PITCH_DEG: f64 = 45.0;
 /// The estimator starts this long before the first frame (tilt and yaw alignment).
 const LEAD_US: u64 = 5_000_000;
-/// The outage: no samples for 10 s, from 10 s after the first (vision) or 14 s (GPS: EKF2 first
-/// fuses 10 s after the first sample); fusion may be lost, and reset once, until `RECOVERY_US`
-/// after it.
-const OUTAGE_START_US: [u64; 2] = [10_000_000, 14_000_000];
+/// The outage: no samples for 10 s, from 10 s after the first (vision) or 20 s (GPS, whose fusion
+/// starts after 10 s of passing checks); fusion may be lost, and reset once, until `RECOVERY_US`
+/// after it (GPS: ECL restarts GPS fusion after its checks pass again).
+const OUTAGE_START_US: [u64; 2] = [10_000_000, 20_000_000];
 const OUTAGE_US: u64 = 10_000_000;
-const RECOVERY_US: u64 = 3_000_000;
+const RECOVERY_US: [u64; 2] = [3_000_000, 8_000_000];
+/// `EKF2_REQ_SACC` for the UBX emulation (launch/README.md; PX4's default is 0.5 m/s).
+const PX4_UBX_REQ_SACC: f32 = 5.0;
 /// The most the estimator's track may lead or lag the truth (s): a timing error shows here first.
 const MAX_LAG_S: f64 = 0.15;
 
@@ -71,16 +74,23 @@ struct Flight {
 
 /// Runs the fixture's flight through the pipeline with `[mavlink]` = `mavlink`, `receiver`
 /// listening on the endpoint from before the launch; `keep` (a serial line) is stopped after it.
-fn fly(name: &str, mavlink: &str, receiver: Receiver, keep: Vec<std::process::Child>) -> Flight {
+fn fly(
+    name: &str,
+    source: &Path,
+    mavlink: &str,
+    receiver: Receiver,
+    keep: Vec<std::process::Child>,
+) -> Flight {
     let fx = fixture();
+    let rate = RATE_HZ;
     let tmp = tempfile::tempdir().expect("tmp");
     let instance = format!("e{}_{name}", std::process::id());
     let text = format!(
-        "[pipeline]\ndb = \"{}\"\nsource = \"{}\"\nout = \"out\"\ninstance = \"{instance}\"\nmode = \"realtime\"\nrate_hz = {RATE_HZ}\ntracking = true\n\n\
+        "[pipeline]\ndb = \"{}\"\nsource = \"{}\"\nout = \"out\"\ninstance = \"{instance}\"\nmode = \"realtime\"\nrate_hz = {rate}\ntracking = true\n\n\
          [stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n[stages.mavlink]\n\n\
          [mavlink]\ncamera_pitch_deg = {MOUNT_PITCH_DEG}\nattitude_check_deg = 0.0\n{mavlink}\n",
         fx.dir.join("db").display(),
-        fx.dir.join("flight").display()
+        source.display()
     );
     let cfg = tmp.path().join("pipeline.toml");
     std::fs::write(&cfg, text).expect("config");
@@ -110,7 +120,7 @@ fn fly(name: &str, mavlink: &str, receiver: Receiver, keep: Vec<std::process::Ch
     let db = Database::open(&fx.dir.join("db")).expect("db");
     let origin = db.manifest.origin;
     let frame = EnuFrame::new(origin);
-    let set = geoloc_core::queryset::QuerySet::open(&fx.dir.join("flight")).expect("flight");
+    let set = geoloc_core::queryset::QuerySet::open(source).expect("flight");
     let fixes: Vec<(f64, f64)> = rows
         .iter()
         .filter(|r| r["kind"] == "fix")
@@ -134,8 +144,8 @@ fn fly(name: &str, mavlink: &str, receiver: Receiver, keep: Vec<std::process::Ch
         .map(|f| (f.1 - (a + b * f.0)).abs())
         .fold(0.0, f64::max);
     assert!(
-        (b * 1e-6 * RATE_HZ - 1.0).abs() < 0.02 && worst < 50_000.0,
-        "capture times are not a {RATE_HZ} Hz clock: {b:.0} us per frame, {worst:.0} us off"
+        (b * 1e-6 * rate - 1.0).abs() < 0.02 && worst < 50_000.0,
+        "capture times are not a {rate} Hz clock: {b:.0} us per frame, {worst:.0} us off"
     );
     let mount = body_from_camera(MOUNT_PITCH_DEG);
     let truth: Vec<TruthPoint> = set
@@ -234,6 +244,56 @@ fn fly(name: &str, mavlink: &str, receiver: Receiver, keep: Vec<std::process::Ch
     }
 }
 
+/// The GPS path's flight: the vehicle hovers at the first frame's pose for this many frames
+/// (12 s) before it flies, as a vehicle waits for its GPS: EKF2 fuses GPS only after 10 s of passing
+/// checks, and a vehicle that flies unaided that long, turning, has lost its yaw (tried).
+const HOVER_FRAMES: usize = 30;
+
+/// Copies the flight at `from` to `to` with its first frame repeated `n` times after itself.
+fn hover_first(from: &Path, to: &Path, n: usize) {
+    copy_dir(from, to);
+    let set = geoloc_core::queryset::QuerySet::open(from).expect("flight");
+    let first = &set.images[0];
+    let stem = first
+        .file_stem()
+        .expect("stem")
+        .to_string_lossy()
+        .to_string();
+    let ext = first
+        .extension()
+        .map(|e| e.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let name = |k: usize| format!("{stem}_hover{k:03}.{ext}");
+    for k in 0..n {
+        std::fs::copy(first, to.join("images").join(name(k))).expect("copy frame");
+    }
+    // truth.csv and attitude.csv: the first frame's row again for each copy.
+    for csv in ["truth.csv", "attitude.csv"] {
+        let Ok(text) = std::fs::read_to_string(to.join(csv)) else {
+            continue;
+        };
+        let first_name = first
+            .file_name()
+            .expect("name")
+            .to_string_lossy()
+            .to_string();
+        let row = text
+            .lines()
+            .find(|l| l.starts_with(&format!("{first_name},")))
+            .expect("the first frame's row")
+            .to_string();
+        let mut out = text.clone();
+        if !out.ends_with('\n') {
+            out.push('\n');
+        }
+        for k in 0..n {
+            out.push_str(&row.replacen(&first_name, &name(k), 1));
+            out.push('\n');
+        }
+        std::fs::write(to.join(csv), out).expect("write");
+    }
+}
+
 /// What is done to the received samples before EKF2 sees them (the breaks).
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Break {
@@ -304,8 +364,8 @@ fn replay_path(flight: &Flight, gps: bool, brk: Break, ardupilot_frames: bool) -
             .map(|m| m.rx_us)
     }
     .expect("the harness received no sample");
-    let start = OUTAGE_START_US[usize::from(gps)];
-    let outage = (first_rx + start, first_rx + start + OUTAGE_US);
+    let start = first_rx + OUTAGE_START_US[usize::from(gps)];
+    let outage = (start, start + OUTAGE_US);
     let in_outage = |t: u64| t >= outage.0 && t < outage.1;
     let shift = |t: u64| {
         if brk == Break::Late300ms {
@@ -388,7 +448,10 @@ fn replay_path(flight: &Flight, gps: bool, brk: Break, ardupilot_frames: bool) -
         p.gps_check_mask = 245;
         p.req_hacc = 3.0;
         p.req_vacc = 5.0;
-        p.req_sacc = 0.5;
+        // ... except EKF2_REQ_SACC: NAV-PVT's sAcc is the bridge filter's 1-sigma speed error
+        // (about 3 m/s on this flight), which PX4's default 0.5 m/s refuses forever;
+        // launch/README.md tells the integrator to raise it.
+        p.req_sacc = PX4_UBX_REQ_SACC;
         p.req_nsats = 6;
         p.req_pdop = 2.5;
         p.gps_pos_innov_gate = 5.0;
@@ -407,7 +470,7 @@ fn replay_path(flight: &Flight, gps: bool, brk: Break, ardupilot_frames: bool) -
     let field = sensors::field_ned(decl as f64, incl as f64, gauss as f64);
     let from = flight.truth[0].t_us - LEAD_US;
     let to = flight.traj.t1_us + 1_000_000;
-    let run = replay::replay(
+    let mut run = replay::replay(
         &flight.traj,
         &params,
         &inputs,
@@ -419,8 +482,25 @@ fn replay_path(flight: &Flight, gps: bool, brk: Break, ardupilot_frames: bool) -
         11,
     )
     .expect("replay");
+    if gps {
+        // EKF2's local frame starts at the first good GPS position (ECL's origin), not at the
+        // database's: its positions are moved into the truth's frame through the origin it reports.
+        let frame = EnuFrame::new(o);
+        if let Some(s) = run.snapshots.iter().find(|s| s.state.origin_valid != 0) {
+            let st = s.state;
+            let d = frame.to_enu(Geodetic {
+                lat_deg: st.origin_lat,
+                lon_deg: st.origin_lon,
+                alt_m: st.origin_alt as f64,
+            });
+            for s in run.snapshots.iter_mut() {
+                s.state.pos_ned[0] += d[1] as f32;
+                s.state.pos_ned[1] += d[0] as f32;
+            }
+        }
+    }
     let bit = if gps { flag::GPS } else { flag::EV_POS };
-    let excused = (outage.0, outage.1 + RECOVERY_US);
+    let excused = (outage.0, outage.1 + RECOVERY_US[usize::from(gps)]);
     let summary = replay::summarise(&run, &flight.traj, bit, first_rx, Some(excused));
     let hvar = |s: &replay::Snapshot| (s.state.pos_var[0] + s.state.pos_var[1]) as f64;
     // The variance EKF2 claims while it still navigates on the source: at the outage's start and
@@ -486,12 +566,13 @@ fn at_most(x: f64, bound: f64) -> bool {
 }
 
 /// What is wrong with a verdict (empty: EKF2 flies on the fixes as it should).
-/// `sent`: the (RMS, max) error of the track the bridge sent, which EKF2 must not make worse.
+/// `sent`: the (RMS, max) error of the track the bridge sent, which EKF2 must not make worse;
+/// `recovery_s`: with an outage, how soon fusion must resume after it.
 fn judge(
     v: &Verdict,
     sent: (f64, f64),
     first_fusion_within_s: f64,
-    recovery_s: f64,
+    recovery_s: Option<f64>,
 ) -> Vec<String> {
     let raw = v.raw_held;
     let s = &v.summary;
@@ -542,17 +623,19 @@ fn judge(
     if !at_most(v.lag_s.abs(), MAX_LAG_S) {
         bad.push(format!("the track lags the truth by {:.2} s", v.lag_s));
     }
-    if !at_most(2.0 * v.var_at_outage_start, v.var_at_outage_end) {
-        bad.push(format!(
-            "horizontal variance {:.2} -> {:.2} m^2 over the outage (did not grow)",
-            v.var_at_outage_start, v.var_at_outage_end
-        ));
-    }
-    if !at_most(v.resumed_after_s, recovery_s) {
-        bad.push(format!(
-            "fusion resumed {:.1} s after the outage (> {recovery_s} s)",
-            v.resumed_after_s
-        ));
+    if let Some(recovery_s) = recovery_s {
+        if !at_most(2.0 * v.var_at_outage_start, v.var_at_outage_end) {
+            bad.push(format!(
+                "horizontal variance {:.2} -> {:.2} m^2 over the outage (did not grow)",
+                v.var_at_outage_start, v.var_at_outage_end
+            ));
+        }
+        if !at_most(v.resumed_after_s, recovery_s) {
+            bad.push(format!(
+                "fusion resumed {:.1} s after the outage (> {recovery_s} s)",
+                v.resumed_after_s
+            ));
+        }
     }
     bad
 }
@@ -637,6 +720,7 @@ fn px4_ekf2_flies_on_the_bridge_odometry_and_catches_each_break() {
     let rx = Receiver::udp(sock).expect("receiver");
     let f = fly(
         "odom",
+        &fixture().dir.join("flight"),
         &format!(
             "autopilot = \"px4\"\noutput = \"odometry\"\nendpoint = \"udpout:127.0.0.1:{port}\""
         ),
@@ -646,12 +730,12 @@ fn px4_ekf2_flies_on_the_bridge_odometry_and_catches_each_break() {
     check_stream(&f, false);
     let honest = replay_path(&f, false, Break::None, false);
     report("odometry", &f, &honest);
-    let bad = judge(&honest, f.bridge, 3.0, 3.0);
+    let bad = judge(&honest, f.bridge, 3.0, Some(3.0));
     assert!(bad.is_empty(), "honest fixes: {bad:?}\n{}", f.log);
     for brk in [Break::Overconfident, Break::Late300ms, Break::SwapNe] {
         let v = replay_path(&f, false, brk, false);
         report(&format!("{brk:?}"), &f, &v);
-        let bad = judge(&v, f.bridge, 3.0, 3.0);
+        let bad = judge(&v, f.bridge, 3.0, Some(3.0));
         assert!(!bad.is_empty(), "{brk:?} was not caught: {v:?}");
         eprintln!("{brk:?} caught: {bad:?}");
     }
@@ -668,8 +752,11 @@ fn px4_ekf2_flies_on_the_ubx_gps_emulation_and_catches_each_break() {
     let socat = pty_pair(&fc, &br);
     let port = std::fs::File::open(&fc).expect("pty");
     let rx = Receiver::ubx(port);
+    let hover = dir.path().join("hover");
+    hover_first(&fixture().dir.join("flight"), &hover, HOVER_FRAMES);
     let f = fly(
         "ubx",
+        &hover,
         &format!(
             "autopilot = \"px4\"\noutput = \"ubx\"\nendpoint = \"serial:{}:115200\"",
             br.display()
@@ -681,12 +768,12 @@ fn px4_ekf2_flies_on_the_ubx_gps_emulation_and_catches_each_break() {
     // EKF2 needs 10 s of passing GPS checks before it fuses (gps_checks.cpp, gps_is_good).
     let honest = replay_path(&f, true, Break::None, false);
     report("ubx", &f, &honest);
-    let bad = judge(&honest, f.bridge, 13.0, 3.0);
+    let bad = judge(&honest, f.bridge, 13.0, Some(8.0));
     assert!(bad.is_empty(), "honest fixes: {bad:?}\n{}", f.log);
     for brk in [Break::Overconfident, Break::Late300ms, Break::SwapNe] {
         let v = replay_path(&f, true, brk, false);
         report(&format!("ubx {brk:?}"), &f, &v);
-        let bad = judge(&v, f.bridge, 13.0, 3.0);
+        let bad = judge(&v, f.bridge, 13.0, Some(8.0));
         assert!(!bad.is_empty(), "{brk:?} was not caught: {v:?}");
         eprintln!("{brk:?} caught: {bad:?}");
     }
