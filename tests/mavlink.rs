@@ -499,6 +499,7 @@ fn local_frame_checks(msgs: &[Value], rows: &[HashMap<String, String>], kind: &s
     let ms = of_type(msgs, kind);
     assert!(ms.len() >= 30, "{kind} at 10 Hz: {}", ms.len());
     let mut matched = 0;
+    let mut scales = Vec::new();
     for m in &ms {
         let Some(r) = m[usec].as_u64().and_then(|t| by_time.get(&t)) else {
             continue;
@@ -526,16 +527,21 @@ fn local_frame_checks(msgs: &[Value], rows: &[HashMap<String, String>], kind: &s
             .map(|v| v.as_f64().unwrap_or(f64::NAN))
             .collect();
         assert_eq!(c.len(), 21);
+        // The filter's covariance times the messages per fix (cov_scale: >= 1, and about
+        // rate_hz / the fix rate once fixes flow).
+        let k = num(r, "cov_scale");
+        assert!((1.0..=50.0).contains(&k), "cov_scale {k}");
         let sh = num(r, "sigma_h");
         assert!(
-            (c[0] + c[6] - sh * sh).abs() <= 2e-3 * (sh * sh).max(1.0),
-            "{c:?} {sh}"
+            (c[0] + c[6] - k * sh * sh).abs() <= 2e-3 * (k * sh * sh).max(1.0),
+            "{c:?} {sh} x{k}"
         );
         let sv = num(r, "sigma_v");
         assert!(
-            (c[11] - sv * sv).abs() <= 2e-3 * (sv * sv).max(1.0),
-            "{c:?} {sv}"
+            (c[11] - k * sv * sv).abs() <= 2e-3 * (k * sv * sv).max(1.0),
+            "{c:?} {sv} x{k}"
         );
+        scales.push(k);
         // The attitude: the body attitude of the newest fix (nadir camera, yaw 1 rad).
         if kind != "ODOMETRY" {
             assert!((m["yaw"].as_f64().unwrap_or(9.0) - 1.0).abs() < 1e-3, "{m}");
@@ -543,6 +549,13 @@ fn local_frame_checks(msgs: &[Value], rows: &[HashMap<String, String>], kind: &s
         }
     }
     assert!(matched >= 30, "{kind} traced to filtered.csv: {matched}");
+    // The fixes of this test come every 0.25 s and the messages at 10 Hz: once fixes flow, each
+    // message carries a fix's covariance times about 2.5.
+    let last = scales.last().copied().unwrap_or(f64::NAN);
+    assert!(
+        (2.0..=3.2).contains(&last),
+        "cov_scale at the end {last} ({scales:?})"
+    );
     // The EKF origin is the database's origin.
     let db = Database::open(&fixture().dir.join("db")).expect("db");
     let o = db.manifest.origin;

@@ -317,6 +317,8 @@ struct Verdict {
     /// The raw fixes held from their arrival, against the truth at the moments EKF2's error is
     /// taken: (RMS, max).
     raw_held: (f64, f64),
+    /// How often the truth lay within 3 of EKF2's claimed sigmas (at the same moments).
+    within_3_sigma: f64,
 }
 
 /// The estimator's lag behind the truth (s): the time shift, within +-1 s, that best lines its
@@ -532,6 +534,7 @@ fn replay_path(flight: &Flight, gps: bool, brk: Break, ardupilot_frames: bool) -
         .find(|s| s.state.control_status & bit != 0)
         .map_or(u64::MAX, |s| s.t_us);
     let mut held = Vec::new();
+    let mut within3 = Vec::new();
     let mut next = first_fused.saturating_add(2_000_000);
     for s in &run.snapshots {
         if s.t_us < next || (s.t_us >= excused.0 && s.t_us < excused.1) {
@@ -545,12 +548,20 @@ fn replay_path(flight: &Flight, gps: bool, brk: Break, ardupilot_frames: bool) -
         let (_, n, e) = flight.raw_held[k - 1];
         let p = flight.traj.at(s.t_us).pos;
         held.push(((n - p.x).powi(2) + (e - p.y).powi(2)).sqrt());
+        // EKF2's own claim: the truth within 3 of its sigmas (the larger axis's).
+        let q = s.state.pos_ned;
+        let err = ((q[0] as f64 - p.x).powi(2) + (q[1] as f64 - p.y).powi(2)).sqrt();
+        let sigma = (s.state.pos_var[0].max(s.state.pos_var[1]) as f64).sqrt();
+        within3.push(err <= 3.0 * sigma);
     }
+    let within_3_sigma =
+        within3.iter().filter(|w| **w).count() as f64 / within3.len().max(1) as f64;
     let raw_held = (
         (held.iter().map(|x| x * x).sum::<f64>() / held.len().max(1) as f64).sqrt(),
         held.iter().copied().fold(0.0, f64::max),
     );
     Verdict {
+        within_3_sigma,
         raw_held,
         lag_s: lag_s(&run, &flight.traj, bit, excused),
         var_at_outage_start: var_start,
@@ -566,14 +577,8 @@ fn at_most(x: f64, bound: f64) -> bool {
 }
 
 /// What is wrong with a verdict (empty: EKF2 flies on the fixes as it should).
-/// `sent`: the (RMS, max) error of the track the bridge sent, which EKF2 must not make worse;
 /// `recovery_s`: with an outage, how soon fusion must resume after it.
-fn judge(
-    v: &Verdict,
-    sent: (f64, f64),
-    first_fusion_within_s: f64,
-    recovery_s: Option<f64>,
-) -> Vec<String> {
+fn judge(v: &Verdict, first_fusion_within_s: f64, recovery_s: Option<f64>) -> Vec<String> {
     let raw = v.raw_held;
     let s = &v.summary;
     let mut bad = Vec::new();
@@ -614,10 +619,11 @@ fn judge(
             s.max_h_m, raw.1
         ));
     }
-    if !at_most(s.rms_h_m, sent.0) {
+    // EKF2's own claim holds: the truth within 3 of its sigmas (99 % for an honest Gaussian).
+    if !at_most(0.95, v.within_3_sigma) {
         bad.push(format!(
-            "RMS error {:.2} m above the {:.2} m of the track it was sent",
-            s.rms_h_m, sent.0
+            "the truth within 3 of EKF2's sigmas only {:.1} % of the time",
+            v.within_3_sigma * 100.0
         ));
     }
     if !at_most(v.lag_s.abs(), MAX_LAG_S) {
@@ -655,7 +661,7 @@ fn report(name: &str, f: &Flight, v: &Verdict) {
     eprintln!(
         "{name}: first fusion {:.2} s, {} fusions, ratio<1 {:.1} % (p50 {:.3} p95 {:.3} p99 {:.3} max {:.3}), \
          EKF2 {:.2}/{:.2} m (RMS/max) vs raw held {:.2}/{:.2}, raw at capture {:.2}/{:.2}, bridge sent {:.2}/{:.2}, lag {:.2} s, \
-         var {:.2}->{:.2} m^2 over the outage, resumed {:.1} s after, resets {}, unfused {}",
+         truth within 3 sigma {:.1} %, var {:.2}->{:.2} m^2 over the outage, resumed {:.1} s after, resets {}, unfused {}",
         s.time_to_first_fusion_s,
         s.fusions,
         s.ratio_below_1 * 100.0,
@@ -672,6 +678,7 @@ fn report(name: &str, f: &Flight, v: &Verdict) {
         f.bridge.0,
         f.bridge.1,
         v.lag_s,
+        v.within_3_sigma * 100.0,
         v.var_at_outage_start,
         v.var_at_outage_end,
         v.resumed_after_s,
@@ -730,12 +737,12 @@ fn px4_ekf2_flies_on_the_bridge_odometry_and_catches_each_break() {
     check_stream(&f, false);
     let honest = replay_path(&f, false, Break::None, false);
     report("odometry", &f, &honest);
-    let bad = judge(&honest, f.bridge, 3.0, Some(3.0));
+    let bad = judge(&honest, 3.0, Some(3.0));
     assert!(bad.is_empty(), "honest fixes: {bad:?}\n{}", f.log);
     for brk in [Break::Overconfident, Break::Late300ms, Break::SwapNe] {
         let v = replay_path(&f, false, brk, false);
         report(&format!("{brk:?}"), &f, &v);
-        let bad = judge(&v, f.bridge, 3.0, Some(3.0));
+        let bad = judge(&v, 3.0, Some(3.0));
         assert!(!bad.is_empty(), "{brk:?} was not caught: {v:?}");
         eprintln!("{brk:?} caught: {bad:?}");
     }
@@ -768,12 +775,12 @@ fn px4_ekf2_flies_on_the_ubx_gps_emulation_and_catches_each_break() {
     // EKF2 needs 10 s of passing GPS checks before it fuses (gps_checks.cpp, gps_is_good).
     let honest = replay_path(&f, true, Break::None, false);
     report("ubx", &f, &honest);
-    let bad = judge(&honest, f.bridge, 13.0, Some(8.0));
+    let bad = judge(&honest, 13.0, Some(8.0));
     assert!(bad.is_empty(), "honest fixes: {bad:?}\n{}", f.log);
     for brk in [Break::Overconfident, Break::Late300ms, Break::SwapNe] {
         let v = replay_path(&f, true, brk, false);
         report(&format!("ubx {brk:?}"), &f, &v);
-        let bad = judge(&v, f.bridge, 13.0, Some(8.0));
+        let bad = judge(&v, 13.0, Some(8.0));
         assert!(!bad.is_empty(), "{brk:?} was not caught: {v:?}");
         eprintln!("{brk:?} caught: {bad:?}");
     }

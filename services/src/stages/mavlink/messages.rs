@@ -115,6 +115,43 @@ pub struct MessageContext {
     pub attitude: Option<(f64, f64, f64)>,
     /// Filter resets so far (the local-frame messages' reset counter).
     pub resets: u8,
+    /// The factor on the covariances of the local-frame messages ([`FixInterval::cov_scale`]).
+    pub cov_scale: f64,
+}
+
+/// The interval between accepted fixes, and what it means for the covariances sent. The bridge
+/// sends its state `rate_hz` times a second, and between two fixes each message carries the same
+/// fix's information again; an EKF that fuses every message as an independent measurement (PX4's
+/// EKF2, ArduPilot's EKF3 for external navigation) takes that information in as many times over
+/// and claims a sigma too small by the square root of the count. Measured with PX4's EKF2 on a
+/// 2.5 Hz flight at 10 Hz (`tests/px4_ekf2.rs`): the truth lay within 3 of EKF2's claimed sigmas
+/// 66 % of the time with the filter's covariance sent as it is. Each local-frame message's
+/// covariance is therefore multiplied by the number of messages per fix, so that the messages of
+/// one fix together weigh what the fix does.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FixInterval {
+    last_ns: Option<u64>,
+    /// Smoothed interval (s) between accepted fixes.
+    mean_s: Option<f64>,
+}
+
+/// An interval longer than this is an outage, not the fix rate (s).
+const FIX_INTERVAL_MAX_S: f64 = 2.0;
+
+impl FixInterval {
+    /// An accepted fix captured at `t_ns`.
+    pub fn on_fix(&mut self, t_ns: u64) {
+        if let Some(last) = self.last_ns.filter(|l| t_ns > *l) {
+            let dt = ((t_ns - last) as f64 * 1e-9).min(FIX_INTERVAL_MAX_S);
+            self.mean_s = Some(self.mean_s.map_or(dt, |m| 0.8 * m + 0.2 * dt));
+        }
+        self.last_ns = Some(t_ns);
+    }
+
+    /// Messages per fix at `rate_hz` (at least 1; 1 until two fixes have been seen).
+    pub fn cov_scale(&self, rate_hz: f64) -> f64 {
+        self.mean_s.map_or(1.0, |m| (m * rate_hz).max(1.0))
+    }
 }
 
 /// Largest DOP sent: ArduPilot stores `hdop`/`vdop` x100 in 16 bits (`AP_GPS_MAV::handle_msg`).
@@ -134,7 +171,13 @@ pub fn fused_message(
     let g = frame.to_geodetic(s.position());
     let [e, n, u] = s.position();
     let [ve, vn, vu] = s.velocity();
-    let p_ned = enu_ned() * s.p.fixed_view::<3, 3>(0, 0) * enu_ned();
+    // GPS_INPUT carries sigmas as a receiver does; the local-frame messages the scaled covariance.
+    let k = if cfg.output.is_local() {
+        ctx.cov_scale.max(1.0)
+    } else {
+        1.0
+    };
+    let p_ned = enu_ned() * s.p.fixed_view::<3, 3>(0, 0) * enu_ned() * k;
     if cfg.output.is_local() && autopilot.needs_attitude() && ctx.attitude.is_none() {
         return None;
     }
@@ -213,7 +256,7 @@ pub fn fused_message(
                 .map(|q| [q.w as f32, q.i as f32, q.j as f32, q.k as f32])
                 .unwrap_or([f32::NAN, 0.0, 0.0, 0.0]);
             let v_ned = Vector3::new(vn, ve, -vu);
-            let p_v_ned = enu_ned() * s.p.fixed_view::<3, 3>(3, 3) * enu_ned();
+            let p_v_ned = enu_ned() * s.p.fixed_view::<3, 3>(3, 3) * enu_ned() * k;
             // ArduPilot rotates the velocity by the quaternion (body FRD -> NED): send it in the
             // body frame, its covariance with it.
             let (v, p_v) = match (frames.body_velocity, body) {
@@ -332,6 +375,29 @@ mod tests {
         let (w, ms) = gps_week_ms(1_704_067_200_000_000);
         assert_eq!(w, 2295);
         assert_eq!(ms, 86_418_000);
+    }
+
+    #[test]
+    fn messages_per_fix_follow_the_fix_rate_and_ignore_an_outage() {
+        let mut f = FixInterval::default();
+        assert_eq!(f.cov_scale(10.0), 1.0, "unknown before two fixes");
+        for k in 0..30u64 {
+            f.on_fix(k * 400_000_000);
+        }
+        assert!(
+            (f.cov_scale(10.0) - 4.0).abs() < 1e-6,
+            "{}",
+            f.cov_scale(10.0)
+        );
+        // A 20 s outage counts as at most 2 s, and the rate is learned again.
+        f.on_fix(29 * 400_000_000 + 20_000_000_000);
+        assert!(f.cov_scale(10.0) <= 0.8 * 4.0 + 0.2 * 20.0 + 1e-9);
+        // Faster fixes than messages: never below 1.
+        let mut g = FixInterval::default();
+        for k in 0..30u64 {
+            g.on_fix(k * 20_000_000);
+        }
+        assert_eq!(g.cov_scale(10.0), 1.0);
     }
 
     #[test]

@@ -158,6 +158,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut origins_queued = 0u32;
     let local_mode = mcfg.output.is_local();
     let mut attitude: Option<(f64, f64, f64)> = None;
+    let mut fix_interval = FixInterval::default();
     let mut local_base: Option<Option<i128>> = None;
     let mut baro_offsets: VecDeque<f64> = VecDeque::new();
     let mut checks = CheckStats::default();
@@ -308,6 +309,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 baro_offsets.push_back(offset);
             }
             if accepted {
+                fix_interval.on_fix(h.capture_ns);
                 let b = body_attitude(p.quaternion, &mount);
                 attitude = Some(b);
                 if pending.len() >= PENDING {
@@ -361,6 +363,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                 Some((p.enu, p.sigma_h_m)),
                 st.as_ref(),
                 0,
+                1.0,
             )?;
         }
         let now = Instant::now();
@@ -456,6 +459,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
                     None,
                     Some(s),
                     unix_us,
+                    1.0,
                 )?;
             }
             continue;
@@ -468,6 +472,11 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             local_us,
             attitude,
             resets: (filter.stats.resets % 256) as u8,
+            cov_scale: if local_mode {
+                fix_interval.cov_scale(mcfg.rate_hz)
+            } else {
+                1.0
+            },
         };
         let Some(msg) = fused_message(&mcfg, &frame, &s, &mctx) else {
             outputs.withhold();
@@ -500,6 +509,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             None,
             Some(&s),
             msg_time,
+            mctx.cov_scale,
         )?;
     }
     link.stop.store(true, Ordering::Relaxed);

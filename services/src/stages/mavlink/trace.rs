@@ -13,8 +13,10 @@ use super::link::Link;
 use super::{io, CheckStats};
 
 /// The header of `filtered.csv`. `kind` = `fix` (a fix and the filter's state at its capture time)
-/// or `out` (a message sent: the state at its time, `sequence` = the newest frame fused into it).
-pub const FILTERED_HEADER: &str = "kind,sequence,image_index,t_ns,outcome,d2,raw_e,raw_n,raw_u,raw_sigma_h,e,n,u,ve,vn,vu,sigma_h,sigma_v,lat,lon,alt,message_time_us";
+/// or `out` (a message sent: the state at its time, `sequence` = the newest frame fused into it);
+/// `cov_scale`: the factor on the covariances the message carries (local-frame messages: see
+/// `messages::MessageContext::cov_scale`; 1 elsewhere).
+pub const FILTERED_HEADER: &str = "kind,sequence,image_index,t_ns,outcome,d2,raw_e,raw_n,raw_u,raw_sigma_h,e,n,u,ve,vn,vu,sigma_h,sigma_v,lat,lon,alt,message_time_us,cov_scale";
 
 /// Per-frame latency record for `mavlink.csv`.
 #[derive(Debug, Clone, Copy)]
@@ -39,6 +41,7 @@ pub(super) fn write_row(
     raw: Option<([f64; 3], f64)>,
     s: Option<&State>,
     msg_time_us: u64,
+    cov_scale: f64,
 ) -> Result<(), StageError> {
     let f = |v: f64| {
         if v.is_finite() {
@@ -73,8 +76,9 @@ pub(super) fn write_row(
         .unwrap_or_else(|| ",,,,,,,,,,".into());
     writeln!(
         w,
-        "{kind},{seq},{image_index},{t_ns},{outcome},{},{re},{rn},{ru},{rs},{state},{msg_time_us}",
-        f(d2)
+        "{kind},{seq},{image_index},{t_ns},{outcome},{},{re},{rn},{ru},{rs},{state},{msg_time_us},{}",
+        f(d2),
+        f(cov_scale)
     )
     .map_err(io)
 }
