@@ -11,7 +11,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use geoloc_core::db::Database;
-use geoloc_core::geodesy::EnuFrame;
+use geoloc_core::geodesy::{EnuFrame, Geodetic};
 use geoloc_db_builder::simulate::FlightOptions;
 use geoloc_ipc_types::{AutopilotMsg, PoseMsg, ServiceNames};
 use geoloc_services::ipc::{fixed_service, now_ns, Attrs, PoseOut};
@@ -776,8 +776,9 @@ fn attitude_and_baro_checks_refuse_fixes_the_autopilot_contradicts() {
     let start = Instant::now();
     fly(&mut src, 1.5, start, 0.5);
     let t = start.elapsed().as_secs_f64() - 0.25;
-    // A fix whose camera is rolled 40 deg from what the autopilot reports.
-    src.send([8.0 * t, 3.0, 80.0], Duration::from_millis(250), 0.5, 40.0);
+    // A fix whose camera is rolled 40 deg from what the autopilot reports, 2.5 m off the track
+    // (within the filter's gate, so that only the attitude check keeps it from the autopilot).
+    src.send([8.0 * t, 5.5, 80.0], Duration::from_millis(250), 0.5, 40.0);
     std::thread::sleep(Duration::from_millis(250));
     // A fix 60 m above the track (the baro says otherwise).
     let t = start.elapsed().as_secs_f64() - 0.25;
@@ -802,6 +803,42 @@ fn attitude_and_baro_checks_refuse_fixes_the_autopilot_contradicts() {
         .map(|r| r["outcome"].as_str())
         .collect();
     assert!(outcomes.contains(&"attitude_mismatch") && outcomes.contains(&"baro_mismatch"));
+    // What the autopilot received: every fix on the track is exactly 3 m north at 80 m, so a
+    // refused fix that reached the filter would show in the positions the peer decoded.
+    let frame = EnuFrame::new(
+        Database::open(&fixture().dir.join("db"))
+            .expect("db")
+            .manifest
+            .origin,
+    );
+    let received: Vec<[f64; 3]> = of_type(&messages(&jsonl), "GPS_INPUT")
+        .iter()
+        .filter(|m| m["fix_type"].as_u64().unwrap_or(0) >= 3)
+        .filter_map(|m| {
+            Some(frame.to_enu(Geodetic {
+                lat_deg: m["lat"].as_f64()? * 1e-7,
+                lon_deg: m["lon"].as_f64()? * 1e-7,
+                alt_m: m["alt"].as_f64()?,
+            }))
+        })
+        .collect();
+    assert!(received.len() >= 20, "{} GPS_INPUT fixes", received.len());
+    let off_n = received
+        .iter()
+        .map(|p| (p[1] - 3.0).abs())
+        .fold(0.0, f64::max);
+    let off_u = received
+        .iter()
+        .map(|p| (p[2] - 80.0).abs())
+        .fold(0.0, f64::max);
+    eprintln!(
+        "peer: {} fixes, at most {off_n:.2} m off north, {off_u:.2} m off up",
+        received.len()
+    );
+    assert!(
+        off_n < 0.3 && off_u < 1.0,
+        "a refused fix reached the autopilot: {off_n:.2} m north, {off_u:.2} m up"
+    );
 }
 
 #[test]
@@ -974,6 +1011,7 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
             .arg(fx.dir.join("flight"))
             .arg(&keep)
             .status();
+        let _ = std::fs::copy(&jsonl, Path::new(&keep).join("peer.jsonl"));
     }
     // The bridge fuses each fix with the covariance the fix claims: filtered.csv's raw_sigma_h of
     // every fix is details.csv's sigma_h_m of its image.
@@ -1011,21 +1049,52 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
         compared += 1;
     }
     assert!(compared >= 40, "fixes traced to details.csv: {compared}");
-    let raw = sum["raw_rmse_h_m"].as_f64().expect("raw rmse");
-    let filt = sum["filtered_rmse_h_m"].as_f64().expect("filtered rmse");
-    assert!(sum["evaluated_fixes"].as_u64() >= Some(60), "{sum}");
-    assert!(filt < raw, "filtered {filt:.3} m vs raw {raw:.3} m");
-    // Honest accuracy: the claimed 1-sigma within a factor 2 of the error on average.
-    let ratio = sum["accuracy_ratio"].as_f64().expect("ratio");
-    assert!(
-        (0.5..=2.0).contains(&ratio),
-        "RMS error / RMS sigma {ratio:.2}"
+    // What the autopilot received, judged against the truth here, not by the bridge's summary.
+    let msgs = messages(&jsonl);
+    let rows = filtered(&out);
+    let acc = received_accuracy(&msgs, &rows, &fx.dir.join("flight"));
+    eprintln!(
+        "received: {} GPS_INPUT; RMS {:.2} m (along {:.2}, mean {:+.2}; cross {:.2}), max {:.2}; \
+         newest raw fix held {:.2} m; truth within 1/2/3 claimed sigma {:.0}/{:.0}/{:.0} %; \
+         the bridge's summary: filtered {} raw {}",
+        acc.n,
+        acc.rms,
+        acc.along_rms,
+        acc.along_mean,
+        acc.cross_rms,
+        acc.max,
+        acc.held_rms,
+        acc.within[0] * 100.0,
+        acc.within[1] * 100.0,
+        acc.within[2] * 100.0,
+        sum["filtered_rmse_h_m"],
+        sum["raw_rmse_h_m"]
     );
+    assert!(acc.n >= 60, "{} GPS_INPUT traced to their moment", acc.n);
+    assert!(
+        acc.rms < acc.held_rms,
+        "the autopilot received {:.2} m RMS; the newest raw fix held was {:.2} m",
+        acc.rms,
+        acc.held_rms
+    );
+    // No lag or lead: the along-track error has no bias beyond what a 4 Hz fix's noise leaves.
+    assert!(
+        acc.along_mean.abs() < 0.5 * acc.along_rms.max(0.2) + 0.3,
+        "along-track bias {:+.2} m (RMS {:.2})",
+        acc.along_mean,
+        acc.along_rms
+    );
+    // Honest accuracy: the truth within 3 of the claimed horiz_accuracy.
+    assert!(
+        acc.within[2] >= 0.95,
+        "the truth within 3 claimed sigma only {:.1} % of the time",
+        acc.within[2] * 100.0
+    );
+    assert!(sum["evaluated_fixes"].as_u64() >= Some(60), "{sum}");
     // Steady output while fixes arrive at 4 Hz, judged by the peer's own receive clock (not the
     // bridge's): GPS_INPUT at the configured 10 Hz from the first 3D fix to the last, with a
     // margin for a loaded 2-core machine (>= 9 Hz; no gap over ArduPilot's GPS_MAX_DELTA_MS,
     // 245 ms, after which it calls the GPS unhealthy).
-    let msgs = messages(&jsonl);
     let rx: Vec<f64> = of_type(&msgs, "GPS_INPUT")
         .iter()
         .filter(|m| m["fix_type"].as_u64().unwrap_or(0) >= 3)
@@ -1063,6 +1132,140 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
     let prof = geoloc(&["profile", out.to_str().expect("utf8")]);
     let text = String::from_utf8_lossy(&prof.stdout);
     assert!(text.contains("capture->mavlink message"), "{text}");
+}
+
+/// The GPS_INPUT an autopilot received, against the truth at each message's moment.
+struct Received {
+    n: usize,
+    rms: f64,
+    max: f64,
+    along_rms: f64,
+    along_mean: f64,
+    cross_rms: f64,
+    /// The newest raw fix in each message (what an autopilot fed the raw fixes would hold then).
+    held_rms: f64,
+    /// How often the truth lay within 1, 2, 3 of the message's horiz_accuracy.
+    within: [f64; 3],
+}
+
+/// Judges the received GPS_INPUT (`msgs`, 3D fixes) against the flight's truth: each message is
+/// placed in time by its `time_usec` through the bridge's `out` row of that time (its state time
+/// on the capture clock), and the truth at that time interpolated along a line fitted through the
+/// fixes' capture times by image index (a real-time source is regular), between the first frame
+/// and the last.
+fn received_accuracy(msgs: &[Value], rows: &[HashMap<String, String>], flight: &Path) -> Received {
+    let frame = EnuFrame::new(
+        Database::open(&fixture().dir.join("db"))
+            .expect("db")
+            .manifest
+            .origin,
+    );
+    let set = geoloc_core::queryset::QuerySet::open(flight).expect("flight");
+    let truth: Vec<[f64; 3]> = set
+        .images
+        .iter()
+        .map(|img| {
+            let name = img
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default();
+            let t = &set.truth[&name];
+            frame.to_enu(Geodetic {
+                lat_deg: t.lat,
+                lon_deg: t.lon,
+                alt_m: t.alt_m,
+            })
+        })
+        .collect();
+    let fixes: Vec<&HashMap<String, String>> = rows.iter().filter(|r| r["kind"] == "fix").collect();
+    let pts: Vec<(f64, f64)> = fixes
+        .iter()
+        .map(|r| (num(r, "image_index"), num(r, "t_ns")))
+        .collect();
+    assert!(pts.len() >= 20, "{} fixes reached the bridge", pts.len());
+    let n = pts.len() as f64;
+    let (mx, my) = (
+        pts.iter().map(|p| p.0).sum::<f64>() / n,
+        pts.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let b = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum::<f64>()
+        / pts.iter().map(|p| (p.0 - mx).powi(2)).sum::<f64>();
+    let a = my - b * mx;
+    // Within the frames' span only: after the last frame the bridge predicts on (its claimed
+    // accuracy growing) where the truth is not known.
+    let truth_at = |t_ns: f64| -> Option<([f64; 2], [f64; 2])> {
+        let u = (t_ns - a) / b;
+        if !(0.0..=(truth.len() - 1) as f64).contains(&u) {
+            return None;
+        }
+        let k = (u.floor() as usize).min(truth.len().saturating_sub(2));
+        let w = u - k as f64;
+        let (p, q) = (truth[k], truth[k + 1]);
+        let d = [q[0] - p[0], q[1] - p[1]];
+        let len = d[0].hypot(d[1]).max(1e-9);
+        Some(([p[0] + w * d[0], p[1] + w * d[1]], [d[0] / len, d[1] / len]))
+    };
+    let raw_of: HashMap<u64, [f64; 2]> = fixes
+        .iter()
+        .filter(|r| num(r, "raw_e").is_finite())
+        .map(|r| {
+            (
+                num(r, "sequence") as u64,
+                [num(r, "raw_e"), num(r, "raw_n")],
+            )
+        })
+        .collect();
+    let by_time = out_rows_by_time(rows);
+    let (mut err, mut along, mut cross, mut held) = (vec![], vec![], vec![], vec![]);
+    let mut within = [0usize; 3];
+    for m in of_type(msgs, "GPS_INPUT") {
+        if m["fix_type"].as_u64().unwrap_or(0) < 3 {
+            continue;
+        }
+        let Some(row) = m["time_usec"].as_u64().and_then(|t| by_time.get(&t)) else {
+            continue;
+        };
+        let (Some(lat), Some(lon), Some(acc)) = (
+            m["lat"].as_f64(),
+            m["lon"].as_f64(),
+            m["horiz_accuracy"].as_f64(),
+        ) else {
+            continue;
+        };
+        let p = frame.to_enu(Geodetic {
+            lat_deg: lat * 1e-7,
+            lon_deg: lon * 1e-7,
+            alt_m: 0.0,
+        });
+        let Some((tp, dir)) = truth_at(num(row, "t_ns")) else {
+            continue;
+        };
+        let e = [p[0] - tp[0], p[1] - tp[1]];
+        let r = e[0].hypot(e[1]);
+        err.push(r);
+        along.push(e[0] * dir[0] + e[1] * dir[1]);
+        cross.push(e[1] * dir[0] - e[0] * dir[1]);
+        for (k, w) in within.iter_mut().enumerate() {
+            if r <= (k + 1) as f64 * acc {
+                *w += 1;
+            }
+        }
+        if let Some(h) = raw_of.get(&(num(row, "sequence") as u64)) {
+            held.push((h[0] - tp[0]).hypot(h[1] - tp[1]));
+        }
+    }
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let n = err.len();
+    Received {
+        n,
+        rms: rms(&err),
+        max: err.iter().copied().fold(0.0, f64::max),
+        along_rms: rms(&along),
+        along_mean: along.iter().sum::<f64>() / n.max(1) as f64,
+        cross_rms: rms(&cross),
+        held_rms: rms(&held),
+        within: within.map(|w| w as f64 / n.max(1) as f64),
+    }
 }
 
 /// Runs the bridge as a GPS receiver (`output` nmea or ubx) on one end of a pty pair, the decoder

@@ -715,6 +715,53 @@ fn check_stream(f: &Flight, gps: bool) {
         rx.len(),
         gap / 1000
     );
+    if gps {
+        return;
+    }
+    // The ODOMETRY attitude is the body attitude of the newest fix (its camera's rotation and the
+    // mount): against the truth of that frame, traced through the message's time field.
+    let index_of: HashMap<u64, usize> = f
+        .rows
+        .iter()
+        .filter(|r| r["kind"] == "out")
+        .filter_map(|r| {
+            Some((
+                r["message_time_us"].parse().ok()?,
+                num(r, "image_index") as usize,
+            ))
+        })
+        .collect();
+    let mut errs: Vec<f64> = f
+        .inbox
+        .messages
+        .iter()
+        .filter_map(|m| match &m.msg {
+            mavlink::dialects::common::MavMessage::ODOMETRY(o) => {
+                let k = *index_of.get(&o.time_usec)?;
+                let q = o.q.map(f64::from);
+                let msg = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                    q[0], q[1], q[2], q[3],
+                ));
+                Some(msg.angle_to(&f.truth.get(k)?.q_nb).to_degrees())
+            }
+            _ => None,
+        })
+        .collect();
+    errs.sort_by(f64::total_cmp);
+    assert!(
+        errs.len() > 150,
+        "{} ODOMETRY attitudes traced to their frame",
+        errs.len()
+    );
+    let p95 = errs[errs.len() * 95 / 100];
+    eprintln!(
+        "ODOMETRY attitude vs the truth of its frame: p50 {:.2} p95 {p95:.2} deg",
+        errs[errs.len() / 2]
+    );
+    assert!(
+        p95 < 3.0,
+        "ODOMETRY attitude off the truth by {p95:.2} deg (p95)"
+    );
 }
 
 #[test]
