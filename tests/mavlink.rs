@@ -600,6 +600,14 @@ fn autopilot_takes_everything(report: &Value, sum: &Value) {
     if report["profile"] == "px4" {
         let max = iv["ext_vision"]["max_ms"].as_f64().expect("px4 intervals");
         assert!(max < 200.0 || silences > 0, "EV_MAX_INTERVAL: {max} ms");
+        // ... and by the peer's receive clock: what arrives late is as late as what was sent so.
+        let rx = iv["ext_vision"]["max_rx_gap_ms"]
+            .as_f64()
+            .expect("px4 receive gaps");
+        assert!(
+            rx < 200.0 || silences > 0,
+            "EV_MAX_INTERVAL by the receive clock: {rx:.0} ms"
+        );
     }
 }
 
