@@ -35,6 +35,7 @@ instance = "bench$$"
 mode = "$mode"
 $( [ "$mode" = realtime ] && echo "rate_hz = ${RATE_HZ:-2}" )
 max_in_flight = ${MAX_IN_FLIGHT:-4}
+[localize]
 $( [ -n "${QUERY_KEYPOINTS:-}" ] && echo "query_keypoints = $QUERY_KEYPOINTS" )
 $( [ -n "${VIEW_KEYPOINTS:-}" ] && echo "view_keypoints = $VIEW_KEYPOINTS" )
 $( [ -n "${EARLY_ACCEPT:-}" ] && echo "early_accept = $EARLY_ACCEPT" )

@@ -58,8 +58,9 @@ instance = "filter_$$"
 mode = "realtime"
 rate_hz = $rate
 tracking = true
-models_dir = "$SHARED/models"
 $extra
+[localize]
+models_dir = "$SHARED/models"
 [stages.capture]
 [stages.global-encode]
 [stages.retrieve]

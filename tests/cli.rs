@@ -104,3 +104,85 @@ fn build_then_db_info_json() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("already exists"));
 }
+
+/// One configuration: every key of a pipeline's `[localize]` table is a flag of `geoloc localize`
+/// with the same name (`--no-<key>` for a setting on by default), and every flag of the localizer's
+/// settings is a key the pipeline config takes.
+#[test]
+fn localize_flags_and_the_pipeline_localize_table_are_one_list() {
+    let o = geoloc(&["localize", "--help"]);
+    assert!(o.status.success());
+    let help = String::from_utf8_lossy(&o.stdout);
+    let flags: Vec<String> = help
+        .split_whitespace()
+        .filter_map(|w| w.strip_prefix("--"))
+        .map(|w| w.trim_end_matches([',', '.', ')']).to_string())
+        .filter(|w| !w.is_empty() && w.chars().all(|c| c.is_ascii_lowercase() || c == '-'))
+        .collect();
+    // The TOML's keys, nested tables flattened, as the pipeline's config writes them.
+    let cfg =
+        serde_json::to_value(geoloc_core::localize::LocalizerConfig::default()).expect("json");
+    let mut keys: Vec<(Option<String>, String, serde_json::Value)> = Vec::new();
+    for (k, v) in cfg.as_object().expect("object") {
+        match v.as_object() {
+            Some(inner) => {
+                for (ik, iv) in inner {
+                    keys.push((Some(k.clone()), ik.clone(), iv.clone()));
+                }
+            }
+            None => keys.push((None, k.clone(), v.clone())),
+        }
+    }
+    assert!(keys.len() >= 25, "{} localizer settings", keys.len());
+    let base = "[pipeline]\ndb = \"db\"\nsource = \"q\"\nout = \"o\"\n[stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n";
+    for (table, key, default) in &keys {
+        let flag = key.replace('_', "-");
+        assert!(
+            flags.contains(&flag) || flags.contains(&format!("no-{flag}")),
+            "[localize] {key} is no flag of geoloc localize"
+        );
+        // The key is taken by the pipeline config (with a value of its type).
+        let value = match default {
+            serde_json::Value::Null if key == "models_dir" => "\"models\"".to_string(),
+            serde_json::Value::Null if key.ends_with("_m") => "1.0".to_string(),
+            serde_json::Value::Null => "64".to_string(),
+            serde_json::Value::String(s) => format!("\"{s}\""),
+            v => v.to_string(),
+        };
+        let section = match table {
+            Some(t) => format!("[localize.{t}]"),
+            None => "[localize]".to_string(),
+        };
+        let text = format!("{base}{section}\n{key} = {value}\n");
+        if let Err(e) =
+            geoloc_services::PipelineConfig::from_str(&text, std::path::Path::new("/tmp"))
+        {
+            panic!("{section} {key} = {value}: {e}");
+        }
+    }
+    // And no flag of the localizer's settings is missing from the table: the flags after the
+    // command's own (files, tracking, execution provider, attitude) are all keys.
+    let own = [
+        "db",
+        "queries",
+        "out",
+        "top-n",
+        "no-tracking",
+        "execution-provider",
+        "trt-cache",
+        "trt-fp16",
+        "gpu",
+        "attitude",
+        "no-attitude",
+        "help",
+        "no-cascade",
+        "no-resolution-match",
+    ];
+    for f in &flags {
+        let k = f.replace('-', "_");
+        assert!(
+            own.contains(&f.as_str()) || keys.iter().any(|(_, key, _)| *key == k),
+            "--{f} is no key of [localize]"
+        );
+    }
+}

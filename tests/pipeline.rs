@@ -273,7 +273,7 @@ fn early_exit_and_keypoint_budget_in_the_pipeline_give_the_same_poses() {
     // and give other poses.
     let err = same_poses_as_one_process(
         "early",
-        "early_accept = 10\nview_keypoints = 120\nquery_keypoints = 200\ncascade = false",
+        "[localize]\nearly_accept = 10\nview_keypoints = 120\nquery_keypoints = 200\ncascade = false",
         &[
             "--early-accept",
             "10",
@@ -645,12 +645,20 @@ fn bad_pipeline_configs_fail_before_anything_starts() {
         ),
         (good.replace("db = \"db\"", "db = \"nowhere\""), "nowhere"),
         (
-            good.replace("[pipeline]\n", "[pipeline]\nquery_keypoints = 0\n"),
-            "query_keypoints must be in 16..=4096",
+            format!("{good}\n[localize]\nquery_keypoints = 0\n"),
+            "[localize] query_keypoints must be in 16..=4096",
         ),
         (
-            good.replace("[pipeline]\n", "[pipeline]\nview_keypoints = 5000\n"),
-            "view_keypoints must be in 16..=4096",
+            format!("{good}\n[localize]\nview_keypoints = 5000\n"),
+            "[localize] view_keypoints must be in 16..=4096",
+        ),
+        (
+            format!("{good}\n[localize]\n[localize.accept]\nmin_height_factor = 9.0\n"),
+            "[localize] min_height_factor must not exceed max_height_factor",
+        ),
+        (
+            good.replace("[pipeline]\n", "[pipeline]\nearly_accept = 60\n"),
+            "[pipeline] early_accept: the localizer's settings are in [localize] now",
         ),
         (
             good.replace("[stages.retrieve]\n", "[stages.retrieve]\nreplicas = 2\n"),
@@ -668,8 +676,8 @@ fn bad_pipeline_configs_fail_before_anything_starts() {
             "cannot be split evenly",
         ),
         (
-            good.replace("[pipeline]\n", "[pipeline]\nretrieval = \"fast\"\n"),
-            "retrieval must be auto, exact or index",
+            format!("{good}\n[localize]\nretrieval = \"fast\"\n"),
+            "unknown variant `fast`, expected one of `auto`, `exact`, `index`",
         ),
     ];
     for (i, (text, want)) in cases.iter().enumerate() {
@@ -717,12 +725,17 @@ fn an_unavailable_execution_provider_is_an_error() {
     )
     .expect("flight");
     let inst = instance("ep");
-    let text = std::fs::read_to_string(pipeline_config(dir, &inst, &models, ""))
-        .expect("cfg")
-        .replace(
-            "[stages.global-encode]\n",
-            "[stages.global-encode]\nexecution_provider = \"cuda\"\n",
-        );
+    let text = std::fs::read_to_string(pipeline_config(
+        dir,
+        &inst,
+        &format!("[localize]\n{models}"),
+        "",
+    ))
+    .expect("cfg")
+    .replace(
+        "[stages.global-encode]\n",
+        "[stages.global-encode]\nexecution_provider = \"cuda\"\n",
+    );
     let p = dir.join("ep.toml");
     std::fs::write(&p, text).expect("write");
     let o = geoloc(&["launch", "--config", p.to_str().expect("utf8")]);

@@ -188,77 +188,13 @@ enum Cmd {
         queries: PathBuf,
         #[arg(long)]
         out: PathBuf,
-        /// Candidates per frame; a list (e.g. 1,3,10,20,30,50) evaluates each (the first is the main result).
-        #[arg(long, default_value = "3", value_delimiter = ',')]
+        /// Candidates per frame (default: the published 3, `[localize] top_n` in a pipeline); a list
+        /// (e.g. 1,3,10,20,30,50) evaluates each (the first is the main result).
+        #[arg(long, value_delimiter = ',')]
         top_n: Vec<usize>,
-        /// Re-rank this many retrieved views by a cheap geometric check (mutual nearest neighbours on
-        /// the stored keypoints + RANSAC PnP) before the learned matcher runs on the best top-n;
-        /// 0 = the published rule (top-n by global similarity).
-        #[arg(long, default_value_t = 40)]
-        rerank: usize,
-        /// Keypoints per side in the re-ranking check.
-        #[arg(long, default_value_t = 256)]
-        rerank_keypoints: usize,
         /// Do not search near the previous fix first (every frame bootstraps from the whole database).
         #[arg(long)]
         no_tracking: bool,
-        /// Folder with the ONNX models (default: where the database's models were).
-        #[arg(long)]
-        models_dir: Option<PathBuf>,
-        /// RANSAC reprojection threshold (pixels; the published method used 1.0).
-        #[arg(long, default_value_t = 3.0)]
-        ransac_px: f64,
-        /// RANSAC iterations.
-        #[arg(long, default_value_t = 1000)]
-        ransac_iters: i32,
-        /// Fewest PnP inliers for a fix.
-        #[arg(long, default_value_t = 15)]
-        min_inliers: usize,
-        /// Minimal solver inside RANSAC: epnp, ap3p or sqpnp.
-        #[arg(long, default_value = "epnp", value_parser = ["epnp", "ap3p", "sqpnp"])]
-        pnp: String,
-        /// Latency option: stop at the first accepted candidate with at least this many inliers
-        /// (default: try all top-n and keep the most inliers, as the published method).
-        #[arg(long)]
-        early_accept: Option<usize>,
-        /// Match every candidate with every query keypoint (the conservative path). By default the
-        /// matching cascade matches the first candidate with the strongest --cascade-keypoints
-        /// query keypoints and, when PnP accepts it and the re-ranking's geometry of another view
-        /// agrees (none disagreeing), skips the frame's other candidates; any doubt sends the frame
-        /// down the conservative path.
-        #[arg(long)]
-        no_cascade: bool,
-        /// Query keypoints of the cascade's first match (default: half the query's, at least 64).
-        #[arg(long, value_parser = parse_keypoint_budget)]
-        cascade_keypoints: Option<usize>,
-        /// Acceptance rule: `geometric` (inlier evidence, footprint overlap, flight envelope of the
-        /// database, uncertainty, ambiguity; see ARCHITECTURE.md) or `published` (most inliers with a
-        /// correction of at most twice the grid spacing, the published method's rule).
-        #[arg(long, default_value = "geometric", value_parser = ["geometric", "published"])]
-        acceptance: String,
-        /// Reject fixes farther than this from their candidate (m). The published rule's gate
-        /// (default there: twice the grid spacing); with `geometric` only applied when given.
-        #[arg(long)]
-        max_correction_m: Option<f64>,
-        /// Keypoints extracted per query (default: the database's per-view count). The learned
-        /// matcher's cost grows with it, and so does its robustness.
-        #[arg(long, value_parser = parse_keypoint_budget)]
-        query_keypoints: Option<usize>,
-        /// Stored keypoints per database view given to the matcher, the strongest by score
-        /// (default: all the database holds). The other side of the matcher's keypoint budget.
-        #[arg(long, value_parser = parse_keypoint_budget)]
-        view_keypoints: Option<usize>,
-        /// Do not blur the query to the effective resolution of the database's renders (which come
-        /// from an ortho of `map_resolution_m`, usually coarser than a drone photo).
-        #[arg(long)]
-        no_resolution_match: bool,
-        /// Global retrieval: `auto` (the database's compact index when it has one, else the exact
-        /// scan), `exact` (every f32 descriptor, the reference) or `index` (refused without one).
-        #[arg(long, default_value = "auto", value_parser = ["auto", "exact", "index"])]
-        retrieval: String,
-        /// Inverted lists searched per query with the compact index (0 = the index's default).
-        #[arg(long, default_value_t = 0)]
-        nprobe: usize,
         /// ONNX Runtime execution provider of the feature and matcher models: cpu, cuda or
         /// tensorrt. A provider that does not load is an error, never a silent CPU fallback.
         #[arg(long, env = "GEOLOC_EXECUTION_PROVIDER", default_value = "cpu", value_parser = ["cpu", "cuda", "tensorrt"])]
@@ -274,9 +210,6 @@ enum Cmd {
         /// GPU (CUDA device id) of --execution-provider cuda or tensorrt.
         #[arg(long, env = "GEOLOC_GPU", default_value_t = 0)]
         gpu: u32,
-        /// Threads for ONNX Runtime (default: all cores).
-        #[arg(long)]
-        threads: Option<usize>,
         /// Attitude priors (image,tilt_deg,roll_deg,sigma_deg): the camera's gravity direction from
         /// the vehicle's IMU. Default: the query set's attitude.csv when it has one. The solve must
         /// agree with it, and it decides between poses the matches explain about equally well.
@@ -285,13 +218,10 @@ enum Cmd {
         /// Ignore the query set's attitude.csv (decide from the image alone).
         #[arg(long)]
         no_attitude: bool,
-        /// 1-sigma horizontal co-registration error (m, per axis) of the database's ortho against
-        /// its surface model and the world; default: what the database's manifest says.
-        #[arg(long, value_parser = parse_metres)]
-        coregistration_sigma_m: Option<f64>,
-        /// 1-sigma height error of the database's surface model (m); default: the manifest's.
-        #[arg(long, value_parser = parse_metres)]
-        dsm_sigma_m: Option<f64>,
+        /// The localizer's settings: the same names, defaults and checks as a pipeline config's
+        /// `[localize]` table.
+        #[command(flatten)]
+        loc: LocalizerConfig,
     },
     /// Make a query set from a map: a simulated flight over the config's search area with off-grid
     /// positions and headings, varying altitude, tilt and roll, and real-camera effects (exposure,
@@ -609,16 +539,6 @@ fn parse_shard(s: &str) -> Result<(usize, usize), String> {
 }
 
 /// A keypoint budget: 16..=4096 (what a stage message can carry).
-fn parse_keypoint_budget(s: &str) -> Result<usize, String> {
-    let max = geoloc_ipc_types::MAX_KEYPOINTS;
-    match s.trim().parse::<usize>() {
-        Ok(k) if (16..=max).contains(&k) => Ok(k),
-        _ => Err(format!(
-            "expected a keypoint count in 16..={max}, got '{s}'"
-        )),
-    }
-}
-
 fn parse_local(s: &str) -> Result<LocalKind, String> {
     match s {
         "sift" => Ok(LocalKind::Sift),
@@ -888,61 +808,25 @@ fn run(cli: Cli) -> Result<()> {
             queries,
             out,
             top_n,
-            rerank,
-            rerank_keypoints,
             no_tracking,
-            models_dir,
-            ransac_px,
-            ransac_iters,
-            min_inliers,
-            pnp,
-            early_accept,
-            no_cascade,
-            cascade_keypoints,
-            acceptance,
-            max_correction_m,
-            query_keypoints,
-            view_keypoints,
-            no_resolution_match,
-            retrieval,
-            nprobe,
             execution_provider,
             trt_cache,
             trt_fp16,
             gpu,
-            threads,
             attitude,
             no_attitude,
-            coregistration_sigma_m,
-            dsm_sigma_m,
+            loc,
         } => {
             geoloc_core::onnx::set_tensorrt_fp16(trt_fp16);
             geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache, gpu)?;
+            let top_n = if top_n.is_empty() {
+                vec![loc.top_n]
+            } else {
+                top_n
+            };
             let cfg = LocalizerConfig {
-                retrieval,
-                nprobe,
-                top_n: top_n.first().copied().unwrap_or(3),
-                rerank_pool: rerank,
-                rerank_keypoints,
-                ransac_reproj_px: ransac_px,
-                ransac_iterations: ransac_iters,
-                min_inliers,
-                pnp_method: pnp,
-                early_accept_inliers: early_accept,
-                cascade: !no_cascade,
-                cascade_keypoints,
-                acceptance,
-                max_correction_m,
-                query_max_keypoints: query_keypoints,
-                view_max_keypoints: view_keypoints,
-                match_resolution: !no_resolution_match,
-                models_dir,
-                threads,
-                map_error: geoloc_core::localize::MapErrorOverride {
-                    coregistration_m: coregistration_sigma_m,
-                    dsm_vertical_m: dsm_sigma_m,
-                },
-                ..LocalizerConfig::default()
+                top_n: top_n[0],
+                ..loc
             };
             let att = match (attitude, no_attitude) {
                 (Some(p), _) => AttitudeChoice::File(p),

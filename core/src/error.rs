@@ -27,6 +27,8 @@ pub enum Error {
         #[source]
         source: std::io::Error,
     },
+    #[error("invalid localizer setting: {0}")]
+    Setting(#[from] crate::localize::InvalidSetting),
     #[error("OpenCV: {0}")]
     OpenCv(#[from] opencv::Error),
 }

@@ -331,7 +331,7 @@ pub fn run_query_set(
     tracking: bool,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Vec<Vec<Row>>, Error> {
-    let prep = QueryPreparer::for_database(qs.camera, &loc.db.manifest, loc.cfg.match_resolution)?;
+    let prep = QueryPreparer::for_database(qs.camera, &loc.db.manifest, loc.cfg.resolution_match)?;
     let max_n = top_ns.iter().copied().max().unwrap_or(3).max(1);
     let mut out: Vec<Vec<Row>> = vec![Vec::new(); top_ns.len()];
     let mut prior: Option<[f64; 3]> = None;

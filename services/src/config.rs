@@ -5,14 +5,24 @@
 use std::path::{Path, PathBuf};
 
 pub use crate::stages::mavlink::profile::{Autopilot, Output};
+use geoloc_core::localize::LocalizerConfig;
 use geoloc_ipc_types::Stage;
 use serde::{Deserialize, Serialize};
+
+// The localizer's limits are the messages' capacities.
+const _: () = assert!(geoloc_core::localize::MAX_KEYPOINTS == geoloc_ipc_types::MAX_KEYPOINTS);
+const _: () = assert!(geoloc_core::localize::MAX_TOP_N <= geoloc_ipc_types::MAX_CANDIDATES);
 
 /// The whole config.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PipelineConfig {
     pub pipeline: PipelineSection,
+    /// `[localize]`: the localizer's settings, the same struct, names, defaults and checks as
+    /// `geoloc localize`'s flags (`geoloc_core::localize::LocalizerConfig`; `models_dir` is
+    /// relative to the config's folder; `[stages.X] threads` overrides `threads` per stage).
+    #[serde(default)]
+    pub localize: LocalizerConfig,
     pub stages: StagesSection,
     /// The flight-controller bridge; present = the launcher starts the `mavlink` stage.
     pub mavlink: Option<MavlinkSection>,
@@ -99,45 +109,9 @@ pub struct PipelineSection {
     /// Separates pipelines on one machine: service names and the iceoryx2 file prefix.
     #[serde(default = "default_instance")]
     pub instance: String,
-    pub models_dir: Option<PathBuf>,
-    #[serde(default = "default_top_n")]
-    pub top_n: usize,
-    /// Keypoints global-encode extracts per frame (default: the database's per-view count): the
-    /// matcher's cost grows with it (LighterGlue at 256 keypoints takes ~40 % of its time at 512;
-    /// `perf/results/2026-12-17-zero-copy-matching.md`), its robustness too.
-    pub query_keypoints: Option<usize>,
-    /// Stored keypoints per database view local-match gives the matcher, the strongest by score
-    /// (default: all the database holds), as `geoloc localize --view-keypoints N`: the other side
-    /// of the matcher's keypoint budget.
-    pub view_keypoints: Option<usize>,
-    /// Early exit, as `geoloc localize --early-accept N`: local-match stops matching a frame's
-    /// candidates once one passes PnP with at least N inliers (pnp then chooses among those
-    /// matched). Default: every candidate is matched.
-    pub early_accept: Option<usize>,
-    /// The matching cascade, as `geoloc localize` (default on; `false` = `--no-cascade`): the
-    /// first candidate is matched with the strongest `cascade_keypoints` query keypoints, and when
-    /// PnP accepts it and the re-ranking's geometry of other views corroborates it, the frame's
-    /// other candidates are not matched; otherwise every candidate is matched with every keypoint.
-    #[serde(default = "default_true")]
-    pub cascade: bool,
-    /// Query keypoints of the cascade's first match (default: half the frame's, at least 64).
-    pub cascade_keypoints: Option<usize>,
     /// Search near the last fix first.
     #[serde(default)]
     pub tracking: bool,
-    /// Acceptance rule: `geometric` (default) or `published` (see `geoloc localize --help`).
-    #[serde(default = "default_acceptance")]
-    pub acceptance: String,
-    /// Retrieved views re-ranked by the cheap geometric check before matching (0 = off).
-    #[serde(default = "default_rerank")]
-    pub rerank: usize,
-    /// Retrieval: `auto` (the database's compact index when it has one, else the exact scan),
-    /// `exact` (scan every f32 descriptor) or `index` (the compact index; refused without one).
-    #[serde(default = "default_retrieval")]
-    pub retrieval: String,
-    /// Inverted lists searched per query with the compact index (0 = the index's default).
-    #[serde(default)]
-    pub nprobe: usize,
     /// With replicas: longest a fix waits for an older frame still in another replica before it
     /// is published anyway (ms; 0 = publish in arrival order).
     #[serde(default = "default_reorder_ms")]
@@ -147,24 +121,8 @@ pub struct PipelineSection {
     pub wakeup: Wakeup,
 }
 
-fn default_acceptance() -> String {
-    "geometric".into()
-}
-
 fn default_reorder_ms() -> u64 {
     1000
-}
-
-fn default_retrieval() -> String {
-    "auto".into()
-}
-
-fn default_true() -> bool {
-    true
-}
-
-fn default_rerank() -> usize {
-    geoloc_core::localize::LocalizerConfig::default().rerank_pool
 }
 
 /// Where the frames come from: a folder of images (`dir`), a video file (`video`) or a V4L2
@@ -218,9 +176,6 @@ fn default_frame_timeout() -> f64 {
 }
 fn default_instance() -> String {
     "default".into()
-}
-fn default_top_n() -> usize {
-    3
 }
 
 /// When the launcher restarts a stage.
@@ -602,6 +557,26 @@ impl MavlinkSection {
     }
 }
 
+/// A localizer setting written in `[pipeline]`, where earlier versions read eleven of them (some
+/// under other names): refused with where it goes now, rather than as an unknown key.
+fn moved_to_localize(text: &str) -> Result<(), String> {
+    let Ok(doc) = text.parse::<toml::Table>() else {
+        return Ok(()); // the typed parse reports the syntax error with its position
+    };
+    let Some(p) = doc.get("pipeline").and_then(|p| p.as_table()) else {
+        return Ok(());
+    };
+    let keys = serde_json::to_value(LocalizerConfig::default()).unwrap_or_default();
+    if let Some(k) = p.keys().find(|k| keys.get(k.as_str()).is_some()) {
+        return Err(format!(
+            "[pipeline] {k}: the localizer's settings are in [localize] now (`{k} = ...` there, \
+             as `geoloc localize --{}`)",
+            k.replace('_', "-")
+        ));
+    }
+    Ok(())
+}
+
 impl PipelineConfig {
     /// Reads and validates a config file.
     pub fn from_file(path: &Path) -> Result<Self, String> {
@@ -623,21 +598,13 @@ impl PipelineConfig {
     /// Parses and validates for a machine with `ncpu` cores (a config checked before it is
     /// installed on the vehicle).
     pub fn from_str_for_cores(text: &str, base: &Path, ncpu: usize) -> Result<Self, String> {
+        moved_to_localize(text)?;
         let mut c: PipelineConfig = toml::from_str(text).map_err(|e| e.to_string())?;
         c.base_dir = base.to_path_buf();
+        c.localize
+            .validate()
+            .map_err(|e| format!("[localize] {e}"))?;
         let p = &c.pipeline;
-        if p.acceptance != "geometric" && p.acceptance != "published" {
-            return Err(format!(
-                "[pipeline] acceptance must be geometric or published, not '{}'",
-                p.acceptance
-            ));
-        }
-        if !matches!(p.retrieval.as_str(), "auto" | "exact" | "index") {
-            return Err(format!(
-                "[pipeline] retrieval must be auto, exact or index, not '{}'",
-                p.retrieval
-            ));
-        }
         if !(p.rate_hz > 0.0 && p.rate_hz <= 1000.0) {
             return Err("[pipeline] rate_hz must be in (0, 1000]".into());
         }
@@ -651,24 +618,6 @@ impl PipelineConfig {
             return Err(format!(
                 "[pipeline] max_in_flight must be in 1..={}",
                 geoloc_ipc_types::BUFFER
-            ));
-        }
-        for (key, v) in [
-            ("query_keypoints", p.query_keypoints),
-            ("view_keypoints", p.view_keypoints),
-            ("cascade_keypoints", p.cascade_keypoints),
-        ] {
-            if v.is_some_and(|k| !(16..=geoloc_ipc_types::MAX_KEYPOINTS).contains(&k)) {
-                return Err(format!(
-                    "[pipeline] {key} must be in 16..={}",
-                    geoloc_ipc_types::MAX_KEYPOINTS
-                ));
-            }
-        }
-        if p.top_n == 0 || p.top_n > geoloc_ipc_types::MAX_CANDIDATES {
-            return Err(format!(
-                "[pipeline] top_n must be in 1..={}",
-                geoloc_ipc_types::MAX_CANDIDATES
             ));
         }
         if p.instance.is_empty()

@@ -31,7 +31,7 @@ impl QueryEncoder {
         let threads = resolve_threads(cfg.threads);
         let mut fc: FeatureConfig = fi.config.clone();
         fc.threads = threads;
-        fc.max_keypoints = cfg.query_max_keypoints.unwrap_or(fc.max_keypoints);
+        fc.max_keypoints = cfg.query_keypoints.unwrap_or(fc.max_keypoints);
         if let Some(name) = fc.local.model_file() {
             let p = model_path(&cfg.models_dir, &fi.config.local_model, name);
             check_model(db, &p)?;

@@ -74,7 +74,7 @@ pub fn match_cascade<T, E>(
         }
     }
     for &view in rest {
-        let tried = run(view, query_n, cfg.early_accept_inliers.is_some())?;
+        let tried = run(view, query_n, cfg.early_accept.is_some())?;
         let done = tried.1.as_ref().is_some_and(|r| cfg.ends_matching(r));
         out.push(tried);
         if done {
@@ -217,7 +217,7 @@ impl CandidateMatcher {
         }
         Ok(Self {
             matcher: matcher_for(kind, model.as_deref(), resolve_threads(cfg.threads))?,
-            view_keypoints: cfg.view_max_keypoints,
+            view_keypoints: cfg.view_keypoints,
             cache: Default::default(),
         })
     }

@@ -18,7 +18,8 @@ use super::uncertainty::{
     rot_from_rvec, sigma_h, split_cov, AttitudePrior, ErrorTerms, Linearisation, Minimum,
 };
 use super::{
-    k_mat, Acceptance, CandidateResult, Correspondences, Fix, LocalizerConfig, StageTimes,
+    k_mat, Acceptance, AcceptanceRule, CandidateResult, Correspondences, Fix, LocalizerConfig,
+    PnpMethod, StageTimes,
 };
 
 /// Stage "pnp": pose from one candidate's correspondences and its acceptance.
@@ -58,12 +59,12 @@ pub fn solve_candidate(
         res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
         return Ok(res);
     }
-    let method = match cfg.pnp_method.as_str() {
-        "ap3p" => calib3d::SOLVEPNP_AP3P,
-        "sqpnp" => calib3d::SOLVEPNP_SQPNP,
-        _ => calib3d::SOLVEPNP_EPNP,
+    let method = match cfg.pnp {
+        PnpMethod::Ap3p => calib3d::SOLVEPNP_AP3P,
+        PnpMethod::Sqpnp => calib3d::SOLVEPNP_SQPNP,
+        PnpMethod::Epnp => calib3d::SOLVEPNP_EPNP,
     };
-    let published = cfg.acceptance == "published";
+    let published = cfg.acceptance == AcceptanceRule::Published;
     let max_correction = if published {
         Some(
             cfg.max_correction_m
@@ -76,14 +77,14 @@ pub fn solve_candidate(
         &cam,
         &pts3,
         &c.pts2,
-        cfg.ransac_reproj_px,
-        cfg.ransac_iterations,
+        cfg.ransac_px,
+        cfg.ransac_iters,
         method,
     )? {
         None => res.reject = Some("pnp_failed"),
         Some(mut p) => {
             let map = cfg.map_error.apply(MapError::of(&db.manifest));
-            let tau = inlier_threshold(cfg.ransac_reproj_px);
+            let tau = inlier_threshold(cfg.ransac_px);
             let model = assess(&cam, &mut p, &pts3, &c.pts2, &map, attitude, tau)?;
             res.inliers = p.inliers;
             let centre = p.centre + origin;
@@ -195,8 +196,8 @@ fn geometric_reject(
     } else if !at_least(r.overlap, a.min_footprint_overlap) {
         Some("footprint_mismatch")
     } else if !at_least(agl, f64::MIN_POSITIVE)
-        || (lo_alt.is_finite() && agl < a.height_factor[0] * lo_alt)
-        || (hi_alt > 0.0 && agl > a.height_factor[1] * hi_alt)
+        || (lo_alt.is_finite() && agl < a.min_height_factor * lo_alt)
+        || (hi_alt > 0.0 && agl > a.max_height_factor * hi_alt)
     {
         Some("height_outside_envelope")
     } else if pose.tilt_deg < lo_tilt - a.max_tilt_below_db_deg {
@@ -225,7 +226,7 @@ pub fn choose(
         .max_by_key(|(_, r)| r.inliers)
         .map(|(i, _)| i);
     let ambiguous = best.is_some_and(|b| {
-        cfg.acceptance != "published"
+        cfg.acceptance != AcceptanceRule::Published
             && results.iter().enumerate().any(|(j, r)| {
                 let (Some(p), Some(q)) = (r.pose, results[b].pose) else {
                     return false;
@@ -292,7 +293,7 @@ pub fn choose(
 /// between the accepted candidates included: accepted candidates that disagree widely make the
 /// frame uncertain even when each alone was certain enough.
 fn fix_uncertain(cfg: &LocalizerConfig, results: &[CandidateResult], best: usize) -> bool {
-    cfg.acceptance != "published"
+    cfg.acceptance != AcceptanceRule::Published
         && results[best]
             .position_cov
             .map(|c| sigma_h(&(c + candidate_spread(results, best))))
@@ -573,7 +574,7 @@ mod tests {
         let agree = [cand(0.8, 43), cand(0.0, 33), cand(0.4, 26)];
         assert!(!fix_uncertain(&cfg, &agree, 0));
         let published = LocalizerConfig {
-            acceptance: "published".into(),
+            acceptance: AcceptanceRule::Published,
             ..LocalizerConfig::default()
         };
         assert!(!fix_uncertain(&published, &split, 0));

@@ -13,7 +13,7 @@ use crate::features::{self};
 use crate::Error;
 
 use super::uncertainty::rot_from_rvec;
-use super::{k_mat, LocalizerConfig};
+use super::{k_mat, LocalizerConfig, Retrieval};
 
 /// The re-ranking's geometric check of one view, independent of the learned matcher: the RANSAC
 /// PnP inliers of the mutual nearest-neighbour matches on the view's stored 3D points, and where
@@ -146,7 +146,7 @@ pub fn rerank(
     let mut scored: Vec<Scored> = tier1[..verify]
         .par_iter()
         .map(|(view, sim, p3, p2)| -> Result<_, Error> {
-            let (inl, centre) = ransac_inliers(&cam, p3, p2, cfg.ransac_reproj_px, 100)?;
+            let (inl, centre) = ransac_inliers(&cam, p3, p2, cfg.ransac_px, 100)?;
             let o = db.pose(*view).position;
             let centre = centre.map(|c| [c[0] + o[0], c[1] + o[1], c[2] + o[2]]);
             Ok((*view, *sim, inl, p3.len(), centre))
@@ -348,9 +348,9 @@ pub fn retrieve_global(
     n: usize,
     subset: Option<&[usize]>,
 ) -> Result<Vec<(usize, f32)>, Error> {
-    match (cfg.retrieval.as_str(), db.index()) {
-        ("exact", _) | ("auto", None) => Ok(retrieve(db, query, n, subset)),
-        ("index" | "auto", Some(ix)) => {
+    match (cfg.retrieval, db.index()) {
+        (Retrieval::Exact, _) | (Retrieval::Auto, None) => Ok(retrieve(db, query, n, subset)),
+        (Retrieval::Index | Retrieval::Auto, Some(ix)) => {
             let Some(q) = ix.project(query) else {
                 return Ok(Vec::new());
             };
@@ -359,19 +359,16 @@ pub fn retrieve_global(
                 None => ix.search(&q, n, cfg.nprobe),
             })
         }
-        ("index", None) => Err(Error::Config(format!(
+        (Retrieval::Index, None) => Err(Error::Config(format!(
             "retrieval 'index': {} has no compact index (build it with [index] build = \"always\" \
              in the area config, or `geoloc index-db`)",
             db.dir.display()
-        ))),
-        (other, _) => Err(Error::Config(format!(
-            "retrieval '{other}': use auto, exact or index"
         ))),
     }
 }
 
 /// Retrieval as the localizer runs it: the top `n` by global similarity, or with re-ranking
-/// (`cfg.rerank_pool > n`) the best `n` of the top `rerank_pool` after [`rerank`], with its
+/// (`cfg.rerank > n`) the best `n` of the top `rerank_pool` after [`rerank`], with its
 /// evidence.
 pub fn retrieve_candidates(
     db: &Database,
@@ -382,8 +379,8 @@ pub fn retrieve_candidates(
     n: usize,
     subset: Option<&[usize]>,
 ) -> Result<Retrieved, Error> {
-    if cfg.rerank_pool > n {
-        let pool = retrieve_global(db, cfg, global, cfg.rerank_pool, subset)?;
+    if cfg.rerank > n {
+        let pool = retrieve_global(db, cfg, global, cfg.rerank, subset)?;
         rerank(db, cfg, keypoints, descriptors, &pool, n)
     } else {
         Ok(Retrieved {

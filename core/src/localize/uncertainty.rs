@@ -11,19 +11,12 @@
 use nalgebra::{DMatrix, Matrix3, Matrix3x6, Matrix6, Rotation3, Unit, Vector3, Vector6};
 use opencv::core::{Mat, Point2f, Point3f, TermCriteria, Vector, CV_64F};
 use opencv::prelude::*;
-use serde::{Deserialize, Serialize};
 
 use crate::camera::Camera;
 use crate::db::MapError;
-use crate::Error;
 
-/// The integrator's overrides of the database's map error at localization time.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct MapErrorOverride {
-    pub coregistration_m: Option<f64>,
-    pub dsm_vertical_m: Option<f64>,
-}
+use super::MapErrorOverride;
+use crate::Error;
 
 impl MapErrorOverride {
     /// `base` with the overrides applied.
@@ -31,8 +24,9 @@ impl MapErrorOverride {
         MapError::new(
             base.ortho_resolution_m,
             base.dsm_resolution_m,
-            self.coregistration_m.or(base.declared_coregistration_m),
-            self.dsm_vertical_m.or(base.declared_dsm_sigma_m),
+            self.coregistration_sigma_m
+                .or(base.declared_coregistration_m),
+            self.dsm_sigma_m.or(base.declared_dsm_sigma_m),
         )
     }
 }

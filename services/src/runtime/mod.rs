@@ -81,25 +81,11 @@ impl Env {
 
     /// The localizer settings of this pipeline (as `geoloc localize` would run them).
     pub fn localizer_config(&self) -> LocalizerConfig {
+        let l = &self.cfg.localize;
         LocalizerConfig {
-            top_n: self.cfg.pipeline.top_n,
-            acceptance: self.cfg.pipeline.acceptance.clone(),
-            rerank_pool: self.cfg.pipeline.rerank,
-            retrieval: self.cfg.pipeline.retrieval.clone(),
-            nprobe: self.cfg.pipeline.nprobe,
-            query_max_keypoints: self.cfg.pipeline.query_keypoints,
-            view_max_keypoints: self.cfg.pipeline.view_keypoints,
-            early_accept_inliers: self.cfg.pipeline.early_accept,
-            cascade: self.cfg.pipeline.cascade,
-            cascade_keypoints: self.cfg.pipeline.cascade_keypoints,
-            models_dir: self
-                .cfg
-                .pipeline
-                .models_dir
-                .as_ref()
-                .map(|p| self.cfg.resolve(p)),
-            threads: self.cfg.stages.get(self.stage).threads,
-            ..LocalizerConfig::default()
+            models_dir: l.models_dir.as_ref().map(|p| self.cfg.resolve(p)),
+            threads: self.cfg.stages.get(self.stage).threads.or(l.threads),
+            ..l.clone()
         }
     }
 

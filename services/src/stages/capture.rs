@@ -24,7 +24,7 @@ impl FrameSource for Capture {
         let prep = QueryPreparer::for_database(
             source_camera(&ctx.cfg)?,
             &ctx.db.manifest,
-            ctx.localizer_config().match_resolution,
+            ctx.localizer_config().resolution_match,
         )?;
         let src = Source::open(&ctx.cfg)?;
         let (w, h) = (cam.width as usize, cam.height as usize);

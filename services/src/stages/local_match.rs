@@ -89,7 +89,7 @@ impl Transform for LocalMatch {
     }
 
     fn output(ctx: &Ctx) -> Result<Self::Port, StageError> {
-        let top_n = ctx.cfg.pipeline.top_n.min(MAX_CANDIDATES);
+        let top_n = ctx.cfg.localize.top_n.min(MAX_CANDIDATES);
         Ok(Out::open(
             &ctx.node,
             &ctx.names.matches,

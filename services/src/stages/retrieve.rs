@@ -28,7 +28,7 @@ impl Transform for Retrieve {
     fn open(ctx: &mut Ctx) -> Result<Self, StageError> {
         Ok(Self {
             lcfg: ctx.localizer_config(),
-            top_n: ctx.cfg.pipeline.top_n.min(MAX_CANDIDATES),
+            top_n: ctx.cfg.localize.top_n.min(MAX_CANDIDATES),
             poses: PoseIn::open(&ctx.node, &ctx.names.poses, &ctx.attrs)?,
             prior: None,
         })

@@ -366,7 +366,7 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
         .map(|i| row(&ctx, &frame, &qs, i, by_index.get(&i).copied()))
         .collect();
     write_timings(&out.join("timings.csv"), got.values())?;
-    write_outputs(&ctx.db, &qs, &out, &[ctx.cfg.pipeline.top_n], &[rows])?;
+    write_outputs(&ctx.db, &qs, &out, &[ctx.cfg.localize.top_n], &[rows])?;
     crate::profile::write_trace(&out.join("timings.csv"), &out.join("trace.json"))?;
     // The report a person opens: the fixes on the map, the frames, the stages' latency.
     let extras = crate::profile::report_extras(
