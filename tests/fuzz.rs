@@ -549,7 +549,9 @@ fn pipeline_config_refuses_non_finite_timings() {
     ] {
         let bad = base.replacen(from, to, 1);
         assert_ne!(bad, base, "{from} not in the corpus file");
-        let e = geoloc_services::PipelineConfig::from_str(&bad, dir).expect_err(to);
+        let e = geoloc_services::PipelineConfig::from_str(&bad, dir)
+            .expect_err(to)
+            .to_string();
         assert!(e.contains(says), "{to}: {e}");
     }
 }

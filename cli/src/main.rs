@@ -589,7 +589,11 @@ fn exit_code(e: &anyhow::Error) -> u8 {
             return 3;
         }
         if let Some(l) = c.downcast_ref::<geoloc_launch::LaunchError>() {
-            if matches!(l, geoloc_launch::LaunchError::Config(_)) {
+            if matches!(
+                l,
+                geoloc_launch::LaunchError::Config(_)
+                    | geoloc_launch::LaunchError::PipelineConfig(_)
+            ) {
                 return 2;
             }
         }

@@ -24,6 +24,8 @@ use nix::unistd::Pid;
 pub enum LaunchError {
     #[error("config: {0}")]
     Config(String),
+    #[error("config: {0}")]
+    PipelineConfig(#[from] geoloc_services::config::ConfigError),
     #[error("{0}")]
     Runtime(String),
 }
@@ -156,7 +158,7 @@ pub fn launch_with(
     opts: &LaunchOptions,
     mut log: impl FnMut(&str),
 ) -> Result<LaunchReport, LaunchError> {
-    let cfg = PipelineConfig::from_file(cfg_path).map_err(LaunchError::Config)?;
+    let cfg = PipelineConfig::from_file(cfg_path)?;
     let cfg_path = std::path::absolute(cfg_path).unwrap_or_else(|_| cfg_path.to_path_buf());
     let view = match (opts.view, &cfg.view) {
         (Some(a), _) => Some(a),

@@ -557,6 +557,13 @@ impl MavlinkSection {
     }
 }
 
+/// This machine's cores.
+fn cores() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
 /// A localizer setting written in `[pipeline]`, where earlier versions read eleven of them (some
 /// under other names): refused with where it goes now, rather than as an unknown key.
 fn moved_to_localize(text: &str) -> Result<(), String> {
@@ -577,27 +584,51 @@ fn moved_to_localize(text: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// Why a pipeline config was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file's text was refused: a TOML error or a setting out of its range, with its section.
+    #[error("{path}: {why}")]
+    InFile { path: PathBuf, why: String },
+    /// A text (not read from a file) was refused.
+    #[error("{0}")]
+    Invalid(String),
+}
+
 impl PipelineConfig {
     /// Reads and validates a config file.
-    pub fn from_file(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
         let base = std::path::absolute(&base).unwrap_or(base);
-        Self::from_str(&text, &base).map_err(|e| format!("{}: {e}", path.display()))
+        Self::parse(&text, &base, cores()).map_err(|why| ConfigError::InFile {
+            path: path.to_path_buf(),
+            why,
+        })
     }
 
     /// Parses and validates for this machine (its cores).
-    pub fn from_str(text: &str, base: &Path) -> Result<Self, String> {
-        let ncpu = std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1);
-        Self::from_str_for_cores(text, base, ncpu)
+    pub fn from_str(text: &str, base: &Path) -> Result<Self, ConfigError> {
+        Self::from_str_for_cores(text, base, cores())
     }
 
     /// Parses and validates for a machine with `ncpu` cores (a config checked before it is
     /// installed on the vehicle).
-    pub fn from_str_for_cores(text: &str, base: &Path, ncpu: usize) -> Result<Self, String> {
+    pub fn from_str_for_cores(text: &str, base: &Path, ncpu: usize) -> Result<Self, ConfigError> {
+        Self::parse(text, base, ncpu).map_err(ConfigError::Invalid)
+    }
+
+    /// Parses and validates; the message names the section and key.
+    fn parse(text: &str, base: &Path, ncpu: usize) -> Result<Self, String> {
         moved_to_localize(text)?;
         let mut c: PipelineConfig = toml::from_str(text).map_err(|e| e.to_string())?;
         c.base_dir = base.to_path_buf();
@@ -755,6 +786,7 @@ mod tests {
 
     fn with(mavlink: &str) -> Result<PipelineConfig, String> {
         PipelineConfig::from_str(&format!("{BASE}[mavlink]\n{mavlink}\n"), Path::new("/tmp"))
+            .map_err(|e| e.to_string())
     }
 
     #[test]
@@ -815,6 +847,9 @@ mod tests {
         assert_eq!(gpus, [2, 5, 2]);
         assert_eq!(c.replica_gpu(Stage::GlobalEncode, 0), 0, "default device 0");
         let e = cfg("gpus = [0]").expect_err("cpu with gpus");
-        assert!(e.contains("gpus needs execution_provider"), "{e}");
+        assert!(
+            e.to_string().contains("gpus needs execution_provider"),
+            "{e}"
+        );
     }
 }
