@@ -82,9 +82,20 @@ pub struct Coregistration {
     /// Normalised correlation of the edge maps at the best shift and at no shift.
     pub peak: f64,
     pub at_zero: f64,
-    /// The grid the correlation ran on (m per cell) and the search radius (m).
+    /// The grid the correlation ran on (m per cell) and the search radius (m), widened from
+    /// max(8 m, 8 cells) up to 24 m while the peak lay on the window's edge.
     pub cell_m: f64,
     pub searched_m: f64,
+    /// The peak still lay on the window's edge at the widest search: not a measurement.
+    pub at_limit: bool,
+    /// The estimate's 1-sigma (m, east and north): the spread of the estimate over tiles of the
+    /// area drawn with replacement (a bootstrap, `COREG_DRAWS` draws of `COREG_TILES`^2 tiles).
+    pub sigma_m: [f64; 2],
+    /// The bootstrap's estimates (m).
+    #[serde(skip)]
+    pub draws_m: Vec<[f64; 2]>,
+    /// The share of the draws whose best shift correlates better than no shift.
+    pub beats_unshifted: f64,
 }
 
 /// The whole report.
@@ -332,39 +343,64 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
         Some(c) => {
             let (e, n) = (c.shift_m[0], c.shift_m[1]);
             let tol = (2.0 * used).max(di.pixel_size_m);
-            let at_limit = e.abs().max(n.abs()) > c.searched_m - c.cell_m;
+            let sig = c.sigma_m[0].hypot(c.sigma_m[1]);
+            let beyond = c.share_beyond(tol);
             if c.peak < COREG_TRUSTED {
                 r.add(
                     Severity::Warning,
                     "coregistration",
                     format!(
                         "the ortho's edges and the surface model's correlate weakly (peak {:.2} < {COREG_TRUSTED}): \
-                         the estimate ({e:.1} m E, {n:.1} m N) is not trusted. The surface model shows little \
-                         relief at its resolution, shadows dominate the ortho's edges, or a raster is flipped or \
-                         of another place; declare what you know ([map] coregistration_sigma_m)",
+                         not measured (the best match, {e:.1} m E, {n:.1} m N, is not trusted). The surface model \
+                         shows little relief at its resolution, shadows dominate the ortho's edges, or a raster is \
+                         flipped or of another place; declare what you know ([map] coregistration_sigma_m)",
                         c.peak
                     ),
                 );
-            } else if at_limit {
+            } else if c.at_limit {
+                r.add(
+                    Severity::Warning,
+                    "coregistration",
+                    format!(
+                        "not measured: the ortho's best match with the surface model stays on the edge of the \
+                         search window ({e:.1} m E, {n:.1} m N; searched +-{:.0} m), which is a failed \
+                         measurement, not a shift. Compare the rasters by eye (the preview), and declare what \
+                         you know ([map] coregistration_sigma_m, ortho_shift_m)",
+                        c.searched_m
+                    ),
+                );
+            } else if e.hypot(n) - 2.0 * sig > tol && beyond >= 0.95 && c.beats_unshifted >= 0.95 {
                 r.add(
                     Severity::Problem,
                     "coregistration",
                     format!(
-                        "the ortho's best match with the surface model lies at the search limit ({e:.1} m E, \
-                         {n:.1} m N; searched {:.0} m): they are misplaced by at least that much",
-                        c.searched_m
+                        "the ortho lies {e:.1} m east and {n:.1} m north of the surface model (+-{sig:.1} m, 1 sigma \
+                         over {COREG_DRAWS} draws of the area's tiles: more than 2 sigma beyond the tolerance of \
+                         {tol:.1} m = 2 ortho pixels or one surface cell, {:.0} % of the draws beyond it; edge \
+                         correlation {:.2} there, {:.2} unshifted): fix the rasters, or set [map] ortho_shift_m = [{:.1}, {:.1}] if the surface \
+                         model is the right one",
+                        100.0 * beyond,
+                        c.peak,
+                        c.at_zero,
+                        -e,
+                        -n
                     ),
                 );
             } else if e.hypot(n) > tol {
                 r.add(
-                    Severity::Problem,
+                    Severity::Warning,
                     "coregistration",
                     format!(
-                        "the ortho lies {e:.1} m east and {n:.1} m north of the surface model (edge correlation \
-                         {:.2} there, {:.2} unshifted; tolerance {tol:.1} m = 2 ortho pixels or one surface \
-                         cell): fix the rasters, or set [map] ortho_shift_m = [{:.1}, {:.1}] if the surface \
-                         model is the right one",
-                        c.peak, c.at_zero, -e, -n
+                        "cannot tell whether the ortho is off the surface model: the estimate {e:.1} m E, \
+                         {n:.1} m N (+-{sig:.1} m over {COREG_DRAWS} draws of the area's tiles) is not 2 sigma \
+                         beyond the tolerance of {tol:.1} m ({:.0} % of the draws beyond it; {:.0} % correlate \
+                         better than no shift; edge \
+                         correlation {:.2} there, {:.2} unshifted); declare what you know ([map] \
+                         coregistration_sigma_m)",
+                        100.0 * beyond,
+                        100.0 * c.beats_unshifted,
+                        c.peak,
+                        c.at_zero
                     ),
                 );
             } else {
@@ -373,7 +409,7 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
                     "coregistration",
                     format!(
                         "ortho on the surface model within {tol:.1} m (estimated {e:.1} m E, {n:.1} m N, \
-                         edge correlation {:.2})",
+                         +-{sig:.1} m; edge correlation {:.2})",
                         c.peak
                     ),
                 );
@@ -554,71 +590,201 @@ pub fn coregistration(map: &MapData) -> Option<Coregistration> {
     // the ortho's edges are sharp and also hold texture).
     let ga = high_pass(&smooth(&gradient(&lum, w, h), w, h), w, h);
     let gb = high_pass(&smooth(&gradient(&hgt, w, h), w, h), w, h);
-    let ncc = |dx: isize, dy: isize| -> Option<f64> {
-        // The ortho's edge at (c + dx, r + dy) against the surface model's at (c, r).
-        let (mut n, mut sa, mut sb, mut saa, mut sbb, mut sab) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-        let r0 = rad as isize;
-        for r in r0..(h as isize - r0) {
-            for c in r0..(w as isize - r0) {
-                let a = ga[((r + dy) * w as isize + c + dx) as usize];
-                let b = gb[(r * w as isize + c) as usize];
-                if a.is_finite() && b.is_finite() {
-                    n += 1.0;
-                    sa += a;
-                    sb += b;
-                    saa += a * a;
-                    sbb += b * b;
-                    sab += a * b;
+    // The correlation is summed per tile (COREG_TILES x COREG_TILES over the grid), so that the
+    // estimate can be repeated on tiles drawn with replacement (a bootstrap): its spread is the
+    // estimate's uncertainty, measured from the rasters themselves.
+    let rmax = ((24.0 / cell).ceil() as usize).max(rad).min(w.min(h) / 4);
+    let mut rad = rad;
+    loop {
+        let est = estimate_at(&ga, &gb, w, h, rad, cell)?;
+        let on_edge = est.best.1.unsigned_abs() == rad || est.best.2.unsigned_abs() == rad;
+        if on_edge && rad < rmax {
+            rad = (2 * rad).min(rmax); // a peak on the window's edge: look farther
+            continue;
+        }
+        return Some(est.finish(cell, rad, on_edge));
+    }
+}
+
+/// A correlation peak: (correlation, dx, dy) of the best integer shift, the refined shift (cells),
+/// and the correlation at no shift.
+type Peak = ((f64, isize, isize), [f64; 2], f64);
+
+/// Tiles per side of the correlation grid for the bootstrap.
+const COREG_TILES: usize = 4;
+/// Bootstrap draws of the tiles.
+const COREG_DRAWS: usize = 200;
+
+/// Correlation moments (n, sum a, sum b, sum aa, sum bb, sum ab) of each tile at each shift.
+struct TileMoments {
+    rad: usize,
+    /// `[shift][tile]`, shift index `(dy + rad) * (2 rad + 1) + dx + rad`.
+    m: Vec<[[f64; 6]; COREG_TILES * COREG_TILES]>,
+    /// The best shift over all tiles: (correlation, dx, dy).
+    best: (f64, isize, isize),
+}
+
+fn ncc_of(m: &[f64; 6]) -> Option<f64> {
+    let [n, sa, sb, saa, sbb, sab] = *m;
+    if n < 100.0 {
+        return None;
+    }
+    let va = saa - sa * sa / n;
+    let vb = sbb - sb * sb / n;
+    (va > 0.0 && vb > 0.0).then(|| (sab - sa * sb / n) / (va * vb).sqrt())
+}
+
+/// The moments of the ortho's edges `ga` shifted by up to `rad` cells against the surface
+/// model's `gb`, per tile.
+fn estimate_at(
+    ga: &[f64],
+    gb: &[f64],
+    w: usize,
+    h: usize,
+    rad: usize,
+    _cell: f64,
+) -> Option<TileMoments> {
+    let ri = rad as isize;
+    let side = 2 * rad + 1;
+    let (iw, ih) = (w - 2 * rad, h - 2 * rad);
+    let mut m = vec![[[0.0; 6]; COREG_TILES * COREG_TILES]; side * side];
+    for dy in -ri..=ri {
+        for dx in -ri..=ri {
+            let acc = &mut m[((dy + ri) as usize) * side + (dx + ri) as usize];
+            for r in ri..(h as isize - ri) {
+                let ty = ((r - ri) as usize * COREG_TILES / ih).min(COREG_TILES - 1);
+                for c in ri..(w as isize - ri) {
+                    let a = ga[((r + dy) * w as isize + c + dx) as usize];
+                    let b = gb[(r * w as isize + c) as usize];
+                    if a.is_finite() && b.is_finite() {
+                        let tx = ((c - ri) as usize * COREG_TILES / iw).min(COREG_TILES - 1);
+                        let t = &mut acc[ty * COREG_TILES + tx];
+                        t[0] += 1.0;
+                        t[1] += a;
+                        t[2] += b;
+                        t[3] += a * a;
+                        t[4] += b * b;
+                        t[5] += a * b;
+                    }
                 }
             }
         }
-        if n < 100.0 {
-            return None;
-        }
-        let va = saa - sa * sa / n;
-        let vb = sbb - sb * sb / n;
-        (va > 0.0 && vb > 0.0).then(|| (sab - sa * sb / n) / (va * vb).sqrt())
+    }
+    let mut tm = TileMoments {
+        rad,
+        m,
+        best: (f64::MIN, 0, 0),
     };
-    let ri = rad as isize;
-    let mut table = vec![f64::NAN; (2 * rad + 1) * (2 * rad + 1)];
-    let mut best = (f64::MIN, 0isize, 0isize);
-    for dy in -ri..=ri {
-        for dx in -ri..=ri {
-            if let Some(v) = ncc(dx, dy) {
-                table[((dy + ri) * (2 * ri + 1) + dx + ri) as usize] = v;
-                if v > best.0 {
+    let all: Vec<usize> = (0..COREG_TILES * COREG_TILES).collect();
+    tm.best = tm.peak(&all)?.0;
+    Some(tm)
+}
+
+impl TileMoments {
+    /// The correlation at every shift over the tiles `tiles` (a tile may repeat).
+    fn table(&self, tiles: &[usize]) -> Vec<f64> {
+        self.m
+            .iter()
+            .map(|per| {
+                let mut s = [0.0; 6];
+                for &t in tiles {
+                    for k in 0..6 {
+                        s[k] += per[t][k];
+                    }
+                }
+                ncc_of(&s).unwrap_or(f64::NAN)
+            })
+            .collect()
+    }
+
+    /// The best integer shift over `tiles` and its sub-cell refinement (cells).
+    fn peak(&self, tiles: &[usize]) -> Option<Peak> {
+        let table = self.table(tiles);
+        let (ri, side) = (self.rad as isize, 2 * self.rad + 1);
+        let at = |dx: isize, dy: isize| -> f64 {
+            if dx.abs() > ri || dy.abs() > ri {
+                return f64::NAN;
+            }
+            table[((dy + ri) as usize) * side + (dx + ri) as usize]
+        };
+        let mut best = (f64::MIN, 0isize, 0isize);
+        for dy in -ri..=ri {
+            for dx in -ri..=ri {
+                let v = at(dx, dy);
+                if v.is_finite() && v > best.0 {
                     best = (v, dx, dy);
                 }
             }
         }
-    }
-    if best.0 == f64::MIN {
-        return None;
-    }
-    let at = |dx: isize, dy: isize| -> f64 {
-        if dx.abs() > ri || dy.abs() > ri {
-            return f64::NAN;
+        if best.0 == f64::MIN {
+            return None;
         }
-        table[((dy + ri) * (2 * ri + 1) + dx + ri) as usize]
-    };
-    let refine = |m: f64, z: f64, p: f64| -> f64 {
-        let d = m - 2.0 * z + p;
-        if d.is_finite() && d < 0.0 {
-            (0.5 * (m - p) / d).clamp(-0.5, 0.5)
-        } else {
-            0.0
+        let refine = |m: f64, z: f64, p: f64| -> f64 {
+            let d = m - 2.0 * z + p;
+            if d.is_finite() && d < 0.0 {
+                (0.5 * (m - p) / d).clamp(-0.5, 0.5)
+            } else {
+                0.0
+            }
+        };
+        let (v, bx, by) = best;
+        let fx = bx as f64 + refine(at(bx - 1, by), v, at(bx + 1, by));
+        let fy = by as f64 + refine(at(bx, by - 1), v, at(bx, by + 1));
+        Some((best, [fx, fy], at(0, 0)))
+    }
+
+    /// The estimate over all tiles, and its bootstrap over the tiles (seeded: the same rasters
+    /// give the same report).
+    fn finish(&self, cell: f64, rad: usize, at_limit: bool) -> Coregistration {
+        let all: Vec<usize> = (0..COREG_TILES * COREG_TILES).collect();
+        let ((v, _, _), f, zero) =
+            self.peak(&all)
+                .unwrap_or(((f64::NAN, 0, 0), [0.0; 2], f64::NAN));
+        let mut rng = fastrand::Rng::with_seed(7);
+        let mut draws: Vec<[f64; 2]> = Vec::with_capacity(COREG_DRAWS);
+        let mut beats_zero = 0usize;
+        for _ in 0..COREG_DRAWS {
+            let pick: Vec<usize> = (0..all.len()).map(|_| rng.usize(0..all.len())).collect();
+            if let Some(((bv, _, _), bf, bz)) = self.peak(&pick) {
+                draws.push([bf[0] * cell, bf[1] * cell]);
+                if bv > bz {
+                    beats_zero += 1;
+                }
+            }
         }
-    };
-    let (v, bx, by) = best;
-    let fx = bx as f64 + refine(at(bx - 1, by), v, at(bx + 1, by));
-    let fy = by as f64 + refine(at(bx, by - 1), v, at(bx, by + 1));
-    Some(Coregistration {
-        shift_m: [fx * cell, fy * cell],
-        peak: v,
-        at_zero: at(0, 0),
-        cell_m: cell,
-        searched_m: rad as f64 * cell,
-    })
+        let n = draws.len().max(1) as f64;
+        let mean = [
+            draws.iter().map(|d| d[0]).sum::<f64>() / n,
+            draws.iter().map(|d| d[1]).sum::<f64>() / n,
+        ];
+        let sd = [0, 1].map(|k| {
+            (draws.iter().map(|d| (d[k] - mean[k]).powi(2)).sum::<f64>() / (n - 1.0).max(1.0))
+                .sqrt()
+        });
+        Coregistration {
+            shift_m: [f[0] * cell, f[1] * cell],
+            sigma_m: sd,
+            draws_m: draws,
+            beats_unshifted: beats_zero as f64 / n,
+            peak: v,
+            at_zero: zero,
+            cell_m: cell,
+            searched_m: rad as f64 * cell,
+            at_limit,
+        }
+    }
+}
+
+impl Coregistration {
+    /// The share of the bootstrap's estimates farther than `tol` from no shift.
+    pub fn share_beyond(&self, tol: f64) -> f64 {
+        let n = self.draws_m.len().max(1) as f64;
+        self.draws_m
+            .iter()
+            .filter(|d| d[0].hypot(d[1]) > tol)
+            .count() as f64
+            / n
+    }
 }
 
 /// The ortho (at most 1024 pixels a side) with the surface model's missing cells in red, the search
@@ -718,6 +884,24 @@ mod tests {
 
     /// On the synthetic area (buildings and trees stand up in its surface model, and the texture is
     /// drawn from the same scene) the edges line up, and a texture moved 3 m east is found 3 m east.
+    #[test]
+    fn coregistration_measures_its_own_uncertainty_and_an_edge_peak_is_no_measurement() {
+        let mut map = generate(&SynthParams::default());
+        map.texture.x0 += 3.0;
+        let c = coregistration(&map).expect("estimate");
+        let sig = c.sigma_m[0].hypot(c.sigma_m[1]);
+        assert!(!c.at_limit && sig > 0.0 && sig < 1.0, "{c:?}");
+        assert!((c.shift_m[0] - 3.0).abs() < 3.0 * sig + 0.3, "{c:?}");
+        assert!(
+            c.share_beyond(1.0) > 0.95 && c.beats_unshifted > 0.95,
+            "{c:?}"
+        );
+        // Beyond the widest search: never taken for a shift of the search's size.
+        map.texture.x0 += 60.0;
+        let c = coregistration(&map).expect("estimate");
+        assert!(c.at_limit || c.peak < COREG_TRUSTED, "{c:?}");
+    }
+
     #[test]
     fn coregistration_finds_a_known_shift() {
         let mut map = generate(&SynthParams::default());
