@@ -46,6 +46,7 @@ fn onnx_extractors_and_contract() {
             local_model: Some(models.join(file)),
             global_model: None,
             threads: 2,
+            execution: Default::default(),
         };
         let mut e = local_extractor(&fc).expect("load model");
         let f = e.extract(img.view(), None).expect("extract");
@@ -66,7 +67,12 @@ fn onnx_extractors_and_contract() {
             .expect("extract");
         assert_eq!(f2.descriptors.float_dim(), dim);
     }
-    let mut g = EffnetDescriptor::new(&models.join("effnet_lite0_gem.onnx"), 2).expect("effnet");
+    let mut g = EffnetDescriptor::new(
+        &models.join("effnet_lite0_gem.onnx"),
+        2,
+        &Default::default(),
+    )
+    .expect("effnet");
     let d = g.describe(img.view()).expect("describe");
     assert_eq!(d.len(), 1280);
     assert!((d.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4);
@@ -76,17 +82,24 @@ fn onnx_extractors_and_contract() {
         LocalKind::Xfeat,
         100,
         1,
+        &Default::default(),
     )
     .err()
     .expect("refused");
     assert!(e.to_string().contains("keypoints"), "{e}");
-    let e = EffnetDescriptor::new(&models.join("xfeat_lighterglue.onnx"), 1)
-        .err()
-        .expect("refused");
+    let e = EffnetDescriptor::new(
+        &models.join("xfeat_lighterglue.onnx"),
+        1,
+        &Default::default(),
+    )
+    .err()
+    .expect("refused");
     assert!(e.to_string().contains("image"), "{e}");
     let bad = tempfile::NamedTempFile::new().expect("tmp");
     std::fs::write(bad.path(), b"not an onnx model").expect("write");
-    let e = EffnetDescriptor::new(bad.path(), 1).err().expect("refused");
+    let e = EffnetDescriptor::new(bad.path(), 1, &Default::default())
+        .err()
+        .expect("refused");
     assert!(e.to_string().contains("cannot load"), "{e}");
 }
 

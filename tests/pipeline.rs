@@ -641,7 +641,7 @@ fn bad_pipeline_configs_fail_before_anything_starts() {
                 "[stages.global-encode]\n",
                 "[stages.global-encode]\nexecution_provider = \"npu\"\n",
             ),
-            "execution_provider must be",
+            "unknown variant `npu`, expected one of `cpu`, `cuda`, `tensorrt`",
         ),
         (good.replace("db = \"db\"", "db = \"nowhere\""), "nowhere"),
         (

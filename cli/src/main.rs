@@ -94,16 +94,9 @@ enum Cmd {
         /// With --plan: print the plan as JSON (for job scripts).
         #[arg(long, requires = "plan")]
         json: bool,
-        /// ONNX Runtime execution provider of the feature models, as for the onboard stages: cpu,
-        /// cuda or tensorrt. A provider that does not load is an error, never a silent CPU fallback.
-        #[arg(long, env = "GEOLOC_EXECUTION_PROVIDER", default_value = "cpu", value_parser = ["cpu", "cuda", "tensorrt"])]
-        execution_provider: String,
-        /// TensorRT engine cache folder (with --execution-provider tensorrt).
-        #[arg(long, env = "GEOLOC_TRT_CACHE")]
-        trt_cache: Option<PathBuf>,
-        /// GPU (CUDA device id) of --execution-provider cuda or tensorrt.
-        #[arg(long, env = "GEOLOC_GPU", default_value_t = 0)]
-        gpu: u32,
+        /// Where the feature models run, as for the onboard stages.
+        #[command(flatten)]
+        exec: geoloc_core::onnx::Execution,
     },
     /// Join shard databases built with `--shard I/N` into one database.
     #[command(allow_negative_numbers = true)]
@@ -195,21 +188,6 @@ enum Cmd {
         /// Do not search near the previous fix first (every frame bootstraps from the whole database).
         #[arg(long)]
         no_tracking: bool,
-        /// ONNX Runtime execution provider of the feature and matcher models: cpu, cuda or
-        /// tensorrt. A provider that does not load is an error, never a silent CPU fallback.
-        #[arg(long, env = "GEOLOC_EXECUTION_PROVIDER", default_value = "cpu", value_parser = ["cpu", "cuda", "tensorrt"])]
-        execution_provider: String,
-        /// TensorRT engine cache folder (with --execution-provider tensorrt).
-        #[arg(long, env = "GEOLOC_TRT_CACHE")]
-        trt_cache: Option<PathBuf>,
-        /// Let TensorRT use fp16 kernels (with --execution-provider tensorrt). Off by default: the
-        /// query's features then differ from the database's fp32 ones by fp16 rounding; measure
-        /// it on your data first (perf/gpu.sh).
-        #[arg(long, env = "GEOLOC_TRT_FP16")]
-        trt_fp16: bool,
-        /// GPU (CUDA device id) of --execution-provider cuda or tensorrt.
-        #[arg(long, env = "GEOLOC_GPU", default_value_t = 0)]
-        gpu: u32,
         /// Attitude priors (image,tilt_deg,roll_deg,sigma_deg): the camera's gravity direction from
         /// the vehicle's IMU. Default: the query set's attitude.csv when it has one. The solve must
         /// agree with it, and it decides between poses the matches explain about equally well.
@@ -616,12 +594,10 @@ fn run(cli: Cli) -> Result<()> {
             shards,
             plan_sample,
             json,
-            execution_provider,
-            trt_cache,
-            gpu,
+            exec,
         } => {
-            let cfg = AreaConfig::from_file(&config)?;
-            geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache, gpu)?;
+            let mut cfg = AreaConfig::from_file(&config)?;
+            cfg.execution = exec;
             if plan {
                 let p = geoloc_db_builder::plan(
                     &cfg,
@@ -813,16 +789,10 @@ fn run(cli: Cli) -> Result<()> {
             out,
             top_n,
             no_tracking,
-            execution_provider,
-            trt_cache,
-            trt_fp16,
-            gpu,
             attitude,
             no_attitude,
             loc,
         } => {
-            geoloc_core::onnx::set_tensorrt_fp16(trt_fp16);
-            geoloc_core::onnx::set_execution_provider(&execution_provider, trt_cache, gpu)?;
             let top_n = if top_n.is_empty() {
                 vec![loc.top_n]
             } else {

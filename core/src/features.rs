@@ -91,6 +91,9 @@ pub struct FeatureConfig {
     pub global_model: Option<PathBuf>,
     /// ONNX Runtime intra-op threads.
     pub threads: usize,
+    /// Where ONNX Runtime runs the models (not part of a database: a setting of the machine).
+    #[serde(skip)]
+    pub execution: crate::onnx::Execution,
 }
 
 /// Descriptors of one image: owned (`Descriptors<'static>`, from an extractor or the database) or
@@ -340,6 +343,7 @@ pub fn local_extractor(cfg: &FeatureConfig) -> Result<Box<dyn LocalExtractor>, E
                 cfg.local,
                 cfg.max_keypoints,
                 cfg.threads,
+                &cfg.execution,
             )?))
         }
     }

@@ -8,7 +8,7 @@ use ort::session::Session;
 use ort::value::TensorRef;
 
 use crate::features::{Descriptors, LocalKind};
-use crate::onnx::{model_err, open_session};
+use crate::onnx::{model_err, open_session, Execution};
 use crate::Error;
 
 /// Keypoints and descriptors of one side of a match, with the size of the image they came from.
@@ -40,10 +40,11 @@ pub struct GlueMatcher {
 
 impl GlueMatcher {
     /// Loads the matcher for descriptors of `dim` values.
-    pub fn new(path: &Path, dim: usize, threads: usize) -> Result<Self, Error> {
+    pub fn new(path: &Path, dim: usize, threads: usize, exec: &Execution) -> Result<Self, Error> {
         let session = open_session(
             path,
             threads,
+            exec,
             &["kpts0", "kpts1", "desc0", "desc1"],
             &["matches0", "mscores0"],
         )?;
@@ -232,6 +233,7 @@ pub fn matcher_for(
     kind: LocalKind,
     model: Option<&Path>,
     threads: usize,
+    exec: &Execution,
 ) -> Result<Box<dyn Matcher>, Error> {
     match kind {
         LocalKind::Sift | LocalKind::Orb => Ok(Box::new(NearestNeighbourMatcher { ratio: 0.8 })),
@@ -239,7 +241,12 @@ pub fn matcher_for(
             let p = model.ok_or_else(|| {
                 Error::Config(format!("{kind:?} matching needs its matcher model"))
             })?;
-            Ok(Box::new(GlueMatcher::new(p, kind.encoding().1, threads)?))
+            Ok(Box::new(GlueMatcher::new(
+                p,
+                kind.encoding().1,
+                threads,
+                exec,
+            )?))
         }
     }
 }

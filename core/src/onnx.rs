@@ -20,42 +20,58 @@ use crate::image::RgbView;
 use crate::Error;
 
 static CONFIGURED: Mutex<Option<PathBuf>> = Mutex::new(None);
-static PROVIDER: Mutex<Option<(String, Option<PathBuf>, u32)>> = Mutex::new(None);
-/// TensorRT's fp16 kernels (off by default: the features then differ from the fp32 ones the
-/// database was built with by fp16 rounding; measure before use, `perf/gpu.sh` does).
-static TRT_FP16: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-/// Lets TensorRT use fp16 kernels in this process's later sessions (with the "tensorrt" provider).
-pub fn set_tensorrt_fp16(on: bool) {
-    TRT_FP16.store(on, std::sync::atomic::Ordering::Relaxed);
+/// Where ONNX Runtime runs the models.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Provider {
+    #[default]
+    Cpu,
+    Cuda,
+    Tensorrt,
 }
 
-/// Selects the ONNX Runtime execution provider of this process: "cpu" (default), "cuda", or
-/// "tensorrt" (with its engine cache in `trt_cache`), on GPU `device` (the CUDA device id; ignored
-/// on the CPU). A provider that does not load makes model loading fail; there is no silent CPU
-/// fallback.
-pub fn set_execution_provider(
-    name: &str,
-    trt_cache: Option<PathBuf>,
-    device: u32,
-) -> Result<(), Error> {
-    if !matches!(name, "cpu" | "cuda" | "tensorrt") {
-        return Err(Error::Config(format!(
-            "unknown execution provider '{name}' (cpu, cuda, tensorrt)"
-        )));
+impl std::fmt::Display for Provider {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use clap::ValueEnum;
+        let v = self.to_possible_value().ok_or(std::fmt::Error)?;
+        f.write_str(v.get_name())
     }
-    if let Ok(mut g) = PROVIDER.lock() {
-        *g = Some((name.to_string(), trt_cache, device));
-    }
-    Ok(())
 }
-/// The execution provider this process selected ("cpu" unless [`set_execution_provider`] chose another).
-pub fn execution_provider() -> String {
-    PROVIDER
-        .lock()
-        .ok()
-        .and_then(|g| g.as_ref().map(|p| p.0.clone()))
-        .unwrap_or_else(|| "cpu".into())
+
+/// How a session runs: passed to each model as it loads (no process-wide setting). A provider that
+/// does not load makes model loading fail; there is no silent CPU fallback.
+#[derive(Debug, Clone, PartialEq, Eq, Default, clap::Args)]
+pub struct Execution {
+    /// ONNX Runtime execution provider of the feature and matcher models: cpu, cuda or tensorrt.
+    /// A provider that does not load is an error, never a silent CPU fallback.
+    #[arg(
+        long = "execution-provider",
+        env = "GEOLOC_EXECUTION_PROVIDER",
+        value_enum,
+        default_value_t
+    )]
+    pub provider: Provider,
+    /// TensorRT engine cache folder (with --execution-provider tensorrt).
+    #[arg(long = "trt-cache", env = "GEOLOC_TRT_CACHE")]
+    pub trt_cache: Option<PathBuf>,
+    /// Let TensorRT use fp16 kernels (with --execution-provider tensorrt). Off by default: the
+    /// query's features then differ from the database's fp32 ones by fp16 rounding; measure it on
+    /// your data first (perf/gpu.sh).
+    #[arg(long = "trt-fp16", env = "GEOLOC_TRT_FP16")]
+    pub trt_fp16: bool,
+    /// GPU (CUDA device id) of --execution-provider cuda or tensorrt.
+    #[arg(long, env = "GEOLOC_GPU", default_value_t = 0)]
+    pub gpu: u32,
 }
 
 static INIT: OnceLock<Result<(PathBuf, ort::environment::Environment), String>> = OnceLock::new();
@@ -170,6 +186,7 @@ pub(crate) fn model_err(path: &Path, msg: impl std::fmt::Display) -> Error {
 pub(crate) fn open_session(
     path: &Path,
     threads: usize,
+    exec: &Execution,
     inputs: &[&str],
     outputs: &[&str],
 ) -> Result<Session, Error> {
@@ -177,22 +194,19 @@ pub(crate) fn open_session(
         return Err(model_err(path, "file does not exist"));
     }
     let (_, env) = ensure_runtime()?;
-    let provider = PROVIDER.lock().ok().and_then(|g| g.clone());
-    let eps: Vec<ort::ep::ExecutionProviderDispatch> = match provider
-        .as_ref()
-        .map(|(n, c, d)| (n.as_str(), c, *d as i32))
-    {
-        Some(("cuda", _, dev)) => vec![ort::ep::CUDA::default()
+    let dev = exec.gpu as i32;
+    let eps: Vec<ort::ep::ExecutionProviderDispatch> = match exec.provider {
+        Provider::Cuda => vec![ort::ep::CUDA::default()
             .with_device_id(dev)
             .build()
             .error_on_failure()],
-        Some(("tensorrt", cache, dev)) => {
+        Provider::Tensorrt => {
             let mut trt = ort::ep::TensorRT::default()
                 .with_device_id(dev)
                 .with_engine_cache(true)
                 .with_timing_cache(true)
-                .with_fp16(TRT_FP16.load(std::sync::atomic::Ordering::Relaxed));
-            if let Some(c) = cache {
+                .with_fp16(exec.trt_fp16);
+            if let Some(c) = &exec.trt_cache {
                 trt = trt
                     .with_engine_cache_path(c.display())
                     .with_timing_cache_path(c.display());
@@ -205,9 +219,9 @@ pub(crate) fn open_session(
                     .error_on_failure(),
             ]
         }
-        _ => Vec::new(),
+        Provider::Cpu => Vec::new(),
     };
-    let ep_name = provider.map(|p| p.0).unwrap_or_else(|| "cpu".into());
+    let ep_name = exec.provider;
     let session = Session::builder(env)
         .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::Level3)?))
         .and_then(|b| Ok(b.with_intra_threads(threads.max(1))?))
@@ -286,6 +300,7 @@ impl OnnxExtractor {
         kind: LocalKind,
         max_keypoints: usize,
         threads: usize,
+        exec: &Execution,
     ) -> Result<Self, Error> {
         if !matches!(kind, LocalKind::Xfeat | LocalKind::Aliked) {
             return Err(Error::Backend(format!("{kind:?} is not an ONNX extractor")));
@@ -293,6 +308,7 @@ impl OnnxExtractor {
         let session = open_session(
             path,
             threads,
+            exec,
             &["image"],
             &["keypoints", "scores", "descriptors"],
         )?;
@@ -389,8 +405,8 @@ pub struct EffnetDescriptor {
 
 impl EffnetDescriptor {
     /// Loads and checks the model.
-    pub fn new(path: &Path, threads: usize) -> Result<Self, Error> {
-        let session = open_session(path, threads, &["image"], &["descriptor"])?;
+    pub fn new(path: &Path, threads: usize, exec: &Execution) -> Result<Self, Error> {
+        let session = open_session(path, threads, exec, &["image"], &["descriptor"])?;
         Ok(Self {
             session,
             path: path.to_path_buf(),

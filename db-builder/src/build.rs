@@ -211,7 +211,7 @@ impl Backends {
         let onnx_local = if features::parallel_extractors(fc.local) {
             Vec::new()
         } else {
-            let (sessions, threads) = if geoloc_core::onnx::execution_provider() == "cpu" {
+            let (sessions, threads) = if fc.execution.provider == geoloc_core::onnx::Provider::Cpu {
                 (fc.threads.max(1), 1)
             } else {
                 (1, fc.threads.max(1))
@@ -225,7 +225,9 @@ impl Backends {
                 .collect::<Result<Vec<_>, _>>()?
         };
         let effnet = match (&fc.global, &fc.global_model) {
-            (GlobalKind::Effnet, Some(p)) => Some(EffnetDescriptor::new(p, fc.threads)?),
+            (GlobalKind::Effnet, Some(p)) => {
+                Some(EffnetDescriptor::new(p, fc.threads, &fc.execution)?)
+            }
             (GlobalKind::Effnet, None) => {
                 return Err(BuildError::Config("effnet needs a model".into()))
             }

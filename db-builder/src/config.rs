@@ -31,6 +31,9 @@ pub struct AreaConfig {
     /// Directory of the config file (paths are resolved against it); not read from the file.
     #[serde(skip)]
     pub base_dir: PathBuf,
+    /// Where ONNX Runtime runs the models (`build-db --execution-provider`); not read from the file.
+    #[serde(skip)]
+    pub execution: geoloc_core::onnx::Execution,
 }
 
 /// `[map]`: either `ortho` + `dem` (anything GDAL reads, any CRS) or `synthetic`.
@@ -430,6 +433,7 @@ impl AreaConfig {
             local_model,
             global_model,
             threads,
+            execution: self.execution.clone(),
         })
     }
 }
@@ -484,5 +488,6 @@ pub fn demo_config(local: LocalKind) -> AreaConfig {
         retrieval: Default::default(),
         index: Default::default(),
         base_dir: PathBuf::from("."),
+        execution: Default::default(),
     }
 }

@@ -89,6 +89,7 @@ fn main() -> Result<()> {
             local_model: model,
             global_model: None,
             threads,
+            execution: Default::default(),
         };
         let n = if kind == LocalKind::Aliked {
             views.len().min(16)
@@ -126,7 +127,11 @@ fn main() -> Result<()> {
         );
     }
     if let Some(m) = &args.models {
-        let mut g = EffnetDescriptor::new(&m.join("effnet_lite0_gem.onnx"), threads)?;
+        let mut g = EffnetDescriptor::new(
+            &m.join("effnet_lite0_gem.onnx"),
+            threads,
+            &Default::default(),
+        )?;
         let t = Instant::now();
         for v in &views {
             g.describe(v.view())?;

@@ -220,8 +220,8 @@ pub struct StageSection {
     /// ONNX Runtime execution provider for the stages with networks (global-encode, local-match):
     /// `cpu`, `cuda` or `tensorrt`. A provider that does not load (e.g. a CPU-only ONNX Runtime) is an
     /// error when the stage starts, never a silent fallback to the CPU.
-    #[serde(default = "default_ep")]
-    pub execution_provider: String,
+    #[serde(default)]
+    pub execution_provider: geoloc_core::onnx::Provider,
     /// TensorRT engine cache folder (relative to the config); engines are built once and reused.
     pub trt_cache_dir: Option<PathBuf>,
     /// Let TensorRT use fp16 kernels (`tensorrt` stages; off by default: the features then differ
@@ -258,9 +258,6 @@ fn default_backoff() -> u64 {
 fn default_hang() -> f64 {
     30.0
 }
-fn default_ep() -> String {
-    "cpu".into()
-}
 
 impl Default for StageSection {
     fn default() -> Self {
@@ -272,7 +269,7 @@ impl Default for StageSection {
             restart_window_s: default_restart_window(),
             backoff_ms: default_backoff(),
             hang_timeout_s: default_hang(),
-            execution_provider: default_ep(),
+            execution_provider: Default::default(),
             trt_cache_dir: None,
             trt_fp16: false,
             gpus: Vec::new(),
@@ -731,13 +728,7 @@ impl PipelineConfig {
                     s.name()
                 ));
             }
-            if !matches!(st.execution_provider.as_str(), "cpu" | "cuda" | "tensorrt") {
-                return Err(format!(
-                    "[stages.{}] execution_provider must be cpu, cuda or tensorrt",
-                    s.name()
-                ));
-            }
-            if !st.gpus.is_empty() && st.execution_provider == "cpu" {
+            if !st.gpus.is_empty() && st.execution_provider == geoloc_core::onnx::Provider::Cpu {
                 return Err(format!(
                     "[stages.{}] gpus needs execution_provider = \"cuda\" or \"tensorrt\"",
                     s.name()

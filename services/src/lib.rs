@@ -140,13 +140,6 @@ pub fn stage_main(stage: Stage) -> ExitCode {
             eprintln!("{}: warning: real-time priority {p} not permitted ({e}); running with normal scheduling", stage.name());
         }
     }
-    let cache = st.trt_cache_dir.as_ref().map(|p| cfg.resolve(p));
-    let gpu = cfg.replica_gpu(stage, replica);
-    geoloc_core::onnx::set_tensorrt_fp16(st.trt_fp16);
-    if let Err(e) = geoloc_core::onnx::set_execution_provider(&st.execution_provider, cache, gpu) {
-        eprintln!("{}: error: {e}", stage.name());
-        return ExitCode::from(2);
-    }
     let ctx = match runtime::Ctx::open(cfg, stage, replica) {
         Ok(c) => c,
         Err(e) => {

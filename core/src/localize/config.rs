@@ -172,6 +172,12 @@ pub struct LocalizerConfig {
     /// overrides it for that stage).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Where ONNX Runtime runs the models: flags of `geoloc localize`, and in a pipeline each
+    /// stage's own (`[stages.X] execution_provider`, `trt_cache_dir`, `trt_fp16`, `gpus`), so not a
+    /// key of `[localize]`.
+    #[command(flatten)]
+    #[serde(skip)]
+    pub execution: crate::onnx::Execution,
 }
 
 impl Default for LocalizerConfig {
@@ -199,6 +205,7 @@ impl Default for LocalizerConfig {
             resolution_match: true,
             models_dir: None,
             threads: None,
+            execution: crate::onnx::Execution::default(),
         }
     }
 }
@@ -439,6 +446,10 @@ mod tests {
             .map(|l| l.strip_prefix("no-").unwrap_or(l).replace('-', "_"))
             .collect();
         flags.push("top_n".into()); // the CLI's own list (see the field)
+                                    // Where the models run: per stage in a pipeline (see the field).
+        flags.retain(|f| {
+            !["execution_provider", "trt_cache", "trt_fp16", "gpu"].contains(&f.as_str())
+        });
         flags.sort();
         assert_eq!(flags, toml_keys());
         // No flags: the same values as the TOML's empty table and Default.

@@ -31,6 +31,7 @@ impl QueryEncoder {
         let threads = resolve_threads(cfg.threads);
         let mut fc: FeatureConfig = fi.config.clone();
         fc.threads = threads;
+        fc.execution = cfg.execution.clone();
         fc.max_keypoints = cfg.query_keypoints.unwrap_or(fc.max_keypoints);
         if let Some(name) = fc.local.model_file() {
             let p = model_path(&cfg.models_dir, &fi.config.local_model, name);
@@ -51,7 +52,7 @@ impl QueryEncoder {
                     "effnet_lite0_gem.onnx",
                 );
                 check_model(db, &p)?;
-                GlobalBackend::Effnet(EffnetDescriptor::new(&p, threads)?)
+                GlobalBackend::Effnet(EffnetDescriptor::new(&p, threads, &cfg.execution)?)
             }
         };
         Ok(Self {

@@ -216,7 +216,12 @@ impl CandidateMatcher {
             }
         }
         Ok(Self {
-            matcher: matcher_for(kind, model.as_deref(), resolve_threads(cfg.threads))?,
+            matcher: matcher_for(
+                kind,
+                model.as_deref(),
+                resolve_threads(cfg.threads),
+                &cfg.execution,
+            )?,
             view_keypoints: cfg.view_keypoints,
             cache: Default::default(),
         })

@@ -82,9 +82,17 @@ impl Env {
     /// The localizer settings of this pipeline (as `geoloc localize` would run them).
     pub fn localizer_config(&self) -> LocalizerConfig {
         let l = &self.cfg.localize;
+        let st = self.cfg.stages.get(self.stage);
         LocalizerConfig {
             models_dir: l.models_dir.as_ref().map(|p| self.cfg.resolve(p)),
-            threads: self.cfg.stages.get(self.stage).threads.or(l.threads),
+            threads: st.threads.or(l.threads),
+            // Where this stage's models run: its own section, its replica's GPU.
+            execution: geoloc_core::onnx::Execution {
+                provider: st.execution_provider,
+                trt_cache: st.trt_cache_dir.as_ref().map(|p| self.cfg.resolve(p)),
+                trt_fp16: st.trt_fp16,
+                gpu: self.cfg.replica_gpu(self.stage, self.replica),
+            },
             ..l.clone()
         }
     }
