@@ -2,9 +2,8 @@
 //! a small XFeat + EfficientNet database.
 
 use geoloc_core::camera::{Camera, Pose};
-use geoloc_core::features::{
-    local_extractor, FeatureConfig, GlobalKind, ImageDescriptor, LocalKind,
-};
+use geoloc_core::extractors::local_extractor;
+use geoloc_core::features::{FeatureConfig, GlobalKind, ImageDescriptor, LocalKind};
 use geoloc_core::image::RgbImage;
 use geoloc_core::onnx::{EffnetDescriptor, OnnxExtractor};
 use geoloc_core::render::{render, RenderOptions};

@@ -28,7 +28,7 @@ pub enum Error {
         source: std::io::Error,
     },
     #[error("invalid localizer setting: {0}")]
-    Setting(#[from] crate::localize::InvalidSetting),
+    Setting(#[from] InvalidSetting),
     #[error("OpenCV: {0}")]
     OpenCv(#[from] opencv::Error),
 }
@@ -41,4 +41,12 @@ impl Error {
             source,
         }
     }
+}
+
+/// A setting out of its range (the key as the TOML and, with `-`, the flag spell it).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{key} {why}")]
+pub struct InvalidSetting {
+    pub key: &'static str,
+    pub why: String,
 }

@@ -93,7 +93,7 @@ pub struct FeatureConfig {
     pub threads: usize,
     /// Where ONNX Runtime runs the models (not part of a database: a setting of the machine).
     #[serde(skip)]
-    pub execution: crate::onnx::Execution,
+    pub execution: crate::execution::Execution,
 }
 
 /// Descriptors of one image: owned (`Descriptors<'static>`, from an extractor or the database) or
@@ -322,36 +322,6 @@ impl LocalExtractor for OpenCvExtractor {
 pub trait ImageDescriptor: Send {
     /// An L2-normalised descriptor.
     fn describe(&mut self, img: RgbView<'_>) -> Result<Vec<f32>, Error>;
-}
-
-/// Builds the local extractor for `cfg`.
-pub fn local_extractor(cfg: &FeatureConfig) -> Result<Box<dyn LocalExtractor>, Error> {
-    match cfg.local {
-        LocalKind::Sift | LocalKind::Orb => Ok(Box::new(OpenCvExtractor::new(
-            cfg.local,
-            cfg.max_keypoints,
-        )?)),
-        LocalKind::Xfeat | LocalKind::Aliked => {
-            let path = cfg.local_model.as_ref().ok_or_else(|| {
-                Error::Config(format!(
-                    "{:?} needs a model path (features.models_dir)",
-                    cfg.local
-                ))
-            })?;
-            Ok(Box::new(crate::onnx::OnnxExtractor::new(
-                path,
-                cfg.local,
-                cfg.max_keypoints,
-                cfg.threads,
-                &cfg.execution,
-            )?))
-        }
-    }
-}
-
-/// Whether extractors of this kind are cheap to create, so one per worker thread is fine.
-pub fn parallel_extractors(kind: LocalKind) -> bool {
-    matches!(kind, LocalKind::Sift | LocalKind::Orb)
 }
 
 /// L2-normalises a vector in place (no-op for the zero vector).

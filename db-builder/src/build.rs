@@ -208,7 +208,7 @@ pub(crate) struct Backends {
 
 impl Backends {
     pub(crate) fn new(fc: &FeatureConfig) -> Result<Self, BuildError> {
-        let onnx_local = if features::parallel_extractors(fc.local) {
+        let onnx_local = if geoloc_core::extractors::parallel_extractors(fc.local) {
             Vec::new()
         } else {
             let (sessions, threads) = if fc.execution.provider == geoloc_core::onnx::Provider::Cpu {
@@ -221,7 +221,7 @@ impl Backends {
                 ..fc.clone()
             };
             (0..sessions)
-                .map(|_| features::local_extractor(&one))
+                .map(|_| geoloc_core::extractors::local_extractor(&one))
                 .collect::<Result<Vec<_>, _>>()?
         };
         let effnet = match (&fc.global, &fc.global_model) {
@@ -270,7 +270,7 @@ impl Backends {
         views
             .par_iter()
             .map_init(
-                || features::local_extractor(&fc),
+                || geoloc_core::extractors::local_extractor(&fc),
                 |e, (r, m)| match e {
                     Ok(e) => Ok(e.extract(img(r)?, Some(m))?),
                     Err(err) => Err(BuildError::Core(geoloc_core::Error::Backend(

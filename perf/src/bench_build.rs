@@ -10,9 +10,8 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use geoloc_core::camera::Pose;
 use geoloc_core::db::Database;
-use geoloc_core::features::{
-    local_extractor, FeatureConfig, GlobalKind, ImageDescriptor, LocalKind,
-};
+use geoloc_core::extractors::local_extractor;
+use geoloc_core::features::{FeatureConfig, GlobalKind, ImageDescriptor, LocalKind};
 use geoloc_core::image::RgbImage;
 use geoloc_core::onnx::EffnetDescriptor;
 use geoloc_core::render::{render, RenderOptions};
@@ -97,7 +96,7 @@ fn main() -> Result<()> {
             views.len()
         };
         let t = Instant::now();
-        let count: usize = if geoloc_core::features::parallel_extractors(kind) {
+        let count: usize = if geoloc_core::extractors::parallel_extractors(kind) {
             views[..n]
                 .par_iter()
                 .map_init(

@@ -10,7 +10,7 @@ use crate::camera::Camera;
 use crate::image::RgbImage;
 use crate::Error;
 
-use super::k_mat;
+use super::types::k_mat;
 
 /// A real camera: pinhole intrinsics plus OpenCV distortion (k1, k2, p1, p2, k3).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

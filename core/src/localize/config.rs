@@ -15,7 +15,8 @@ use std::path::PathBuf;
 use clap::{ArgAction, Args, ValueEnum};
 use serde::{Deserialize, Serialize};
 
-use super::CandidateResult;
+use super::types::CandidateResult;
+use crate::db::MapError;
 
 /// Fewest keypoints a keypoint budget may name.
 pub const MIN_KEYPOINTS: usize = 16;
@@ -24,13 +25,7 @@ pub const MAX_KEYPOINTS: usize = 4096;
 /// Most candidates a frame may try (the pipeline's messages carry at most this many).
 pub const MAX_TOP_N: usize = 64;
 
-/// A setting out of its range (the key as the TOML and, with `-`, the flag spell it).
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{key} {why}")]
-pub struct InvalidSetting {
-    pub key: &'static str,
-    pub why: String,
-}
+pub use crate::error::InvalidSetting;
 
 /// Global retrieval.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ValueEnum)]
@@ -391,6 +386,19 @@ pub struct MapErrorOverride {
     /// 1-sigma height error of the database's surface model (m); default: the manifest's.
     #[arg(long, value_parser = non_negative)]
     pub dsm_sigma_m: Option<f64>,
+}
+
+impl MapErrorOverride {
+    /// `base` with the overrides applied.
+    pub fn apply(&self, base: MapError) -> MapError {
+        MapError::new(
+            base.ortho_resolution_m,
+            base.dsm_resolution_m,
+            self.coregistration_sigma_m
+                .or(base.declared_coregistration_m),
+            self.dsm_sigma_m.or(base.declared_dsm_sigma_m),
+        )
+    }
 }
 
 /// A keypoint budget on the command line.

@@ -3,14 +3,13 @@
 use std::time::Instant;
 
 use crate::db::Database;
-use crate::features::{
-    self, FeatureConfig, GlobalKind, ImageDescriptor, LocalExtractor, LocalFeatures,
-};
+use crate::features::{FeatureConfig, GlobalKind, ImageDescriptor, LocalExtractor, LocalFeatures};
 use crate::image::RgbView;
 use crate::onnx::EffnetDescriptor;
 use crate::Error;
 
-use super::{check_model, model_path, resolve_threads, LocalizerConfig, StageTimes};
+use super::config::LocalizerConfig;
+use super::types::{check_model, model_path, resolve_threads, StageTimes};
 
 enum GlobalBackend {
     Vlad(crate::vlad::Codebook),
@@ -56,7 +55,7 @@ impl QueryEncoder {
             }
         };
         Ok(Self {
-            extractor: features::local_extractor(&fc)?,
+            extractor: crate::extractors::local_extractor(&fc)?,
             global,
         })
     }

@@ -1,7 +1,6 @@
 //! Stage "local-match": query features matched against the stored features of candidate views,
 //! and the matching cascade that decides how many candidates need the learned matcher.
 
-use std::borrow::Cow;
 use std::time::Instant;
 
 use crate::db::Database;
@@ -9,10 +8,9 @@ use crate::features::{self};
 use crate::matcher::{matcher_file, matcher_for, MatchSide, Matcher};
 use crate::Error;
 
-use super::pnp::dist3;
-use super::{
-    model_path, resolve_threads, CandidateResult, LocalizerConfig, Retrieved, ViewEvidence,
-};
+use super::config::LocalizerConfig;
+use super::retrieve::{Retrieved, ViewEvidence};
+use super::types::{dist3, model_path, resolve_threads, CandidateResult, Correspondences};
 
 /// How the cascade ended a frame's matching.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -151,18 +149,6 @@ pub fn can_be_corroborated(cfg: &LocalizerConfig, first: usize, evidence: &[View
         && !counted.iter().any(|e| {
             dist3(e.centre, top.centre) > reach && e.inliers as f64 >= ratio * top.inliers as f64
         })
-}
-
-/// 2D query keypoints matched to the stored 3D points of one database view: owned (from the
-/// matcher) or borrowed in place from a matches message in shared memory.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct Correspondences<'a> {
-    pub view: usize,
-    /// Query pixels.
-    pub pts2: Cow<'a, [[f64; 2]]>,
-    /// ENU points (m).
-    pub pts3: Cow<'a, [[f64; 3]]>,
-    pub match_ms: f64,
 }
 
 /// Stage "local-match": matches query features against database views.

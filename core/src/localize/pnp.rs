@@ -13,13 +13,11 @@ use crate::db::{Database, MapError};
 use crate::geodesy::EnuFrame;
 use crate::Error;
 
+use super::config::{Acceptance, AcceptanceRule, LocalizerConfig, PnpMethod};
+use super::types::{dist3, k_mat, CandidateResult, Correspondences, Fix, StageTimes};
 use super::uncertainty::{
     centre_of, design_effect, hypothesis_weights, map_cov, other_minima, residuals, robust_cost,
     rot_from_rvec, sigma_h, split_cov, AttitudePrior, ErrorTerms, Linearisation, Minimum,
-};
-use super::{
-    k_mat, Acceptance, AcceptanceRule, CandidateResult, Correspondences, Fix, LocalizerConfig,
-    PnpMethod, StageTimes,
 };
 
 /// Stage "pnp": pose from one candidate's correspondences and its acceptance.
@@ -325,11 +323,6 @@ pub fn candidate_spread(results: &[CandidateResult], best: usize) -> Matrix3<f64
     } else {
         s / n as f64
     }
-}
-
-/// Distance between two ENU points (m).
-pub(super) fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
 /// A PnP solution (world frame shifted by the caller's origin).

@@ -12,8 +12,9 @@ use crate::db::Database;
 use crate::features::{self};
 use crate::Error;
 
+use super::config::{LocalizerConfig, Retrieval};
+use super::types::k_mat;
 use super::uncertainty::rot_from_rvec;
-use super::{k_mat, LocalizerConfig, Retrieval};
 
 /// The re-ranking's geometric check of one view, independent of the learned matcher: the RANSAC
 /// PnP inliers of the mutual nearest-neighbour matches on the view's stored 3D points, and where

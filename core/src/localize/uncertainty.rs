@@ -15,21 +15,7 @@ use opencv::prelude::*;
 use crate::camera::Camera;
 use crate::db::MapError;
 
-use super::MapErrorOverride;
 use crate::Error;
-
-impl MapErrorOverride {
-    /// `base` with the overrides applied.
-    pub fn apply(&self, base: MapError) -> MapError {
-        MapError::new(
-            base.ortho_resolution_m,
-            base.dsm_resolution_m,
-            self.coregistration_sigma_m
-                .or(base.declared_coregistration_m),
-            self.dsm_sigma_m.or(base.declared_dsm_sigma_m),
-        )
-    }
-}
 
 /// A prior on the camera's attitude: the gravity direction (tilt and roll) from the vehicle's IMU
 /// and the camera mount, with its 1-sigma angle. Heading is not used (magnetometers are often wrong
