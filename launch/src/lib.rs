@@ -24,10 +24,17 @@ use nix::unistd::Pid;
 pub enum LaunchError {
     #[error("config: {0}")]
     Config(String),
+    /// (Not `#[source]`: the message already says all, and a source would print it twice.)
     #[error("config: {0}")]
-    PipelineConfig(#[from] geoloc_services::config::ConfigError),
+    PipelineConfig(geoloc_services::config::ConfigError),
     #[error("{0}")]
     Runtime(String),
+}
+
+impl From<geoloc_services::config::ConfigError> for LaunchError {
+    fn from(e: geoloc_services::config::ConfigError) -> Self {
+        LaunchError::PipelineConfig(e)
+    }
 }
 
 /// The binary of a stage.

@@ -584,12 +584,9 @@ fn moved_to_localize(text: &str) -> Result<(), String> {
 /// Why a pipeline config was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read {path}: {source}")]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// (The I/O error is in the message, not a `source`, so that a chain prints it once.)
+    #[error("cannot read {path}: {err}")]
+    Read { path: PathBuf, err: std::io::Error },
     /// The file's text was refused: a TOML error or a setting out of its range, with its section.
     #[error("{path}: {why}")]
     InFile { path: PathBuf, why: String },
@@ -601,9 +598,9 @@ pub enum ConfigError {
 impl PipelineConfig {
     /// Reads and validates a config file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        let text = std::fs::read_to_string(path).map_err(|err| ConfigError::Read {
             path: path.to_path_buf(),
-            source,
+            err,
         })?;
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
         let base = std::path::absolute(&base).unwrap_or(base);
