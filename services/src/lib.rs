@@ -26,7 +26,7 @@ pub const LAUNCHER_PID_ENV: &str = "GEOLOC_LAUNCHER_PID";
 
 /// Ties this process's life to the launcher named in [`LAUNCHER_PID_ENV`] (no-op without it).
 /// `Err` when the launcher is already gone.
-fn die_with_launcher() -> Result<(), String> {
+fn die_with_launcher() -> Result<(), runtime::StageError> {
     let Some(pid) = std::env::var(LAUNCHER_PID_ENV)
         .ok()
         .and_then(|v| v.parse::<i32>().ok())
@@ -34,29 +34,32 @@ fn die_with_launcher() -> Result<(), String> {
         return Ok(());
     };
     nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM)
-        .map_err(|e| format!("parent-death signal: {e}"))?;
+        .map_err(|e| runtime::StageError::Io(format!("parent-death signal: {e}")))?;
     // The launcher may have died between our fork and the call above.
     if nix::unistd::getppid().as_raw() != pid {
-        return Err(format!("the launcher (pid {pid}) is gone"));
+        return Err(runtime::StageError::Io(format!(
+            "the launcher (pid {pid}) is gone"
+        )));
     }
     Ok(())
 }
 
 /// Pins the calling process to `cores` (no-op when empty).
-pub fn pin_to_cores(cores: &[usize]) -> Result<(), String> {
+pub fn pin_to_cores(cores: &[usize]) -> Result<(), runtime::StageError> {
     if cores.is_empty() {
         return Ok(());
     }
     let mut set = nix::sched::CpuSet::new();
     for &c in cores {
-        set.set(c).map_err(|e| format!("core {c}: {e}"))?;
+        set.set(c)
+            .map_err(|e| runtime::StageError::Config(format!("core {c}: {e}")))?;
     }
     nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
-        .map_err(|e| format!("pinning to cores {cores:?}: {e}"))
+        .map_err(|e| runtime::StageError::Io(format!("pinning to cores {cores:?}: {e}")))
 }
 
 /// Asks for SCHED_FIFO at `priority`; `Err` with the reason when the system does not permit it.
-pub fn set_realtime_priority(priority: i32) -> Result<(), String> {
+pub fn set_realtime_priority(priority: i32) -> Result<(), std::io::Error> {
     let param = libc::sched_param {
         sched_priority: priority,
     };
@@ -66,22 +69,22 @@ pub fn set_realtime_priority(priority: i32) -> Result<(), String> {
     if rc == 0 {
         Ok(())
     } else {
-        Err(std::io::Error::last_os_error().to_string())
+        Err(std::io::Error::last_os_error())
     }
 }
 
 /// Which replica this process is (`GEOLOC_REPLICA`, set by the launcher; 0 when unset).
-fn replica_of_this_process(stage: Stage, replicas: usize) -> Result<usize, String> {
+fn replica_of_this_process(stage: Stage, replicas: usize) -> Result<usize, runtime::StageError> {
     match std::env::var(geoloc_ipc_types::REPLICA_ENV) {
         Err(_) => Ok(0),
         Ok(v) => match v.parse::<usize>() {
             Ok(k) if k < replicas => Ok(k),
-            _ => Err(format!(
+            _ => Err(runtime::StageError::Config(format!(
                 "{}={v}: not a replica of {} ({} configured)",
                 geoloc_ipc_types::REPLICA_ENV,
                 stage.name(),
                 replicas
-            )),
+            ))),
         },
     }
 }

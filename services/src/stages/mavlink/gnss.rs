@@ -11,6 +11,7 @@ use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::runtime::StageError;
 use chrono::{DateTime, Datelike, Timelike, Utc};
 use geoloc_core::filter::State;
 use geoloc_core::geodesy::EnuFrame;
@@ -265,14 +266,16 @@ pub struct GnssPort {
 
 impl GnssPort {
     /// Opens `serial:PATH:BAUD` (reopened with back-off whenever it fails).
-    pub fn open(endpoint: &str) -> Result<Self, String> {
+    pub fn open(endpoint: &str) -> Result<Self, StageError> {
         let rest = endpoint.strip_prefix("serial:").ok_or_else(|| {
-            format!("GPS emulation needs a serial:PATH:BAUD endpoint, not {endpoint}")
+            StageError::Config(format!(
+                "GPS emulation needs a serial:PATH:BAUD endpoint, not {endpoint}"
+            ))
         })?;
         let (path, baud) = rest
             .rsplit_once(':')
             .and_then(|(p, b)| Some((p.to_string(), b.parse::<u32>().ok()?)))
-            .ok_or_else(|| format!("{endpoint}: expected serial:PATH:BAUD"))?;
+            .ok_or_else(|| StageError::Config(format!("{endpoint}: expected serial:PATH:BAUD")))?;
         let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
         let stop = Arc::new(AtomicBool::new(false));
         let written = Arc::new(AtomicU64::new(0));
@@ -280,7 +283,7 @@ impl GnssPort {
         std::thread::Builder::new()
             .name("gnss-port".into())
             .spawn(move || write_port(&path, baud, rx, &s, &w))
-            .map_err(|e| e.to_string())?;
+            .map_err(|e| StageError::Io(format!("the GPS port's writer thread: {e}")))?;
         Ok(GnssPort {
             tx,
             stop,

@@ -129,7 +129,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
     };
     // GPS emulation speaks no MAVLink: its port replaces the link (which then sends nothing).
     let gnss_port = if mcfg.output.is_gnss() {
-        Some(gnss::GnssPort::open(&mcfg.endpoint).map_err(StageError::Config)?)
+        Some(gnss::GnssPort::open(&mcfg.endpoint)?)
     } else {
         None
     };
