@@ -610,13 +610,17 @@ fn a_cut_jpeg_is_refused() {
     longer.extend_from_slice(&vec![7u8; 200_000]);
     std::fs::write(&p, &longer).expect("write");
     assert!(geoloc_core::image::RgbImage::read(&p).is_ok());
-    // Real camera photos (with EXIF, thumbnails) are whole.
-    if let Some(sh) = shared() {
+    // Real camera photos (with EXIF, thumbnails) are whole: every one of them read (without
+    // ../shared this fails, unless skipping is allowed knowingly).
+    if let Some(sh) = require_shared() {
         let dir = sh.join("data/caliterra/queries/images");
-        for e in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+        let mut read = 0;
+        for e in std::fs::read_dir(&dir).expect("the real photos").flatten() {
             let r = geoloc_core::image::RgbImage::read(&e.path());
             assert!(r.is_ok(), "{}: {:?}", e.path().display(), r.err());
+            read += 1;
         }
+        assert!(read >= 10, "{read} real photos in {}", dir.display());
     }
 }
 

@@ -78,9 +78,13 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
         .join("\n");
     let show =
         || format!("{summary}\n{launcher_notes}\n{text}\n{log}\n{summary}\n{launcher_notes}");
-    // Every fault injected, every kind (the full disk needs root for its tmpfs: without root it is
-    // reported as not injected, and only it).
+    // Every fault injected, every kind. The full disk needs root for its tmpfs: without root the
+    // test fails (a precondition missing), unless skipping is allowed knowingly, and then the full
+    // disk, and only it, is reported as not injected.
     let root = nix::unistd::geteuid().is_root();
+    if !root {
+        missing("the soak's full-disk fault needs root for its tmpfs (CI runs as root)");
+    }
     let (want_faults, want_missing) = if root {
         (20, vec![])
     } else {
