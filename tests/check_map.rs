@@ -142,8 +142,9 @@ fn check_map_passes_the_real_maps_and_catches_broken_copies() {
     let png = opencv::imgcodecs::imread(s(&d.join("preview.png")), opencv::imgcodecs::IMREAD_COLOR)
         .expect("preview");
     use opencv::prelude::MatTraitConst;
+    // Readable: 1024 pixels on the longer side whatever the ortho's resolution.
     assert!(
-        png.cols() > 100 && png.rows() > 100,
+        png.cols().max(png.rows()) >= 1000 && png.cols().min(png.rows()) > 100,
         "preview {}x{}",
         png.cols(),
         png.rows()
@@ -152,6 +153,25 @@ fn check_map_passes_the_real_maps_and_catches_broken_copies() {
     assert!(
         mean[0] + mean[1] + mean[2] > 30.0,
         "the preview is blank: {mean:?}"
+    );
+    // ... also from an ortho averaged to 2 m (the preview upsamples it, not 1 pixel per 2 m).
+    let d2 = tmp.path().join("coarse");
+    std::fs::create_dir_all(&d2).expect("dir");
+    let cfg = caliterra_config(&d2, &ortho, &dsm, None);
+    let text = std::fs::read_to_string(&cfg)
+        .expect("config")
+        .replace("[map]\n", "[map]\northo_resolution_m = 2.0\n");
+    std::fs::write(&cfg, text).expect("write");
+    let (code, out, _) = check(&cfg, &d2);
+    assert!(code == 0 || code == 3, "{out}");
+    let png =
+        opencv::imgcodecs::imread(s(&d2.join("preview.png")), opencv::imgcodecs::IMREAD_COLOR)
+            .expect("preview");
+    assert!(
+        png.cols().max(png.rows()) >= 1000,
+        "preview of a 2 m ortho {}x{}",
+        png.cols(),
+        png.rows()
     );
 
     // The ortho moved 5 m east and 3 m south of the surface model: the estimate moves with it.

@@ -787,7 +787,7 @@ impl Coregistration {
     }
 }
 
-/// The ortho (at most 1024 pixels a side) with the surface model's missing cells in red, the search
+/// The ortho (1024 pixels on the longer side) with the surface model's missing cells in red, the search
 /// area's outline in yellow, the grid positions in cyan (red where no map lies under them) and the
 /// findings written in the corner.
 fn draw_preview(
@@ -799,7 +799,9 @@ fn draw_preview(
 ) -> Result<(), BuildError> {
     let cv = |e: opencv::Error| BuildError::Core(geoloc_core::Error::OpenCv(e));
     let (x0, y0, x1, y1) = map.extent();
-    let s = ((x1 - x0).max(y1 - y0) / 1024.0).max(map.texture.res);
+    // 1024 pixels on the longer side, the ortho upsampled where it is coarser: readable whatever
+    // the area's size or the ortho's resolution.
+    let s = (x1 - x0).max(y1 - y0) / 1024.0;
     let (w, h) = (
         ((x1 - x0) / s).ceil().max(1.0) as i32,
         ((y1 - y0) / s).ceil().max(1.0) as i32,
@@ -843,7 +845,7 @@ fn draw_preview(
         };
         imgproc::circle(&mut img, to_px(x, y), 2, colour, -1, imgproc::LINE_8, 0).map_err(cv)?;
     }
-    let mut line_y = 18;
+    let mut line_y = 26;
     for f in r.findings.iter().filter(|f| f.severity != Severity::Note) {
         let text = format!("{:?}: {}", f.severity, f.code);
         let colour = match f.severity {
@@ -854,9 +856,9 @@ fn draw_preview(
             imgproc::put_text(
                 &mut img,
                 &text,
-                Point::new(8, line_y),
+                Point::new(10, line_y),
                 imgproc::FONT_HERSHEY_SIMPLEX,
-                0.5,
+                0.7,
                 c,
                 t,
                 imgproc::LINE_AA,
@@ -864,7 +866,7 @@ fn draw_preview(
             )
             .map_err(cv)?;
         }
-        line_y += 20;
+        line_y += 28;
     }
     let ok =
         imgcodecs::imwrite(path.to_string_lossy().as_ref(), &img, &Vector::new()).map_err(cv)?;
