@@ -1142,6 +1142,30 @@ fn a_replayed_flight_is_filtered_better_than_the_raw_fixes() {
     assert!(text.contains("capture->mavlink message"), "{text}");
 }
 
+/// The capture clock of a real-time source, from filtered.csv's fix rows: the line
+/// `t_ns = a + b * image_index` fitted through their capture times, and the farthest fix from it
+/// (ns): `(a, b, worst)`.
+pub(crate) fn capture_line(rows: &[HashMap<String, String>]) -> (f64, f64, f64) {
+    let pts: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r["kind"] == "fix")
+        .map(|r| (num(r, "image_index"), num(r, "t_ns")))
+        .collect();
+    let n = pts.len().max(1) as f64;
+    let (mx, my) = (
+        pts.iter().map(|p| p.0).sum::<f64>() / n,
+        pts.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let b = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum::<f64>()
+        / pts.iter().map(|p| (p.0 - mx).powi(2)).sum::<f64>();
+    let a = my - b * mx;
+    let worst = pts
+        .iter()
+        .map(|p| (p.1 - (a + b * p.0)).abs())
+        .fold(0.0, f64::max);
+    (a, b, worst)
+}
+
 /// The GPS_INPUT an autopilot received, against the truth at each message's moment.
 struct Received {
     n: usize,
@@ -1186,19 +1210,12 @@ fn received_accuracy(msgs: &[Value], rows: &[HashMap<String, String>], flight: &
         })
         .collect();
     let fixes: Vec<&HashMap<String, String>> = rows.iter().filter(|r| r["kind"] == "fix").collect();
-    let pts: Vec<(f64, f64)> = fixes
-        .iter()
-        .map(|r| (num(r, "image_index"), num(r, "t_ns")))
-        .collect();
-    assert!(pts.len() >= 20, "{} fixes reached the bridge", pts.len());
-    let n = pts.len() as f64;
-    let (mx, my) = (
-        pts.iter().map(|p| p.0).sum::<f64>() / n,
-        pts.iter().map(|p| p.1).sum::<f64>() / n,
+    assert!(
+        fixes.len() >= 20,
+        "{} fixes reached the bridge",
+        fixes.len()
     );
-    let b = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum::<f64>()
-        / pts.iter().map(|p| (p.0 - mx).powi(2)).sum::<f64>();
-    let a = my - b * mx;
+    let (a, b, _) = capture_line(rows);
     // Within the frames' span only: after the last frame the bridge predicts on (its claimed
     // accuracy growing) where the truth is not known.
     let truth_at = |t_ns: f64| -> Option<([f64; 2], [f64; 2])> {

@@ -22,7 +22,7 @@ use geoloc_ekf2::{flag, mask};
 use geoloc_tests::*;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
-use crate::mavlink::{filtered, fixture, num, pty_pair};
+use crate::mavlink::{capture_line, filtered, fixture, num, pty_pair};
 
 /// The flight's replay rate (80 frames: 32 s at ~4.4 m/s) and the camera mount the bridge is told.
 const RATE_HZ: f64 = 2.5;
@@ -121,28 +121,11 @@ fn fly(
     let origin = db.manifest.origin;
     let frame = EnuFrame::new(origin);
     let set = geoloc_core::queryset::QuerySet::open(source).expect("flight");
-    let fixes: Vec<(f64, f64)> = rows
-        .iter()
-        .filter(|r| r["kind"] == "fix")
-        .map(|r| (num(r, "image_index"), num(r, "t_ns") * 1e-3))
-        .collect();
-    assert!(
-        fixes.len() >= 40,
-        "{} fixes reached the bridge\n{log}",
-        fixes.len()
-    );
-    let n = fixes.len() as f64;
-    let (mx, my) = (
-        fixes.iter().map(|f| f.0).sum::<f64>() / n,
-        fixes.iter().map(|f| f.1).sum::<f64>() / n,
-    );
-    let b = fixes.iter().map(|f| (f.0 - mx) * (f.1 - my)).sum::<f64>()
-        / fixes.iter().map(|f| (f.0 - mx).powi(2)).sum::<f64>();
-    let a = my - b * mx;
-    let worst = fixes
-        .iter()
-        .map(|f| (f.1 - (a + b * f.0)).abs())
-        .fold(0.0, f64::max);
+    let n_fixes = rows.iter().filter(|r| r["kind"] == "fix").count();
+    assert!(n_fixes >= 40, "{n_fixes} fixes reached the bridge\n{log}");
+    // In microseconds, EKF2's clock.
+    let (a, b, worst) = capture_line(&rows);
+    let (a, b, worst) = (a * 1e-3, b * 1e-3, worst * 1e-3);
     assert!(
         (b * 1e-6 * rate - 1.0).abs() < 0.02 && worst < 50_000.0,
         "capture times are not a {rate} Hz clock: {b:.0} us per frame, {worst:.0} us off"
