@@ -596,8 +596,9 @@ pub fn coregistration(map: &MapData) -> Option<Coregistration> {
     let rmax = ((24.0 / cell).ceil() as usize).max(rad).min(w.min(h) / 4);
     let mut rad = rad;
     loop {
-        let est = estimate_at(&ga, &gb, w, h, rad, cell)?;
-        let on_edge = est.best.1.unsigned_abs() == rad || est.best.2.unsigned_abs() == rad;
+        let est = estimate_at(&ga, &gb, w, h, rad)?;
+        let (_, bx, by) = est.peak.0;
+        let on_edge = bx.unsigned_abs() == rad || by.unsigned_abs() == rad;
         if on_edge && rad < rmax {
             rad = (2 * rad).min(rmax); // a peak on the window's edge: look farther
             continue;
@@ -620,8 +621,8 @@ struct TileMoments {
     rad: usize,
     /// `[shift][tile]`, shift index `(dy + rad) * (2 rad + 1) + dx + rad`.
     m: Vec<[[f64; 6]; COREG_TILES * COREG_TILES]>,
-    /// The best shift over all tiles: (correlation, dx, dy).
-    best: (f64, isize, isize),
+    /// The peak over all tiles.
+    peak: Peak,
 }
 
 fn ncc_of(m: &[f64; 6]) -> Option<f64> {
@@ -636,14 +637,7 @@ fn ncc_of(m: &[f64; 6]) -> Option<f64> {
 
 /// The moments of the ortho's edges `ga` shifted by up to `rad` cells against the surface
 /// model's `gb`, per tile.
-fn estimate_at(
-    ga: &[f64],
-    gb: &[f64],
-    w: usize,
-    h: usize,
-    rad: usize,
-    _cell: f64,
-) -> Option<TileMoments> {
+fn estimate_at(ga: &[f64], gb: &[f64], w: usize, h: usize, rad: usize) -> Option<TileMoments> {
     let ri = rad as isize;
     let side = 2 * rad + 1;
     let (iw, ih) = (w - 2 * rad, h - 2 * rad);
@@ -673,10 +667,10 @@ fn estimate_at(
     let mut tm = TileMoments {
         rad,
         m,
-        best: (f64::MIN, 0, 0),
+        peak: ((f64::MIN, 0, 0), [0.0; 2], f64::NAN),
     };
     let all: Vec<usize> = (0..COREG_TILES * COREG_TILES).collect();
-    tm.best = tm.peak(&all)?.0;
+    tm.peak = tm.peak(&all)?;
     Some(tm)
 }
 
@@ -737,9 +731,7 @@ impl TileMoments {
     /// give the same report).
     fn finish(&self, cell: f64, rad: usize, at_limit: bool) -> Coregistration {
         let all: Vec<usize> = (0..COREG_TILES * COREG_TILES).collect();
-        let ((v, _, _), f, zero) =
-            self.peak(&all)
-                .unwrap_or(((f64::NAN, 0, 0), [0.0; 2], f64::NAN));
+        let ((v, _, _), f, zero) = self.peak;
         let mut rng = fastrand::Rng::with_seed(7);
         let mut draws: Vec<[f64; 2]> = Vec::with_capacity(COREG_DRAWS);
         let mut beats_zero = 0usize;
