@@ -5,7 +5,7 @@ use std::path::Path;
 
 use geoloc_core::camera::Pose;
 use geoloc_core::image::RgbImage;
-use geoloc_core::localize::{Localizer, LocalizerConfig, QueryCamera, QueryPreparer};
+use geoloc_core::localize::{Localizer, LocalizerConfig, QueryCamera, QueryPreparer, Status};
 use geoloc_core::render::{render, RenderOptions};
 use geoloc_core::synth::{generate, SynthParams};
 use geoloc_db_builder::{build, load_map, AreaConfig, BuildOptions};
@@ -46,7 +46,7 @@ fn rendered_views_localize_back_exactly_and_off_grid_within_bounds() {
         let r = render(&map, &cam, &p, &ropts);
         let img = RgbImage::new(r.width, r.height, r.rgb).expect("img");
         let fix = loc.localize(&img, None, None, None).expect("localize");
-        assert_eq!(fix.status, "ok", "view {view}: {fix:?}");
+        assert_eq!(fix.status, Status::Ok, "view {view}: {fix:?}");
         let e = fix.pose.expect("pose");
         let d = (0..3)
             .map(|k| (e.position[k] - p.position[k]).powi(2))
@@ -87,7 +87,7 @@ fn rendered_views_localize_back_exactly_and_off_grid_within_bounds() {
     let r = render(&map, &cam, &p, &ropts);
     let img = RgbImage::new(r.width, r.height, r.rgb).expect("img");
     let fix = loc.localize(&img, None, None, None).expect("localize");
-    assert_eq!(fix.status, "ok", "{fix:?}");
+    assert_eq!(fix.status, Status::Ok, "{fix:?}");
     let e = fix.pose.expect("pose");
     let d = (0..3)
         .map(|k| (e.position[k] - p.position[k]).powi(2))
@@ -136,7 +136,8 @@ fn places_outside_the_map_are_refused() {
         let img = RgbImage::new(r.width, r.height, r.rgb).expect("img");
         let fix = loc.localize(&img, None, None, None).expect("localize");
         assert_ne!(
-            fix.status, "ok",
+            fix.status,
+            Status::Ok,
             "case {k}: a place outside the map got a fix: {fix:?}"
         );
         assert!(fix.pose.is_none());
@@ -149,7 +150,7 @@ fn places_outside_the_map_are_refused() {
     )
     .expect("img");
     let fix = loc.localize(&black, None, None, None).expect("localize");
-    assert_ne!(fix.status, "ok");
+    assert_ne!(fix.status, Status::Ok);
     // A query camera far narrower than the database camera cannot be mapped onto it.
     let mut narrow = cam;
     narrow.fx *= 2.0;

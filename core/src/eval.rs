@@ -314,7 +314,7 @@ fn fix_for(loc: &Localizer, passes: &[Vec<CandidateResult>], n: usize, base: Sta
         times.match_ms += used.iter().map(|r| r.match_ms).sum::<f64>();
         times.pnp_ms += used.iter().map(|r| r.pnp_ms).sum::<f64>();
         let f = loc.choose(used, times);
-        let ok = f.status == "ok";
+        let ok = f.status.is_ok();
         fix = Some(f);
         if ok {
             break;
@@ -437,13 +437,13 @@ pub fn run_query_set(
         base.retrieve_ms = retrieve_ms;
         for (slot, &n) in top_ns.iter().enumerate() {
             let fix = fix_for(loc, &passes, n, base);
-            if n == max_n && fix.status == "ok" {
+            if n == max_n && fix.status.is_ok() {
                 prior = fix.pose.map(|p| p.position);
             }
-            let (e3, e2) = position_errors(fix.pose.filter(|_| fix.status == "ok"), truth_enu);
+            let (e3, e2) = position_errors(fix.pose.filter(|_| fix.status.is_ok()), truth_enu);
             out[slot].push(Row {
                 image: name.clone(),
-                status: fix.status.clone(),
+                status: fix.status.to_string(),
                 latency_ms: fix.times.total_ms(),
                 fix: Some(fix),
                 truth_enu,
@@ -578,7 +578,7 @@ fn write_candidates(path: &Path, rows: &[Row]) -> Result<(), Error> {
                     .map_or(f64::NAN, |c| crate::localize::uncertainty::sigma_h(&c))),
                 o(c.correction_m),
                 e3.map(o).unwrap_or_default(),
-                c.reject.unwrap_or("accepted"),
+                c.reject.map_or("accepted", |r| r.as_str()),
                 term(|t| t.pnp_h_m),
                 term(|t| t.design_effect),
                 term(|t| t.map_h_m),

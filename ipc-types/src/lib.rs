@@ -278,7 +278,7 @@ pub struct SolvedCandidate {
     pub view: u32,
     pub matches: u32,
     pub inliers: u32,
-    /// 0 = accepted, else a [`REJECT_REASONS`] code.
+    /// 0 = accepted, else the reject code (`geoloc_core::localize::Status` discriminant).
     pub reject: u32,
     /// Bits: 1 = `pose` holds a solution, 2 = `cov`, 4 = `terms`.
     pub has: u32,
@@ -336,7 +336,7 @@ pub struct PoseMsg {
     pub header: FrameHeader,
     /// 1 when there is a fix.
     pub ok: u32,
-    /// Reason code when `ok` is 0 (see [`reject_reason`]).
+    /// Reason code when `ok` is 0: a `geoloc_core::localize::Status` discriminant.
     pub reason: u32,
     pub lat_deg: f64,
     pub lon_deg: f64,
@@ -352,19 +352,6 @@ pub struct PoseMsg {
     pub sigma_v_m: f64,
     pub inliers: u32,
     pub candidate: u32,
-}
-
-impl PoseMsg {
-    /// The frame's status as poses.csv writes it: `ok`, the reject reason, or the error.
-    pub fn status(&self) -> &'static str {
-        if self.header.error != 0 {
-            ErrorCode::status(self.header.error)
-        } else if self.ok == 1 {
-            "ok"
-        } else {
-            reject_reason(self.reason)
-        }
-    }
 }
 
 /// mavlink bridge -> any program: the autopilot's state as the bridge last received it (fixed size).
@@ -418,42 +405,6 @@ pub const HEALTH_STATES: [&str; 4] = ["starting", "active", "lost", "no_frames"]
 
 /// States of the GNSS check ([`AutopilotMsg::gnss_state`] = index).
 pub const GNSS_STATES: [&str; 5] = ["none", "agrees", "disagrees", "spoofing_alarm", "lost"];
-
-/// Reject reasons carried by [`PoseMsg::reason`], in the order of their codes (code = index + 1).
-/// Codes are never reordered: new reasons are appended.
-pub const REJECT_REASONS: [&str; 14] = [
-    "no_candidates",
-    "too_few_matches",
-    "pnp_failed",
-    "too_few_inliers",
-    "correction_too_large",
-    "rejected",
-    "low_inlier_ratio",
-    "inliers_clustered",
-    "footprint_mismatch",
-    "height_outside_envelope",
-    "tilt_outside_envelope",
-    "uncertain",
-    "ambiguous",
-    "attitude_mismatch",
-];
-
-/// The text of a reason code.
-pub fn reject_reason(code: u32) -> &'static str {
-    REJECT_REASONS
-        .get((code as usize).wrapping_sub(1))
-        .copied()
-        .unwrap_or("rejected")
-}
-
-/// The code of a reason text.
-pub fn reject_code(reason: &str) -> u32 {
-    REJECT_REASONS
-        .iter()
-        .position(|r| *r == reason)
-        .map(|i| i as u32 + 1)
-        .unwrap_or(6)
-}
 
 /// Service names of one pipeline instance (`instance` keeps pipelines apart on one machine).
 #[derive(Debug, Clone)]
@@ -557,10 +508,6 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(m.payload_len(), Some(10 * (8 + 256) + 400));
-        assert_eq!(
-            reject_reason(reject_code("too_few_inliers")),
-            "too_few_inliers"
-        );
         for s in Stage::ALL {
             assert_eq!(Stage::from_name(s.name()), Some(s));
         }

@@ -11,12 +11,11 @@ use geoloc_core::db::Database;
 use geoloc_core::features::{Descriptors, LocalFeatures};
 use geoloc_core::image::RgbView;
 use geoloc_core::localize::{
-    CandidateResult, Correspondences, ErrorTerms, Retrieved, ViewEvidence,
+    CandidateResult, Correspondences, ErrorTerms, Retrieved, Status, ViewEvidence,
 };
 use geoloc_ipc_types::{
-    reject_code, reject_reason, CandidatesMeta, ErrorCode, FeaturesMeta, FrameHeader, FrameMeta,
-    MatchesMeta, PoseMsg, SolvedCandidate, ViewCheck, MAX_CANDIDATES, MAX_EVIDENCE, MAX_KEYPOINTS,
-    REJECT_REASONS,
+    CandidatesMeta, ErrorCode, FeaturesMeta, FrameHeader, FrameMeta, MatchesMeta, PoseMsg,
+    SolvedCandidate, ViewCheck, MAX_CANDIDATES, MAX_EVIDENCE, MAX_KEYPOINTS,
 };
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -355,13 +354,27 @@ pub fn write_candidates(m: &mut CandidatesMeta, r: &Retrieved) {
     }
 }
 
+/// The frame's status as poses.csv writes it: `ok`, the reject reason, or the pipeline's error.
+pub fn pose_status(m: &PoseMsg) -> &'static str {
+    if m.header.error != 0 {
+        ErrorCode::status(m.header.error)
+    } else if m.ok == 1 {
+        Status::Ok.as_str()
+    } else {
+        Status::from_code(m.reason)
+            .filter(|r| !r.is_ok())
+            .unwrap_or(Status::Rejected)
+            .as_str()
+    }
+}
+
 /// A candidate's PnP verdict as plain data for a matches message ([`parse_solved`] reads it).
 pub fn solved_of(r: &CandidateResult) -> SolvedCandidate {
     let mut s = SolvedCandidate {
         view: r.view as u32,
         matches: r.matches as u32,
         inliers: r.inliers as u32,
-        reject: r.reject.map_or(0, reject_code),
+        reject: r.reject.map_or(0, Status::code),
         evidence: [
             r.correction_m,
             r.inlier_ratio,
@@ -406,7 +419,11 @@ pub fn parse_solved(m: &MatchesMeta) -> Option<CandidateResult> {
     if m.solved != 1 || m.n_candidates == 0 || s.view != m.candidates[0] {
         return None;
     }
-    if s.reject as usize > REJECT_REASONS.len() || s.has > 7 {
+    let reject = match s.reject {
+        0 => None,
+        c => Some(Status::from_code(c).filter(|r| !r.is_ok())?),
+    };
+    if s.has > 7 {
         return None;
     }
     let pose = (s.has & 1 != 0).then_some(Pose {
@@ -442,6 +459,6 @@ pub fn parse_solved(m: &MatchesMeta) -> Option<CandidateResult> {
         }),
         match_ms: s.ms[0],
         pnp_ms: s.ms[1],
-        reject: (s.reject != 0).then(|| reject_reason(s.reject)),
+        reject,
     })
 }

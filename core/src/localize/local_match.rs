@@ -331,7 +331,7 @@ mod tests {
         ));
         // A rejected candidate is never corroborated.
         let mut rej = r.clone();
-        rej.reject = Some("too_few_inliers");
+        rej.reject = Some(crate::localize::Status::TooFewInliers);
         assert!(!corroborated(&cfg, &rej, &[agree]));
     }
 

@@ -23,7 +23,7 @@ pub use global_encode::*;
 pub use local_match::*;
 pub use pnp::*;
 pub use retrieve::*;
-pub use types::{CandidateResult, Correspondences, Fix, StageTimes};
+pub use types::{CandidateResult, Correspondences, Fix, StageTimes, Status};
 pub use uncertainty::{AttitudePrior, ErrorTerms};
 
 use std::path::Path;
@@ -104,7 +104,7 @@ impl Localizer {
             let near = views_near(&self.db, p, self.cfg.prior_radius_m);
             if !near.is_empty() {
                 let fix = self.solve(&f, &g, Some(&near), self.cfg.top_n, times, attitude)?;
-                if fix.status == "ok" {
+                if fix.status.is_ok() {
                     return Ok(fix);
                 }
             }

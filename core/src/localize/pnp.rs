@@ -14,7 +14,7 @@ use crate::geodesy::EnuFrame;
 use crate::Error;
 
 use super::config::{Acceptance, AcceptanceRule, LocalizerConfig, PnpMethod};
-use super::types::{dist3, k_mat, CandidateResult, Correspondences, Fix, StageTimes};
+use super::types::{dist3, k_mat, CandidateResult, Correspondences, Fix, StageTimes, Status};
 use super::uncertainty::{
     centre_of, design_effect, hypothesis_weights, map_cov, other_minima, residuals, robust_cost,
     rot_from_rvec, sigma_h, split_cov, AttitudePrior, ErrorTerms, Linearisation, Minimum,
@@ -53,7 +53,7 @@ pub fn solve_candidate(
         reject: None,
     };
     if c.pts2.len() < cfg.min_inliers.max(6) {
-        res.reject = Some("too_few_matches");
+        res.reject = Some(Status::TooFewMatches);
         res.pnp_ms = s.elapsed().as_secs_f64() * 1e3;
         return Ok(res);
     }
@@ -79,7 +79,7 @@ pub fn solve_candidate(
         cfg.ransac_iters,
         method,
     )? {
-        None => res.reject = Some("pnp_failed"),
+        None => res.reject = Some(Status::PnpFailed),
         Some(mut p) => {
             let map = cfg.map_error.apply(MapError::of(&db.manifest));
             let tau = inlier_threshold(cfg.ransac_px);
@@ -97,11 +97,11 @@ pub fn solve_candidate(
                 _ => false,
             };
             res.reject = if p.inliers < cfg.min_inliers {
-                Some("too_few_inliers")
+                Some(Status::TooFewInliers)
             } else if attitude_off {
-                Some("attitude_mismatch")
+                Some(Status::AttitudeMismatch)
             } else if max_correction.is_some_and(|m| res.correction_m > m) {
-                Some("correction_too_large")
+                Some(Status::CorrectionTooLarge)
             } else if published {
                 None
             } else {
@@ -176,7 +176,7 @@ fn geometric_reject(
     a: &Acceptance,
     pose: &Pose,
     r: &CandidateResult,
-) -> Option<&'static str> {
+) -> Option<Status> {
     let g = &db.manifest.grid;
     let lo_alt = g
         .altitudes_agl_m
@@ -188,20 +188,20 @@ fn geometric_reject(
     let sigma_h = r.position_cov.map(|c| sigma_h(&c));
     let agl = r.height_above_ground_m;
     if !at_least(r.inlier_ratio, a.min_inlier_ratio) {
-        Some("low_inlier_ratio")
+        Some(Status::LowInlierRatio)
     } else if !at_least(r.spread, a.min_inlier_spread) {
-        Some("inliers_clustered")
+        Some(Status::InliersClustered)
     } else if !at_least(r.overlap, a.min_footprint_overlap) {
-        Some("footprint_mismatch")
+        Some(Status::FootprintMismatch)
     } else if !at_least(agl, f64::MIN_POSITIVE)
         || (lo_alt.is_finite() && agl < a.min_height_factor * lo_alt)
         || (hi_alt > 0.0 && agl > a.max_height_factor * hi_alt)
     {
-        Some("height_outside_envelope")
+        Some(Status::HeightOutsideEnvelope)
     } else if pose.tilt_deg < lo_tilt - a.max_tilt_below_db_deg {
-        Some("tilt_outside_envelope")
+        Some(Status::TiltOutsideEnvelope)
     } else if sigma_h.is_none_or(|s| !at_least(a.max_sigma_h_m, s)) {
-        Some("uncertain")
+        Some(Status::Uncertain)
     } else {
         None
     }
@@ -238,7 +238,7 @@ pub fn choose(
     let uncertain = best.is_some_and(|b| fix_uncertain(cfg, &results, b));
     let best = if ambiguous || uncertain { None } else { best };
     let mut fix = Fix {
-        status: String::new(),
+        status: Status::Rejected,
         pose: None,
         geodetic: None,
         inliers: 0,
@@ -252,7 +252,7 @@ pub fn choose(
     match best {
         Some(i) => {
             let r = &results[i];
-            fix.status = "ok".into();
+            fix.status = Status::Ok;
             fix.pose = r.pose;
             fix.geodetic = r.pose.map(|p| frame.to_geodetic(p.position));
             fix.inliers = r.inliers;
@@ -266,19 +266,18 @@ pub fn choose(
         }
         None => {
             fix.status = if results.is_empty() {
-                "no_candidates".into()
+                Status::NoCandidates
             } else if ambiguous {
-                "ambiguous".into()
+                Status::Ambiguous
             } else if uncertain {
-                "uncertain".into()
+                Status::Uncertain
             } else {
                 // The reason of the candidate that came closest.
                 results
                     .iter()
                     .max_by_key(|r| (r.inliers, r.matches))
                     .and_then(|r| r.reject)
-                    .unwrap_or("rejected")
-                    .into()
+                    .unwrap_or(Status::Rejected)
             };
             fix.inliers = results.iter().map(|r| r.inliers).max().unwrap_or(0);
         }

@@ -49,6 +49,91 @@ impl StageTimes {
     }
 }
 
+/// A fix's verdict: accepted (`Ok`) or why not. The discriminant is the code a pose message
+/// carries between processes (`PoseMsg::reason`); codes are never reordered, new ones are appended.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Status {
+    Ok = 0,
+    NoCandidates = 1,
+    TooFewMatches = 2,
+    PnpFailed = 3,
+    TooFewInliers = 4,
+    CorrectionTooLarge = 5,
+    Rejected = 6,
+    LowInlierRatio = 7,
+    InliersClustered = 8,
+    FootprintMismatch = 9,
+    HeightOutsideEnvelope = 10,
+    TiltOutsideEnvelope = 11,
+    Uncertain = 12,
+    Ambiguous = 13,
+    AttitudeMismatch = 14,
+}
+
+impl Status {
+    /// Every status in code order.
+    pub const ALL: [Status; 15] = [
+        Status::Ok,
+        Status::NoCandidates,
+        Status::TooFewMatches,
+        Status::PnpFailed,
+        Status::TooFewInliers,
+        Status::CorrectionTooLarge,
+        Status::Rejected,
+        Status::LowInlierRatio,
+        Status::InliersClustered,
+        Status::FootprintMismatch,
+        Status::HeightOutsideEnvelope,
+        Status::TiltOutsideEnvelope,
+        Status::Uncertain,
+        Status::Ambiguous,
+        Status::AttitudeMismatch,
+    ];
+
+    /// The word poses.csv and the reports write.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Status::Ok => "ok",
+            Status::NoCandidates => "no_candidates",
+            Status::TooFewMatches => "too_few_matches",
+            Status::PnpFailed => "pnp_failed",
+            Status::TooFewInliers => "too_few_inliers",
+            Status::CorrectionTooLarge => "correction_too_large",
+            Status::Rejected => "rejected",
+            Status::LowInlierRatio => "low_inlier_ratio",
+            Status::InliersClustered => "inliers_clustered",
+            Status::FootprintMismatch => "footprint_mismatch",
+            Status::HeightOutsideEnvelope => "height_outside_envelope",
+            Status::TiltOutsideEnvelope => "tilt_outside_envelope",
+            Status::Uncertain => "uncertain",
+            Status::Ambiguous => "ambiguous",
+            Status::AttitudeMismatch => "attitude_mismatch",
+        }
+    }
+
+    /// The wire code.
+    pub fn code(self) -> u32 {
+        self as u32
+    }
+
+    /// The status of a wire code (`None` for a code no build of this program wrote).
+    pub fn from_code(code: u32) -> Option<Status> {
+        Status::ALL.get(code as usize).copied()
+    }
+
+    /// Whether the fix was accepted.
+    pub fn is_ok(self) -> bool {
+        self == Status::Ok
+    }
+}
+
+impl std::fmt::Display for Status {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// The PnP outcome for one candidate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CandidateResult {
@@ -73,14 +158,14 @@ pub struct CandidateResult {
     pub match_ms: f64,
     pub pnp_ms: f64,
     /// Why it was not accepted, if it was not.
-    pub reject: Option<&'static str>,
+    pub reject: Option<Status>,
 }
 
 /// A localization result.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fix {
-    /// "ok" or the reason there is no fix.
-    pub status: String,
+    /// `Ok` or the reason there is no fix.
+    pub status: Status,
     pub pose: Option<Pose>,
     pub geodetic: Option<Geodetic>,
     pub inliers: usize,
@@ -155,4 +240,24 @@ pub struct Correspondences<'a> {
 /// Distance between two ENU points (m).
 pub(crate) fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Status;
+
+    #[test]
+    fn a_status_code_reads_back_and_the_codes_keep_their_order() {
+        for (k, s) in Status::ALL.into_iter().enumerate() {
+            assert_eq!(s.code(), k as u32, "{s}: ALL is in code order");
+            assert_eq!(Status::from_code(s.code()), Some(s));
+        }
+        assert_eq!(Status::from_code(Status::ALL.len() as u32), None);
+        // The codes that pose messages and recorded flights carry.
+        assert_eq!(Status::TooFewInliers.code(), 4);
+        assert_eq!(Status::Uncertain.as_str(), "uncertain");
+        assert_eq!(Status::AttitudeMismatch.code(), 14);
+        let words: std::collections::BTreeSet<_> = Status::ALL.iter().map(|s| s.as_str()).collect();
+        assert_eq!(words.len(), Status::ALL.len(), "one word per status");
+    }
 }

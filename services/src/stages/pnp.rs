@@ -9,7 +9,7 @@ use geoloc_core::geodesy::EnuFrame;
 use geoloc_core::localize::{
     choose, solve_candidate, AttitudePrior, Correspondences, LocalizerConfig, StageTimes,
 };
-use geoloc_ipc_types::{reject_code, AutopilotMsg, MatchesMeta, PoseMsg, ServiceNames, Stage};
+use geoloc_ipc_types::{AutopilotMsg, MatchesMeta, PoseMsg, ServiceNames, Stage};
 use nalgebra::Matrix3;
 
 use crate::ipc::PoseOut;
@@ -158,7 +158,7 @@ impl Transform for Pnp {
             results,
             StageTimes::default(),
         );
-        if let (true, Some(p), Some(g)) = (fix.status == "ok", fix.pose, fix.geodetic) {
+        if let (true, Some(p), Some(g)) = (fix.status.is_ok(), fix.pose, fix.geodetic) {
             msg.ok = 1;
             msg.lat_deg = g.lat_deg;
             msg.lon_deg = g.lon_deg;
@@ -172,7 +172,7 @@ impl Transform for Pnp {
             msg.sigma_v_m = fix.sigma_v_m.unwrap_or(f64::NAN);
             msg.candidate = fix.candidate.unwrap_or(0) as u32;
         } else {
-            msg.reason = reject_code(&fix.status);
+            msg.reason = fix.status.code();
         }
         msg.inliers = fix.inliers as u32;
         Ok(Emit::meta(msg))

@@ -8,7 +8,7 @@ use std::time::Duration;
 use geoloc_core::camera::Pose;
 use geoloc_core::eval::{write_outputs, Row};
 use geoloc_core::geodesy::{EnuFrame, Geodetic};
-use geoloc_core::localize::{Fix, StageTimes};
+use geoloc_core::localize::{Fix, StageTimes, Status};
 use geoloc_core::queryset::QuerySet;
 use geoloc_ipc_types::{PoseMsg, Stage};
 
@@ -43,7 +43,7 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
         };
     };
     let h = &m.header;
-    let status = m.status().to_string();
+    let status = crate::payload::pose_status(m).to_string();
     let times = StageTimes {
         prepare_ms: ms(h, Stage::Capture),
         local_ms: ms(h, Stage::GlobalEncode),
@@ -61,7 +61,13 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
         roll_deg: m.roll_deg,
     });
     let fix = Fix {
-        status: status.clone(),
+        status: if ok {
+            Status::Ok
+        } else {
+            Status::from_code(m.reason)
+                .filter(|r| !r.is_ok())
+                .unwrap_or(Status::Rejected)
+        },
         pose,
         geodetic: ok.then_some(Geodetic {
             lat_deg: m.lat_deg,

@@ -129,7 +129,7 @@ impl View {
     fn fix_event(&mut self, m: &PoseMsg) -> String {
         let h = &m.header;
         let image = crate::source::frame_name(&self.qs, h.image_index as usize);
-        let status = m.status().to_string();
+        let status = crate::payload::pose_status(m).to_string();
         let ok = status == "ok";
         let latency_ms =
             h.stage_end_ns[Stage::Pnp as usize].saturating_sub(h.capture_ns) as f64 / 1e6;
