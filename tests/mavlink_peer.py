@@ -9,7 +9,7 @@ ALTITUDE (10 Hz) and SYSTEM_TIME (2 Hz) back, and with --hostile interleaves ran
 frames and frames with a wrong CRC.
 
 With --profile ardupilot|px4|generic it also judges every message as that autopilot's source would
-(the rules and where they were read: services/src/stages/mavlink/profile.rs): each message it would
+(the rules and where they were read: services/src/autopilot.rs): each message it would
 drop is counted under its reason in `drops`, each estimator rule broken (an interval too short or
 too long) in `violations`, and the intervals between messages of each kind are measured here, from
 the message's own time field and from the receive times. Printed on stdout at the end, one JSON line,

@@ -21,7 +21,7 @@ use crate::image::RgbView;
 use crate::Error;
 
 static CONFIGURED: Mutex<Option<PathBuf>> = Mutex::new(None);
-static INIT: OnceLock<Result<(PathBuf, ort::environment::Environment), String>> = OnceLock::new();
+static INIT: OnceLock<Result<(PathBuf, ort::environment::Environment), Error>> = OnceLock::new();
 
 /// Sets the ONNX Runtime library path from configuration (used when `ORT_DYLIB_PATH` is not set).
 pub fn set_runtime_path(path: PathBuf) {
@@ -107,18 +107,19 @@ pub fn locate_runtime() -> Result<PathBuf, Error> {
 /// Loads ONNX Runtime once per process; returns the library path and the environment.
 pub fn ensure_runtime() -> Result<(PathBuf, &'static ort::environment::Environment), Error> {
     let r = INIT.get_or_init(|| {
-        let path = locate_runtime().map_err(|e| e.to_string())?;
-        let builder =
-            ort::init_from(&path).map_err(|e| format!("cannot load {}: {e}", path.display()))?;
+        let path = locate_runtime()?;
+        let builder = ort::init_from(&path)
+            .map_err(|e| Error::Backend(format!("cannot load {}: {e}", path.display())))?;
         let env = builder
             .with_name("geoloc")
             .build()
-            .map_err(|e| format!("ONNX Runtime environment: {e}"))?;
+            .map_err(|e| Error::Backend(format!("ONNX Runtime environment: {e}")))?;
         Ok((path, env))
     });
     match r {
         Ok((p, env)) => Ok((p.clone(), env)),
-        Err(e) => Err(Error::Backend(e.clone())),
+        // The first failure, told again to every later caller (an `Error` is not `Clone`).
+        Err(e) => Err(Error::Backend(e.to_string())),
     }
 }
 

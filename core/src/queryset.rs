@@ -246,14 +246,18 @@ fn match_truth<T>(
     Ok(out)
 }
 
-fn opt(s: &str) -> Result<Option<f64>, String> {
+/// A field that is not a number.
+#[derive(Debug, thiserror::Error)]
+#[error("'{0}' is not a number")]
+struct NotANumber(String);
+
+/// An optional number: an empty field is `None`.
+fn opt(s: &str) -> Result<Option<f64>, NotANumber> {
     let s = s.trim();
     if s.is_empty() {
         Ok(None)
     } else {
-        s.parse()
-            .map(Some)
-            .map_err(|_| format!("'{s}' is not a number"))
+        s.parse().map(Some).map_err(|_| NotANumber(s.to_string()))
     }
 }
 
@@ -289,9 +293,11 @@ fn read_rows(path: &Path, header: &str) -> Result<Vec<(usize, Vec<String>)>, Err
 
 /// A number that must be there, with the file and line in the error.
 fn required(path: &Path, line: usize, s: &str) -> Result<f64, Error> {
-    opt(s)
-        .and_then(|v| v.ok_or_else(|| "empty".to_string()))
-        .map_err(|e| qerr(path, format!("line {line}: {e}")))
+    match opt(s) {
+        Ok(Some(v)) => Ok(v),
+        Ok(None) => Err(qerr(path, format!("line {line}: empty"))),
+        Err(e) => Err(qerr(path, format!("line {line}: {e}"))),
+    }
 }
 
 /// Reads `truth.csv`.

@@ -169,7 +169,7 @@ pub fn launch_with(
     let cfg_path = std::path::absolute(cfg_path).unwrap_or_else(|_| cfg_path.to_path_buf());
     let view = match (opts.view, &cfg.view) {
         (Some(a), _) => Some(a),
-        (None, Some(v)) => Some(v.addr().map_err(LaunchError::Config)?),
+        (None, Some(v)) => Some(v.addr().map_err(|e| LaunchError::Config(e.to_string()))?),
         (None, None) => None,
     };
     if let Some(a) = view {

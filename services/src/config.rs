@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-pub use crate::stages::mavlink::profile::{Autopilot, Output};
+pub use crate::autopilot::{Autopilot, Output};
 use geoloc_core::localize::LocalizerConfig;
 use geoloc_ipc_types::Stage;
 use serde::{Deserialize, Serialize};
@@ -55,16 +55,16 @@ fn default_view_clients() -> usize {
 
 impl ViewSection {
     /// The listening address, checked.
-    pub fn addr(&self) -> Result<std::net::SocketAddr, String> {
+    pub fn addr(&self) -> Result<std::net::SocketAddr, Refusal> {
         self.listen.parse().map_err(|_| {
-            format!(
+            Refusal::Setting(format!(
                 "[view] listen = {:?}: not an address and port such as 127.0.0.1:8080 or [::1]:8080",
                 self.listen
-            )
+            ))
         })
     }
 
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Refusal> {
         self.addr()?;
         if self.max_clients == 0 || self.max_clients > 64 {
             return Err("[view] max_clients must be in 1..=64".into());
@@ -324,7 +324,7 @@ pub struct MavlinkSection {
     pub endpoint: String,
     /// The flight controller's firmware, `ardupilot`, `px4` or `generic` (required): each sends
     /// exactly the frames, fields and rates that autopilot's source accepts, and an output it would
-    /// drop is refused (`stages/mavlink/profile.rs` names the rules and their sources).
+    /// drop is refused (`autopilot.rs` names the rules and their sources).
     pub autopilot: Option<Autopilot>,
     /// What the autopilot receives: `gps_input` (ArduPilot, GPS1_TYPE = 14), `vision_position`
     /// (VISION_POSITION_ESTIMATE, ArduPilot or PX4 external navigation), `odometry` (ODOMETRY, PX4
@@ -468,7 +468,7 @@ impl MavlinkSection {
         self.autopilot.unwrap_or(Autopilot::Generic)
     }
 
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Refusal> {
         let kinds = [
             "serial:",
             "udpout:",
@@ -482,7 +482,8 @@ impl MavlinkSection {
                 "[mavlink] endpoint '{}' must start with one of {}",
                 self.endpoint,
                 kinds.join(" ")
-            ));
+            )
+            .into());
         }
         if !(5.0..=50.0).contains(&self.rate_hz) {
             return Err("[mavlink] rate_hz must be in 5..=50".into());
@@ -500,7 +501,7 @@ impl MavlinkSection {
         ];
         for (k, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("[mavlink] {k} must be a positive number"));
+                return Err(format!("[mavlink] {k} must be a positive number").into());
             }
         }
         for (k, v) in [
@@ -512,7 +513,7 @@ impl MavlinkSection {
             ("gnss_check_sigma", self.gnss_check_sigma),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("[mavlink] {k} must be >= 0"));
+                return Err(format!("[mavlink] {k} must be >= 0").into());
             }
         }
         if !(0.0..=90.0).contains(&self.camera_pitch_deg) {
@@ -547,7 +548,7 @@ impl MavlinkSection {
                      raise the baud rate (and the flight controller's) or lower rate_hz",
                     self.output.name(),
                     self.rate_hz
-                ));
+                ).into());
             }
         }
         Ok(())
@@ -563,7 +564,7 @@ fn cores() -> usize {
 
 /// A localizer setting written in `[pipeline]`, where earlier versions read eleven of them (some
 /// under other names): refused with where it goes now, rather than as an unknown key.
-fn moved_to_localize(text: &str) -> Result<(), String> {
+fn moved_to_localize(text: &str) -> Result<(), Refusal> {
     let Ok(doc) = text.parse::<toml::Table>() else {
         return Ok(()); // the typed parse reports the syntax error with its position
     };
@@ -576,7 +577,8 @@ fn moved_to_localize(text: &str) -> Result<(), String> {
             "[pipeline] {k}: the localizer's settings are in [localize] now (`{k} = ...` there, \
              as `geoloc localize --{}`)",
             k.replace('_', "-")
-        ));
+        )
+        .into());
     }
     Ok(())
 }
@@ -587,12 +589,43 @@ pub enum ConfigError {
     /// (The I/O error is in the message, not a `source`, so that a chain prints it once.)
     #[error("cannot read {path}: {err}")]
     Read { path: PathBuf, err: std::io::Error },
-    /// The file's text was refused: a TOML error or a setting out of its range, with its section.
+    /// The file's text was refused.
     #[error("{path}: {why}")]
-    InFile { path: PathBuf, why: String },
+    InFile { path: PathBuf, why: Refusal },
     /// A text (not read from a file) was refused.
     #[error("{0}")]
-    Invalid(String),
+    Invalid(Refusal),
+}
+
+/// What in a config's text was refused. (The causes are in the messages, not `source`s, so that
+/// a chain prints each once.)
+#[derive(Debug, thiserror::Error)]
+pub enum Refusal {
+    /// Not TOML, or a key or value of the wrong type (with its position).
+    #[error("{0}")]
+    Toml(#[from] toml::de::Error),
+    /// A localizer setting out of its range.
+    #[error("[localize] {0}")]
+    Localize(#[from] geoloc_core::error::InvalidSetting),
+    /// An output or rate the chosen autopilot would drop.
+    #[error("{0}")]
+    Autopilot(#[from] crate::autopilot::Unsupported),
+    /// A setting out of its range or at odds with another: the message names its `[section]` and
+    /// key.
+    #[error("{0}")]
+    Setting(String),
+}
+
+impl From<String> for Refusal {
+    fn from(why: String) -> Self {
+        Refusal::Setting(why)
+    }
+}
+
+impl From<&str> for Refusal {
+    fn from(why: &str) -> Self {
+        Refusal::Setting(why.to_string())
+    }
 }
 
 impl PipelineConfig {
@@ -622,13 +655,11 @@ impl PipelineConfig {
     }
 
     /// Parses and validates; the message names the section and key.
-    fn parse(text: &str, base: &Path, ncpu: usize) -> Result<Self, String> {
+    fn parse(text: &str, base: &Path, ncpu: usize) -> Result<Self, Refusal> {
         moved_to_localize(text)?;
-        let mut c: PipelineConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        let mut c: PipelineConfig = toml::from_str(text)?;
         c.base_dir = base.to_path_buf();
-        c.localize
-            .validate()
-            .map_err(|e| format!("[localize] {e}"))?;
+        c.localize.validate()?;
         let p = &c.pipeline;
         if !(p.rate_hz > 0.0 && p.rate_hz <= 1000.0) {
             return Err("[pipeline] rate_hz must be in (0, 1000]".into());
@@ -637,13 +668,14 @@ impl PipelineConfig {
             return Err(format!(
                 "[pipeline] repeat = true needs source_kind = \"dir\" (a {} source cannot be replayed)",
                 p.source_kind.name()
-            ));
+            ).into());
         }
         if p.max_in_flight == 0 || p.max_in_flight > geoloc_ipc_types::BUFFER {
             return Err(format!(
                 "[pipeline] max_in_flight must be in 1..={}",
                 geoloc_ipc_types::BUFFER
-            ));
+            )
+            .into());
         }
         if p.instance.is_empty()
             || !p
@@ -662,15 +694,17 @@ impl PipelineConfig {
             if !(st.hang_timeout_s.is_finite() && st.hang_timeout_s > 0.0) {
                 return Err(format!(
                     "[stages.{name}] hang_timeout_s must be a positive number of seconds"
-                ));
+                )
+                .into());
             }
             if !(st.restart_window_s.is_finite() && st.restart_window_s >= 0.0) {
                 return Err(format!(
                     "[stages.{name}] restart_window_s must be a number of seconds >= 0"
-                ));
+                )
+                .into());
             }
             if st.threads == Some(0) {
-                return Err(format!("[stages.{name}] threads must be at least 1"));
+                return Err(format!("[stages.{name}] threads must be at least 1").into());
             }
         }
         if let Some(m) = c.mavlink.as_mut() {
@@ -692,13 +726,14 @@ impl PipelineConfig {
                     "[stages.{}] core {bad} does not exist (this machine has cores 0..{})",
                     s.name(),
                     ncpu - 1
-                ));
+                )
+                .into());
             }
             if st.replicas != 1 && !s.can_replicate() {
                 return Err(format!(
                     "[stages.{}] replicas: only global-encode, local-match and pnp may have replicas",
                     s.name()
-                ));
+                ).into());
             }
             if !(1..=geoloc_ipc_types::MAX_REPLICAS).contains(&st.replicas) {
                 return Err(format!(
@@ -706,7 +741,8 @@ impl PipelineConfig {
                     s.name(),
                     geoloc_ipc_types::MAX_REPLICAS,
                     st.replicas
-                ));
+                )
+                .into());
             }
             if st.replicas > 1
                 && !st.cores.is_empty()
@@ -717,19 +753,19 @@ impl PipelineConfig {
                     s.name(),
                     st.cores.len(),
                     st.replicas
-                ));
+                ).into());
             }
             if st.realtime_priority.is_some_and(|p| !(1..=99).contains(&p)) {
-                return Err(format!(
-                    "[stages.{}] realtime_priority must be in 1..=99",
-                    s.name()
-                ));
+                return Err(
+                    format!("[stages.{}] realtime_priority must be in 1..=99", s.name()).into(),
+                );
             }
             if !st.gpus.is_empty() && st.execution_provider == geoloc_core::onnx::Provider::Cpu {
                 return Err(format!(
                     "[stages.{}] gpus needs execution_provider = \"cuda\" or \"tensorrt\"",
                     s.name()
-                ));
+                )
+                .into());
             }
         }
         Ok(c)
@@ -772,9 +808,8 @@ mod tests {
 
     const BASE: &str = "[pipeline]\ndb = \"db\"\nsource = \"q\"\nout = \"o\"\n[stages.capture]\n[stages.global-encode]\n[stages.retrieve]\n[stages.local-match]\n[stages.pnp]\n[stages.sink]\n";
 
-    fn with(mavlink: &str) -> Result<PipelineConfig, String> {
+    fn with(mavlink: &str) -> Result<PipelineConfig, ConfigError> {
         PipelineConfig::from_str(&format!("{BASE}[mavlink]\n{mavlink}\n"), Path::new("/tmp"))
-            .map_err(|e| e.to_string())
     }
 
     #[test]
@@ -813,7 +848,7 @@ mod tests {
             ("endpoint = \"tcp:h:1\"\nbogus = 1", "unknown field"),
         ] {
             let e = with(bad).expect_err(bad);
-            assert!(e.contains(why), "{bad}: {e}");
+            assert!(e.to_string().contains(why), "{bad}: {e}");
         }
     }
 

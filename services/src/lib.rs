@@ -4,6 +4,7 @@
 //! [`runtime`] owns every stage's loop, [`stages`] holds one file per stage, and the processing
 //! itself is `geoloc_core::localize`'s.
 
+pub mod autopilot;
 pub mod config;
 pub mod ipc;
 pub mod payload;

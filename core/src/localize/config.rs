@@ -401,21 +401,33 @@ impl MapErrorOverride {
     }
 }
 
+/// A command-line value out of its range (clap prefixes the flag).
+#[derive(Debug, thiserror::Error)]
+#[error("expected {expected}, got '{got}'")]
+struct BadValue {
+    expected: String,
+    got: String,
+}
+
 /// A keypoint budget on the command line.
-fn keypoint_budget(s: &str) -> Result<usize, String> {
+fn keypoint_budget(s: &str) -> Result<usize, BadValue> {
     match s.trim().parse::<usize>() {
         Ok(k) if (MIN_KEYPOINTS..=MAX_KEYPOINTS).contains(&k) => Ok(k),
-        _ => Err(format!(
-            "expected a keypoint count in {MIN_KEYPOINTS}..={MAX_KEYPOINTS}, got '{s}'"
-        )),
+        _ => Err(BadValue {
+            expected: format!("a keypoint count in {MIN_KEYPOINTS}..={MAX_KEYPOINTS}"),
+            got: s.to_string(),
+        }),
     }
 }
 
 /// A finite number >= 0 on the command line.
-fn non_negative(s: &str) -> Result<f64, String> {
+fn non_negative(s: &str) -> Result<f64, BadValue> {
     match s.trim().parse::<f64>() {
         Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
-        _ => Err(format!("expected a number >= 0, got '{s}'")),
+        _ => Err(BadValue {
+            expected: "a number >= 0".into(),
+            got: s.to_string(),
+        }),
     }
 }
 

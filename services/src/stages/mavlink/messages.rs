@@ -10,7 +10,7 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::config::MavlinkSection;
 
-use super::profile::Output;
+use crate::autopilot::Output;
 
 /// Seconds from the UNIX epoch to the GPS epoch (1980-01-06).
 pub(super) const GPS_EPOCH_UNIX_S: u64 = 315_964_800;

@@ -13,16 +13,16 @@
 //! `geoloc profile`) and, on shutdown, `mavlink_summary.json` (counters; raw and filtered errors
 //! against the source's truth when it has one).
 //!
-//! Files: `profile.rs` (what each autopilot accepts, from its source), `health.rs` (HEARTBEAT's
-//! status and STATUSTEXT), `gnss.rs` (GPS emulation: NMEA and UBX on a serial port), `spoofing.rs` (the
-//! autopilot's GNSS against our fixes: spoofing and jamming alarms), `messages.rs` (what is sent), `link.rs` (the connection and its thread), `trace.rs` (what is recorded); this file is
-//! the stage's loop.
+//! Files: `health.rs` (HEARTBEAT's status and STATUSTEXT), `gnss.rs` (GPS emulation: NMEA and UBX
+//! on a serial port), `spoofing.rs` (the autopilot's GNSS against our fixes: spoofing and jamming
+//! alarms), `messages.rs` (what is sent), `link.rs` (the connection and its thread), `trace.rs`
+//! (what is recorded); this file is the stage's loop. What each autopilot accepts is
+//! `services/src/autopilot.rs`, which the config's check reads too.
 
 mod gnss;
 mod health;
 mod link;
 mod messages;
-pub mod profile;
 mod spoofing;
 mod trace;
 
@@ -41,13 +41,13 @@ use mavlink::MavHeader;
 use crate::ipc::{now_ns, FixedOut};
 use crate::runtime::{Ctx, FixedIn, StageError};
 
+use crate::autopilot::Output;
 use link::*;
 use messages::*;
 pub use messages::{
     body_attitude, camera_tilt_roll, camera_to_body, fix_axis, fused_message, gps_week_ms,
     origin_message, predicted_axis, MessageContext, ATTITUDE_MAX_AGE_NS,
 };
-use profile::Output;
 pub use trace::FILTERED_HEADER;
 use trace::*;
 

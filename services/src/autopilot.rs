@@ -1,4 +1,4 @@
-//! What each autopilot accepts (part of the mavlink stage): per `[mavlink] autopilot`, the
+//! What each autopilot accepts (the mavlink stage's rules and the config's check): per `[mavlink] autopilot`, the
 //! messages, frames, NaN conventions and rates that its own source takes, each rule with the file
 //! and function it was read in, and the config check that refuses an output the autopilot would
 //! drop without a word. `tests/mavlink_peer.py --profile` enforces the same rules as the peer.
@@ -33,6 +33,18 @@
 
 use mavlink::dialects::common::MavFrame;
 use serde::{Deserialize, Serialize};
+
+/// An output this autopilot would drop, or a rate its estimator would not fuse: the message names
+/// the rule and the file of the autopilot's source it was read in.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Unsupported(String);
+
+impl From<String> for Unsupported {
+    fn from(why: String) -> Self {
+        Unsupported(why)
+    }
+}
 
 /// The flight controller's firmware: decides what the bridge sends and what the config refuses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -114,7 +126,7 @@ impl Autopilot {
 
     /// Refuses an output this autopilot would drop, or a rate its estimator would not fuse,
     /// naming the rule.
-    pub fn check(self, output: Output, rate_hz: f64) -> Result<(), String> {
+    pub fn check(self, output: Output, rate_hz: f64) -> Result<(), Unsupported> {
         let period_ms = 1000.0 / rate_hz;
         match self {
             Autopilot::Px4 if matches!(output, Output::GpsInput | Output::GlobalVision) => {
@@ -122,7 +134,7 @@ impl Autopilot {
                     "[mavlink] output = \"{}\" is not read by PX4 (src/modules/mavlink/mavlink_receiver.cpp has no \
                      handler for it): use \"odometry\" or \"vision_position\" with autopilot = \"px4\"",
                     output.name()
-                ))
+                ).into())
             }
             // Jitter of a few ms on a loaded companion computer must never bring two samples
             // closer than 20 ms (writeExtNavData drops the second): at most 40 Hz.
@@ -130,14 +142,14 @@ impl Autopilot {
                 "[mavlink] rate_hz = {rate_hz} is too fast for ArduPilot's external navigation: \
                  AP_NavEKF3_Measurements.cpp writeExtNavData drops a sample less than 20 ms \
                  (extNavIntervalMin_ms) after the previous one; use rate_hz <= 40"
-            )),
+            ).into()),
             // The same jitter must never stretch an interval to 200 ms (ev_control.cpp stops
             // starting fusion): at least 10 Hz.
             Autopilot::Px4 if period_ms > 100.0 => Err(format!(
                 "[mavlink] rate_hz = {rate_hz} is too slow for PX4's EKF2: ev_control.cpp starts \
                  external vision fusion only while samples are less than 200 ms (EV_MAX_INTERVAL) \
                  apart; use rate_hz >= 10"
-            )),
+            ).into()),
             _ => Ok(()),
         }
     }
@@ -188,17 +200,17 @@ mod tests {
         let e = Autopilot::Px4
             .check(Output::GpsInput, 10.0)
             .expect_err("px4 gps_input");
-        assert!(e.contains("mavlink_receiver.cpp"), "{e}");
+        assert!(e.to_string().contains("mavlink_receiver.cpp"), "{e}");
         assert!(Autopilot::Px4.check(Output::GlobalVision, 10.0).is_err());
         assert!(Autopilot::Px4.check(Output::Odometry, 10.0).is_ok());
         let e = Autopilot::Px4
             .check(Output::Odometry, 5.0)
             .expect_err("px4 at 5 Hz");
-        assert!(e.contains("EV_MAX_INTERVAL"), "{e}");
+        assert!(e.to_string().contains("EV_MAX_INTERVAL"), "{e}");
         let e = Autopilot::Ardupilot
             .check(Output::Odometry, 50.0)
             .expect_err("ardupilot at 50 Hz");
-        assert!(e.contains("extNavIntervalMin_ms"), "{e}");
+        assert!(e.to_string().contains("extNavIntervalMin_ms"), "{e}");
         // GPS_INPUT goes through AP_GPS, not the external-navigation rate limit.
         assert!(Autopilot::Ardupilot.check(Output::GpsInput, 50.0).is_ok());
         for o in [
