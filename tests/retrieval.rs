@@ -147,7 +147,9 @@ fn compact_index_is_built_added_used_and_checked() {
     ]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        !o.status.success() && err.contains("[index] build"),
+        !o.status.success()
+            && err.contains("build = \"sometimes\"")
+            && err.contains("`sometimes`, expected one of `auto`, `always`, `never`"),
         "stderr: {err}"
     );
 }

@@ -545,7 +545,7 @@ fn run(cli: Cli) -> Result<()> {
                 db.display()
             );
             let settings = geoloc_core::index::IndexSettings {
-                build: "always".into(),
+                build: geoloc_core::index::IndexBuild::Always,
                 dims,
                 nlist,
                 ..Default::default()

@@ -178,7 +178,7 @@ fn main() -> Result<()> {
             t.elapsed().as_secs_f64()
         );
         let settings = IndexSettings {
-            build: "always".into(),
+            build: geoloc_core::index::IndexBuild::Always,
             ..Default::default()
         };
         let all: Vec<usize> = (0..n).collect();

@@ -301,7 +301,7 @@ impl Database {
             self.len(),
             self.retrievable(),
             &IndexSettings {
-                build: "always".into(),
+                build: crate::index::IndexBuild::Always,
                 ..settings.clone()
             },
             None,
