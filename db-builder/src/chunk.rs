@@ -9,6 +9,9 @@ use sha2::{Digest, Sha256};
 
 use crate::BuildError;
 
+/// Views per checkpoint chunk.
+pub(crate) const CHUNK: usize = 32;
+
 const MAGIC: &[u8; 4] = b"GLCK";
 const VERSION: u32 = 2;
 

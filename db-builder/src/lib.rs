@@ -5,12 +5,15 @@
 pub mod build;
 pub mod check_map;
 pub mod chunk;
+pub mod codebook;
 pub mod config;
 pub mod grid;
 pub mod merge;
 pub mod plan;
+mod progress;
 pub mod shard;
 pub mod simulate;
+pub mod view;
 
 pub use build::{build, load_map, train_shared_codebook, BuildOptions, BuildReport};
 pub use config::AreaConfig;

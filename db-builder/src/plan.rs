@@ -8,11 +8,11 @@ use geoloc_core::features::GlobalKind;
 use nix::sys::resource::{getrusage, UsageWho};
 use serde::Serialize;
 
-use crate::build::{
-    codebook_sample, pose_grid, train_codebook, Backends, StepTimes, ViewMaker, CHUNK,
-    CODEBOOK_SAMPLES,
-};
+use crate::build::pose_grid;
+use crate::chunk::CHUNK;
+use crate::codebook::{codebook_sample, train_codebook, CODEBOOK_SAMPLES};
 use crate::config::AreaConfig;
+use crate::view::{Backends, StepTimes, ViewMaker};
 use crate::{load_map, BuildError};
 
 /// What to plan for.

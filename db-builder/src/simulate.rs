@@ -337,7 +337,7 @@ pub fn simulate_flight(
     }
     let images = out.join("images");
     std::fs::create_dir_all(&images).map_err(|e| geoloc_core::Error::io(&images, e))?;
-    let ropts = crate::build::render_options(cfg, &map);
+    let ropts = crate::view::render_options(cfg, &map);
     let seeds: Vec<u64> = (0..poses.len())
         .map(|_| (rng.next() * u64::MAX as f64) as u64 | 1)
         .collect();

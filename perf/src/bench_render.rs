@@ -9,8 +9,9 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Parser;
 use geoloc_core::render::render;
-use geoloc_db_builder::build::{load_map, pose_grid, render_options};
+use geoloc_db_builder::build::{load_map, pose_grid};
 use geoloc_db_builder::config::AreaConfig;
+use geoloc_db_builder::view::render_options;
 
 #[derive(Parser)]
 #[command(
