@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The long soak of the onboard pipeline (issue 11): a simulated flight looped through `geoloc launch`
-# in realtime mode for MINUTES while SEEDed faults hit it (see perf/src/soak.rs for the kinds), then
+# in realtime mode for MINUTES while SEEDed faults hit it (see perf/src/soak/inject.rs for the kinds), then
 # restart times, frames lost per fault, poses of another frame, memory/fd growth, orphans and leftover
 # shared memory in WORK/soak.json and WORK/soak.md.
 #
