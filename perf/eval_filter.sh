@@ -19,24 +19,7 @@ mkdir -p "$W"
 
 # The small synthetic area of the tests (60 m search area) and a 40-frame flight over it.
 if [ ! -d "$W/filter-small.db" ]; then
-  cat >"$W/filter-small.toml" <<'EOF'
-[map]
-synthetic = { seed = 3, size_m = 400.0, origin = [47.3769, 8.5417] }
-[camera]
-width = 320
-height = 240
-hfov_deg = 80.0
-[grid]
-area = { min_lat = 47.376621, min_lon = 8.541289, max_lat = 47.377179, max_lon = 8.542111 }
-altitudes_agl_m = [60.0]
-tilts_deg = [50.0]
-heading_step_deg = 90.0
-spacing_m = 30.0
-[features]
-local = "sift"
-[render]
-max_range_m = 300.0
-EOF
+  cp perf/areas/synthetic-small.toml "$W/filter-small.toml"
   "$G" build-db --config "$W/filter-small.toml" --out "$W/filter-small.db" | tail -1
   "$G" simulate-flight --config "$W/filter-small.toml" --frames 40 --out "$W/filter-small-flight" >/dev/null
 fi

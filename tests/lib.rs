@@ -324,14 +324,7 @@ pub fn pipeline_config(
     stage_extra: &str,
 ) -> PathBuf {
     let mut s = format!("[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{instance}\"\n{extra_pipeline}\n");
-    for st in [
-        "capture",
-        "global-encode",
-        "retrieve",
-        "local-match",
-        "pnp",
-        "sink",
-    ] {
+    for st in geoloc_ipc_types::Stage::ALL.map(geoloc_ipc_types::Stage::name) {
         s.push_str(&format!("[stages.{st}]\nbackoff_ms = 100\n{stage_extra}\n"));
     }
     let p = dir.join("pipeline.toml");

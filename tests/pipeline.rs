@@ -56,14 +56,7 @@ fn shm_leftovers(instance: &str) -> Vec<String> {
 /// (capture -> pnp) within 1 us per stage (the trace's rounding), and the whole trace spans no
 /// more than the launch took by the test's own clock (`wall`: units right).
 fn check_trace(out: &Path, frames: usize, wall: Duration) {
-    const STAGES: [&str; 6] = [
-        "capture",
-        "global-encode",
-        "retrieve",
-        "local-match",
-        "pnp",
-        "sink",
-    ];
+    let stages = geoloc_ipc_types::Stage::ALL.map(geoloc_ipc_types::Stage::name);
     let text = std::fs::read_to_string(out.join("timings.csv")).expect("timings.csv");
     let mut lines = text.lines();
     let head: Vec<&str> = lines.next().expect("header").split(',').collect();
@@ -96,7 +89,7 @@ fn check_trace(out: &Path, frames: usize, wall: Duration) {
             )
         })
         .collect();
-    for st in STAGES {
+    for st in stages {
         assert!(
             track.values().any(|n| n == st),
             "no {st} track in trace.json: {track:?}"
@@ -123,7 +116,7 @@ fn check_trace(out: &Path, frames: usize, wall: Duration) {
     }
     assert_eq!(
         got.len(),
-        frames * STAGES.len(),
+        frames * stages.len(),
         "one event per frame and stage"
     );
     let mut span_us: f64 = 0.0;
@@ -132,7 +125,7 @@ fn check_trace(out: &Path, frames: usize, wall: Duration) {
         let mut prev_end = (r[col("capture_ns")] - t0) as f64 / 1e3;
         let e2e = (r[col("pnp_end_ns")] - r[col("capture_ns")]) as f64 / 1e3;
         let (mut busy, mut queued) = (0.0, 0.0);
-        for st in STAGES {
+        for st in stages {
             let v = &got[&(seq, st.to_string())];
             assert_eq!(v.len(), 1, "frame {seq} {st}: {v:?}");
             let (ts, dur) = v[0];
@@ -157,7 +150,7 @@ fn check_trace(out: &Path, frames: usize, wall: Duration) {
             span_us = span_us.max(prev_end);
         }
         assert!(
-            (busy + queued - e2e).abs() <= STAGES.len() as f64,
+            (busy + queued - e2e).abs() <= stages.len() as f64,
             "frame {seq}: stages {busy} us + queues {queued} us != end to end {e2e} us"
         );
     }

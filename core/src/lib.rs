@@ -24,4 +24,5 @@ pub mod matcher;
 pub mod onnx;
 pub mod queryset;
 pub mod report;
+pub mod stats;
 pub mod vlad;

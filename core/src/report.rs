@@ -442,14 +442,9 @@ fn timeline_svg(frames: &[FrameSpans]) -> String {
 }
 
 /// Percentiles (nearest rank) of a list of milliseconds: p50, p90, p99, max; `None` when empty.
-pub fn percentiles(mut v: Vec<f64>) -> Option<[f64; 4]> {
-    v.retain(|x| x.is_finite());
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let at = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
-    Some([at(0.5), at(0.9), at(0.99), v[v.len() - 1]])
+pub fn percentiles(v: Vec<f64>) -> Option<[f64; 4]> {
+    let at = |q: f64| crate::stats::percentile(&v, q);
+    Some([at(0.5)?, at(0.9)?, at(0.99)?, at(1.0)?])
 }
 
 /// Per-stage latency of a single-process run from its frames' stage times.

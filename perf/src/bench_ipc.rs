@@ -32,9 +32,8 @@ fn arg(name: &str) -> Option<String> {
         .and_then(|i| a.get(i + 1).cloned())
 }
 
-fn percentile(v: &mut [f64], p: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * p) as usize]
+fn percentile(v: &[f64], q: f64) -> f64 {
+    geoloc_core::stats::percentile(v, q).unwrap_or(f64::NAN)
 }
 
 /// The peer: echoes every frame back (iceoryx2: reads the header and one byte per 4 KiB page, then
@@ -157,8 +156,8 @@ fn main() -> anyhow::Result<()> {
     let _ = child.wait();
     let _ = std::fs::remove_file(&path);
 
-    let (i50, i90) = (percentile(&mut iox, 0.5), percentile(&mut iox, 0.9));
-    let (s50, s90) = (percentile(&mut sock, 0.5), percentile(&mut sock, 0.9));
+    let (i50, i90) = (percentile(&iox, 0.5), percentile(&iox, 0.9));
+    let (s50, s90) = (percentile(&sock, 0.5), percentile(&sock, 0.9));
     println!("memcpy of the frame (in process)      {memcpy_us:8.1} us");
     println!("iceoryx2 one-way hop (event wake-up)  {i50:8.1} us median, {i90:8.1} us p90 (includes writing the frame into shared memory once)");
     println!("unix socket one-way hop (copying)     {s50:8.1} us median, {s90:8.1} us p90");

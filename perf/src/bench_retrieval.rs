@@ -126,14 +126,12 @@ fn recall(found: &[(usize, f32)], reference: &[usize]) -> f64 {
     hit as f64 / reference.len().max(1) as f64
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+fn median(v: &[f64]) -> f64 {
+    geoloc_core::stats::median(v).unwrap_or(f64::NAN)
 }
 
-fn p99(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * 0.99) as usize]
+fn p99(v: &[f64]) -> f64 {
+    geoloc_core::stats::percentile(v, 0.99).unwrap_or(f64::NAN)
 }
 
 #[derive(Serialize)]
@@ -231,7 +229,7 @@ fn main() -> Result<()> {
             cq.push(y);
         }
         if full {
-            projection_ms = median(&mut proj_t);
+            projection_ms = median(&proj_t);
         }
         let mut f32_ref = Vec::new();
         if full {
@@ -251,8 +249,8 @@ fn main() -> Result<()> {
                 views: n,
                 method: "exact f32 (2048-d)".into(),
                 nprobe: 0,
-                ms_p50: median(&mut ts.clone()),
-                ms_p99: p99(&mut ts),
+                ms_p50: median(&ts),
+                ms_p99: p99(&ts),
                 recall10_vs_codes: f64::NAN,
                 recall10_vs_f32: Some(1.0),
                 own_view_at10: own,
@@ -293,8 +291,8 @@ fn main() -> Result<()> {
             views: n,
             method: format!("exact int8 ({}-d)", layout.dims),
             nprobe: layout.nlist,
-            ms_p50: median(&mut ts.clone()),
-            ms_p99: p99(&mut ts),
+            ms_p50: median(&ts),
+            ms_p99: p99(&ts),
             recall10_vs_codes: 1.0,
             recall10_vs_f32: vs_f32(&code_ref),
             own_view_at10: own_of(&code_ref),
@@ -333,8 +331,8 @@ fn main() -> Result<()> {
                     if p == layout.nprobe { ", default" } else { "" }
                 ),
                 nprobe: p,
-                ms_p50: median(&mut ts.clone()),
-                ms_p99: p99(&mut ts),
+                ms_p50: median(&ts),
+                ms_p99: p99(&ts),
                 recall10_vs_codes: rc,
                 recall10_vs_f32: vs_f32(&res),
                 own_view_at10: own_of(&res),

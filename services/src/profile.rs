@@ -98,17 +98,13 @@ pub struct Percentiles {
     pub max: f64,
 }
 
-fn pct(mut v: Vec<f64>) -> Option<Percentiles> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+fn pct(v: Vec<f64>) -> Option<Percentiles> {
+    let at = |q: f64| geoloc_core::stats::percentile(&v, q);
     Some(Percentiles {
-        p50: at(0.5),
-        p90: at(0.9),
-        p99: at(0.99),
-        max: v[v.len() - 1],
+        p50: at(0.5)?,
+        p90: at(0.9)?,
+        p99: at(0.99)?,
+        max: at(1.0)?,
     })
 }
 

@@ -5,6 +5,8 @@ use serde::Serialize;
 
 use crate::localize::StageTimes;
 
+use crate::stats::percentile;
+
 use super::row::{Row, RECALL_KS};
 
 /// Aggregate metrics for one top-n.
@@ -168,15 +170,6 @@ pub fn retrieval_recall(rows: &[Row]) -> RetrievalRecall {
             })
             .collect(),
     }
-}
-
-fn percentile(v: &[f64], p: f64) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    Some(s[((s.len() - 1) as f64 * p).round() as usize])
 }
 
 /// Metrics of the rows of one top-n.

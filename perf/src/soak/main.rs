@@ -27,7 +27,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use geoloc_ipc_types::{PoseMsg, ServiceNames};
+use geoloc_ipc_types::{PoseMsg, ServiceNames, Stage};
 use geoloc_services::ipc::{now_ns, pose_service, Attrs};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -117,15 +117,6 @@ const BACKOFF_MS: f64 = 100.0;
 /// The soak's hang timeouts: every stage's, and the capture's (longer than a 5 s camera stall).
 const HANG_S: f64 = 3.0;
 const CAPTURE_HANG_S: f64 = 8.0;
-
-const STAGES: &[&str] = &[
-    "geoloc-capture",
-    "geoloc-global-encode",
-    "geoloc-retrieve",
-    "geoloc-local-match",
-    "geoloc-pnp",
-    "geoloc-sink",
-];
 
 /// A line of the launcher's log with the time it arrived.
 #[derive(Clone)]
@@ -558,7 +549,12 @@ impl Soak {
         let kids = children(launch.child.id() as i32);
         let want: Vec<&(i32, String)> = kids
             .iter()
-            .filter(|(_, n)| only.is_none_or(|o| n == o) && STAGES.contains(&n.as_str()))
+            .filter(|(_, n)| {
+                only.is_none_or(|o| n == o)
+                    && Stage::ALL
+                        .iter()
+                        .any(|s| n.strip_prefix("geoloc-") == Some(s.name()))
+            })
             .collect();
         if want.is_empty() {
             return None;

@@ -10,14 +10,9 @@ use geoloc_ipc_types::PoseMsg;
 
 use super::*;
 
+/// The `p`-th percentile (`p` in 0..=100).
 pub(super) fn percentile(v: &[f64], p: f64) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    let i = ((p / 100.0) * (s.len() - 1) as f64).round() as usize;
-    s.get(i).copied()
+    geoloc_core::stats::percentile(v, p / 100.0)
 }
 
 impl Soak {

@@ -10,14 +10,20 @@ use super::*;
 /// Builds the small synthetic database and the flight once (again when the area changed: the
 /// features asked for are another database).
 pub(super) fn prepare(work: &Path, models: Option<&Path>) -> Result<()> {
-    let features = match models {
-        Some(m) => format!(
-            "local = \"xfeat\"\nglobal = \"vlad\"\nmodels_dir = {:?}\n",
-            std::path::absolute(m)?
+    anyhow::ensure!(
+        AREA.contains(SIFT),
+        "perf/areas/synthetic-small.toml has no `{SIFT}` line to swap for the models"
+    );
+    let text = match models {
+        Some(m) => AREA.replace(
+            SIFT,
+            &format!(
+                "local = \"xfeat\"\nglobal = \"vlad\"\nmodels_dir = {:?}",
+                std::path::absolute(m)?
+            ),
         ),
-        None => "local = \"sift\"\n".to_string(),
+        None => AREA.to_string(),
     };
-    let text = AREA.replace("@FEATURES@", &features);
     let area = work.join("area.toml");
     if work.join("db/manifest.json").is_file()
         && work.join("flight/truth.csv").is_file()
@@ -52,24 +58,10 @@ pub(super) fn prepare(work: &Path, models: Option<&Path>) -> Result<()> {
 }
 
 /// The soak's small synthetic area (`@FEATURES@`: the `[features]` lines).
-const AREA: &str = r#"
-[map]
-synthetic = { seed = 3, size_m = 400.0, origin = [47.3769, 8.5417] }
-[camera]
-width = 320
-height = 240
-hfov_deg = 80.0
-[grid]
-area = { min_lat = 47.37662, min_lon = 8.54129, max_lat = 47.37718, max_lon = 8.54211 }
-altitudes_agl_m = [60.0]
-tilts_deg = [50.0]
-heading_step_deg = 90.0
-spacing_m = 30.0
-[features]
-@FEATURES@
-[render]
-max_range_m = 300.0
-"#;
+/// The area: `perf/areas/synthetic-small.toml`, shared with `perf/eval_filter.sh`.
+const AREA: &str = include_str!("../../areas/synthetic-small.toml");
+/// Its features line, replaced by the learned models' when the soak is given them.
+const SIFT: &str = "local = \"sift\"";
 
 /// A 2 MiB tmpfs as the output folder, so that "disk full" is a real ENOSPC (needs root).
 pub(super) fn mount_tmpfs(out: &Path) -> bool {
@@ -95,14 +87,7 @@ pub(super) fn write_config(work: &Path, instance: &str, rate: f64) -> Result<Pat
     let mut s = format!(
         "[pipeline]\ndb = \"db\"\nsource = \"flight\"\nout = \"out\"\ninstance = \"{instance}\"\nmode = \"realtime\"\nrate_hz = {rate}\nrepeat = true\n"
     );
-    for st in [
-        "capture",
-        "global-encode",
-        "retrieve",
-        "local-match",
-        "pnp",
-        "sink",
-    ] {
+    for st in Stage::ALL.map(Stage::name) {
         // Hung after 3 s of silence; the capture after 8 s, so a 5 s camera stall is not a hang.
         let hang = if st == "capture" {
             CAPTURE_HANG_S

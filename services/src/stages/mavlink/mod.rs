@@ -70,12 +70,7 @@ pub(super) struct CheckStats {
 }
 
 pub(super) fn median(v: &VecDeque<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    let mut s: Vec<f64> = v.iter().copied().collect();
-    s.sort_by(f64::total_cmp);
-    Some(s[s.len() / 2])
+    geoloc_core::stats::median(&v.iter().copied().collect::<Vec<f64>>())
 }
 
 pub(super) fn io(e: impl std::fmt::Display) -> StageError {
