@@ -22,4 +22,9 @@ build autzen-low.toml "$W/autzenlow.db"
 fly autzen-low.toml "$W/autzen-low-flight" --altitude 40 --altitude-swing 0.55 --tilt-min 33 --tilt-max 60 --frames 40 --seed 3
 fly autzen-outside.toml "$W/outside-flight" --off-nominal --frames 30 --seed 11
 fly autzen-10m.toml "$W/autzen-off" --off-nominal --frames 48 --seed 7
+# Low over flat ground, looking straight down (the tilt/position trade-off of a flat scene: a camera
+# tilted a few degrees and moved sideways sees nearly the same image): 30-40 m above the Caliterra
+# database's 50 m, nadir to 84 deg, rendered from the real ortho and surface model with a real
+# camera's distortion and photometric changes.
+fly caliterra.toml "$W/caliterra-low-nadir" --altitude 35 --altitude-swing 0.15 --tilt-min 84 --tilt-max 90 --frames 40 --seed 5
 CQ="$SHARED/data/caliterra/queries"

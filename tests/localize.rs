@@ -266,7 +266,12 @@ fn query_set_with_bad_images_gets_per_image_statuses() {
         assert!(v.get(k).is_some(), "summary lacks {k}");
     }
     assert_eq!(v["per_top_n"].as_array().expect("list").len(), 2);
-    let acc = v["accepted"].as_u64().expect("n");
-    assert!(acc >= 3, "the 4 simulated frames mostly localize: {acc}");
+    // Judged from poses.csv against truth.csv, not from the program's own count.
+    let j = judge_run(&db, &out, &qdir);
+    assert!(
+        j.correct >= 3 && j.false_accepts == 0 && j.marginal == 0,
+        "the 4 simulated frames mostly localize, within 5 m: {j:?}"
+    );
+    assert_summary_agrees(&v, &j);
     assert!(out.join("trajectory.png").exists() && out.join("altitude.png").exists());
 }

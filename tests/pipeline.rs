@@ -553,8 +553,12 @@ fn a_hung_stage_is_detected_and_restarted() {
     assert!(ok, "{log}");
     assert!(log.contains("retrieve hung"), "{log}");
     assert!(log.contains("restarted retrieve"), "{log}");
-    let rows = poses(&s.dir.join("out/poses.csv"));
-    assert!(rows.iter().filter(|r| r.1 == "ok").count() >= 5, "{rows:?}");
+    // The fixes judged against the flight's truth, not only counted.
+    let j = judge_run(&s.dir.join("db"), &s.dir.join("out"), &s.dir.join("flight"));
+    assert!(
+        j.correct >= 5 && j.false_accepts == 0 && j.marginal == 0,
+        "{j:?}"
+    );
 }
 
 /// A stage (or the launcher) stopped and continued (SIGSTOP/SIGCONT, below the hang timeout: job
@@ -792,7 +796,31 @@ fn a_video_file_source_localizes() {
     let rows = poses(&s.dir.join("out/poses.csv"));
     assert_eq!(rows.len(), 6, "{rows:?}");
     assert_eq!(rows[0].0, "frame_000000");
-    assert!(rows.iter().filter(|r| r.1 == "ok").count() >= 4, "{rows:?}");
+    // The fixes judged against the flight's truth under the video's frame names (frame k is the
+    // flight's k-th image), not only counted.
+    let vq = s.dir.join("video-truth");
+    std::fs::create_dir_all(&vq).expect("mkdir");
+    let truth = std::fs::read_to_string(s.dir.join("flight/truth.csv")).expect("truth.csv");
+    let mut renamed = String::new();
+    for (i, l) in truth.lines().enumerate() {
+        let (name, rest) = l.split_once(',').expect("truth row");
+        let k = qs
+            .images
+            .iter()
+            .position(|p| p.file_name().is_some_and(|f| f.to_string_lossy() == name));
+        match (i, k) {
+            (0, _) => renamed.push_str(l),
+            (_, Some(k)) => renamed.push_str(&format!("frame_{k:06},{rest}")),
+            (_, None) => panic!("truth row {name} is no image of the flight"),
+        }
+        renamed.push('\n');
+    }
+    std::fs::write(vq.join("truth.csv"), renamed).expect("write");
+    let j = judge_run(&s.dir.join("db"), &s.dir.join("out"), &vq);
+    assert!(
+        j.correct >= 4 && j.false_accepts == 0 && j.marginal == 0,
+        "{j:?}"
+    );
 }
 
 /// A stage started against another database, or a stage of another build, than the running
