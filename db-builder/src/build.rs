@@ -19,8 +19,8 @@ use sha2::{Digest, Sha256};
 
 use crate::chunk::{read_chunk, write_chunk};
 use crate::config::AreaConfig;
+use crate::error::BuildError;
 use crate::grid::{make_grid, polygon_enu, PoseGrid};
-use crate::BuildError;
 
 use crate::chunk::CHUNK;
 use crate::codebook::{read_shared_codebook, write_shared_codebook};

@@ -7,7 +7,7 @@ use geoloc_core::camera::Pose;
 use geoloc_core::db::{KeypointRecord, ViewRecord};
 use sha2::{Digest, Sha256};
 
-use crate::BuildError;
+use crate::error::BuildError;
 
 /// Views per checkpoint chunk.
 pub(crate) const CHUNK: usize = 32;

@@ -6,7 +6,7 @@ use std::path::Path;
 use geoloc_core::camera::Pose;
 use geoloc_core::vlad::Codebook;
 
-use crate::BuildError;
+use crate::error::BuildError;
 
 pub(crate) const CODEBOOK_VIEWS: usize = 96;
 /// Most descriptor rows the VLAD codebook's k-means sees.

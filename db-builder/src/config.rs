@@ -8,7 +8,7 @@ use geoloc_core::camera::Camera;
 use geoloc_core::features::{FeatureConfig, GlobalKind, LocalKind};
 use serde::{Deserialize, Serialize};
 
-use crate::BuildError;
+use crate::error::BuildError;
 
 /// The whole area config.
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -5,7 +5,7 @@ use geoloc_core::camera::{Camera, Pose};
 use geoloc_core::geodesy::{EnuFrame, Geodetic};
 use geoloc_core::map::MapData;
 
-use crate::BuildError;
+use crate::error::BuildError;
 
 /// The pose list and how it was made.
 #[derive(Debug, Clone)]

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use geoloc_core::db::{desc_bytes, Database, DbWriter, Manifest, ShardInfo, ViewRecord};
 
-use crate::BuildError;
+use crate::error::BuildError;
 
 /// Merges shards (any order) into `out`; they must come from the same build and cover all N shards.
 pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest, BuildError> {

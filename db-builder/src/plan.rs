@@ -8,12 +8,13 @@ use geoloc_core::features::GlobalKind;
 use nix::sys::resource::{getrusage, UsageWho};
 use serde::Serialize;
 
+use crate::build::load_map;
 use crate::build::pose_grid;
 use crate::chunk::CHUNK;
 use crate::codebook::{codebook_sample, train_codebook, CODEBOOK_SAMPLES};
 use crate::config::AreaConfig;
+use crate::error::BuildError;
 use crate::view::{Backends, StepTimes, ViewMaker};
-use crate::{load_map, BuildError};
 
 /// What to plan for.
 #[derive(Debug, Clone)]

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::BuildError;
+use crate::error::BuildError;
 
 /// Environment variable with the shard count for `--shard auto` (required on Kubernetes; on Slurm it
 /// overrides `SLURM_ARRAY_TASK_COUNT`, so that one resubmitted array task keeps the whole build's count).

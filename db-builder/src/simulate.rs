@@ -17,8 +17,8 @@ use opencv::{calib3d, imgproc};
 use rayon::prelude::*;
 
 use crate::config::AreaConfig;
+use crate::error::BuildError;
 use crate::grid::polygon_enu;
-use crate::BuildError;
 
 /// Flight settings.
 #[derive(Debug, Clone)]

@@ -15,7 +15,7 @@ use geoloc_core::vlad::Codebook;
 use rayon::prelude::*;
 
 use crate::config::AreaConfig;
-use crate::BuildError;
+use crate::error::BuildError;
 
 use crate::chunk::CHUNK;
 use crate::codebook::{codebook_sample, train_codebook};

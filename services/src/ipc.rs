@@ -204,6 +204,37 @@ pub struct Out<H: std::fmt::Debug + ZeroCopySend + 'static> {
     notifier: Notifier<Svc>,
 }
 
+/// The subscriber side of a fixed-size service ([`FixedOut`]'s counterpart): poses, fixes, the
+/// autopilot's state.
+pub struct FixedIn<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> {
+    pub subscriber: Subscriber<Svc, T, ()>,
+}
+
+impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> FixedIn<T> {
+    /// Subscribes to service `name`.
+    pub fn open(node: &Node<Svc>, name: &str, attrs: &Attrs) -> Result<Self, IpcError> {
+        let subscriber = fixed_service::<T>(node, name, attrs)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| IpcError {
+                what: format!("subscriber of {name}"),
+                msg: format!("{e:?}"),
+            })?;
+        Ok(Self { subscriber })
+    }
+
+    /// The next message waiting, if any.
+    pub fn receive(&self) -> Result<Option<T>, IpcError> {
+        match self.subscriber.receive() {
+            Ok(s) => Ok(s.map(|s| *s)),
+            Err(e) => Err(IpcError {
+                what: "receive".into(),
+                msg: format!("{e:?}"),
+            }),
+        }
+    }
+}
+
 /// A slice subscriber woken by events.
 pub struct In<H: std::fmt::Debug + ZeroCopySend + 'static> {
     pub subscriber: Subscriber<Svc, [u8], H>,

@@ -21,7 +21,9 @@ use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
 use serde::Serialize;
 
-use crate::{load_map, AreaConfig, BuildError};
+use crate::build::load_map;
+use crate::config::AreaConfig;
+use crate::error::BuildError;
 
 use coregistration::{COREG_DRAWS, COREG_TRUSTED};
 

@@ -4,7 +4,7 @@
 //! ([`Transform`], [`run_transform`]: one message in, one out: global-encode, retrieve,
 //! local-match, pnp) and `source.rs` ([`FrameSource`], [`run_source`]: capture). A stage is its
 //! transform; the runtime owns the loop (wait, take, heartbeat, database check, stamps, error
-//! frames, send). The sink and the mavlink bridge consume the fixes with [`FixedIn`] in loops of
+//! frames, send). The sink and the mavlink bridge consume the fixes with [`crate::ipc::FixedIn`] in loops of
 //! their own (timers, reordering, a link thread).
 
 mod source;
@@ -20,11 +20,10 @@ use geoloc_core::db::Database;
 use geoloc_core::localize::LocalizerConfig;
 use geoloc_ipc_types::{FrameHeader, PoseMsg, ServiceNames, Stage};
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
 use crate::config::PipelineConfig;
-use crate::ipc::{event_service, fixed_service, now_ns, Attrs, In, IpcError, Svc};
+use crate::ipc::{event_service, now_ns, Attrs, FixedIn, In, IpcError, Svc};
 
 /// A stage failure.
 #[derive(Debug, thiserror::Error)]
@@ -291,38 +290,6 @@ pub fn take<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static>(
         }
     }
     Ok(v)
-}
-
-/// The subscriber side of a fixed-size service ([`FixedOut`]'s counterpart): poses, fixes, the
-/// autopilot's state.
-pub struct FixedIn<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> {
-    pub subscriber: Subscriber<Svc, T, ()>,
-}
-
-impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> FixedIn<T> {
-    /// Subscribes to service `name`.
-    pub fn open(node: &Node<Svc>, name: &str, attrs: &Attrs) -> Result<Self, StageError> {
-        let subscriber = fixed_service::<T>(node, name, attrs)?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| IpcError {
-                what: format!("subscriber of {name}"),
-                msg: format!("{e:?}"),
-            })?;
-        Ok(Self { subscriber })
-    }
-
-    /// The next message waiting, if any.
-    pub fn receive(&self) -> Result<Option<T>, StageError> {
-        match self.subscriber.receive() {
-            Ok(s) => Ok(s.map(|s| *s)),
-            Err(e) => Err(IpcError {
-                what: "receive".into(),
-                msg: format!("{e:?}"),
-            }
-            .into()),
-        }
-    }
 }
 
 /// The fixes' subscriber of the pose service.

@@ -12,9 +12,10 @@ use geoloc_core::localize::{
 use geoloc_ipc_types::{AutopilotMsg, MatchesMeta, PoseMsg, ServiceNames, Stage};
 use nalgebra::Matrix3;
 
+use crate::ipc::FixedIn;
 use crate::ipc::PoseOut;
 use crate::payload::parse_solved;
-use crate::runtime::{Ctx, Emit, Env, FixedIn, StageError, Transform};
+use crate::runtime::{Ctx, Emit, Env, StageError, Transform};
 use crate::stages::mavlink::{camera_tilt_roll, camera_to_body, ATTITUDE_MAX_AGE_NS};
 
 /// Autopilot attitudes kept to find the one nearest a frame's capture time.

@@ -38,8 +38,9 @@ use geoloc_ipc_types::{AutopilotMsg, PoseMsg};
 use mavlink::dialects::common::MavMessage;
 use mavlink::MavHeader;
 
+use crate::ipc::FixedIn;
 use crate::ipc::{now_ns, FixedOut};
-use crate::runtime::{Ctx, FixedIn, StageError};
+use crate::runtime::{Ctx, StageError};
 
 use crate::autopilot::Output;
 use link::*;
@@ -58,23 +59,8 @@ const GNSS_DATED_SIGMA_S: f64 = 0.03;
 /// Most frames waiting for their first message (more only while the link is down).
 const PENDING: usize = 64;
 
-/// Counters of the checks before the filter.
-#[derive(Debug, Default, Clone, Copy, serde::Serialize)]
-pub(super) struct CheckStats {
-    pub(super) fixes: u64,
-    pub(super) not_ok: u64,
-    pub(super) attitude_refused: u64,
-    pub(super) attitude_checked: u64,
-    pub(super) baro_refused: u64,
-    pub(super) baro_checked: u64,
-}
-
-pub(super) fn median(v: &VecDeque<f64>) -> Option<f64> {
+fn median(v: &VecDeque<f64>) -> Option<f64> {
     geoloc_core::stats::median(&v.iter().copied().collect::<Vec<f64>>())
-}
-
-pub(super) fn io(e: impl std::fmt::Display) -> StageError {
-    StageError::Io(e.to_string())
 }
 
 /// Runs the bridge until shutdown.

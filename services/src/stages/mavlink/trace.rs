@@ -10,7 +10,22 @@ use geoloc_core::geodesy::{EnuFrame, Geodetic};
 use crate::runtime::StageError;
 
 use super::link::Link;
-use super::{io, CheckStats};
+
+/// Counters of the checks before the filter.
+#[derive(Debug, Default, Clone, Copy, serde::Serialize)]
+pub(super) struct CheckStats {
+    pub(super) fixes: u64,
+    pub(super) not_ok: u64,
+    pub(super) attitude_refused: u64,
+    pub(super) attitude_checked: u64,
+    pub(super) baro_refused: u64,
+    pub(super) baro_checked: u64,
+}
+
+/// An I/O failure of the bridge as the stage reports it.
+pub(super) fn io(e: impl std::fmt::Display) -> StageError {
+    StageError::Io(e.to_string())
+}
 
 /// The header of `filtered.csv`. `kind` = `fix` (a fix and the filter's state at its capture time)
 /// or `out` (a message sent: the state at its time, `sequence` = the newest frame fused into it);

@@ -21,7 +21,8 @@ use geoloc_ipc_types::{AutopilotMsg, PoseMsg, Stage, GNSS_STATES, HEALTH_STATES}
 use serde_json::json;
 
 use crate::ipc::now_ns;
-use crate::runtime::{Ctx, FixedIn, StageError};
+use crate::ipc::FixedIn;
+use crate::runtime::{Ctx, StageError};
 
 /// The environment variable through which the launcher gives the view its address (`--view`),
 /// over the config's `[view] listen`.
