@@ -204,6 +204,14 @@ pub struct Out<H: std::fmt::Debug + ZeroCopySend + 'static> {
     notifier: Notifier<Svc>,
 }
 
+/// The notifier that wakes the subscribers of service `name` (its event service).
+fn notifier_of(node: &Node<Svc>, name: &str) -> Result<Notifier<Svc>, IpcError> {
+    event_service(node, &ServiceNames::event_of(name))?
+        .notifier_builder()
+        .create()
+        .map_err(|e| err(format!("notifier on {name}"), e))
+}
+
 /// The subscriber side of a fixed-size service ([`FixedOut`]'s counterpart): poses, fixes, the
 /// autopilot's state.
 pub struct FixedIn<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> {
@@ -283,13 +291,9 @@ impl<H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static> Out<H> {
             .max_loaned_samples(MAX_LOANS)
             .create()
             .map_err(|e| err(format!("publisher on {name}"), e))?;
-        let notifier = event_service(node, &ServiceNames::event_of(name))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| err(format!("notifier on {name}"), e))?;
         Ok(Self {
             publisher,
-            notifier,
+            notifier: notifier_of(node, name)?,
         })
     }
 
@@ -441,13 +445,9 @@ impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> FixedOut<T> {
             .max_loaned_samples(MAX_LOANS)
             .create()
             .map_err(|e| err(format!("publisher on {name}"), e))?;
-        let notifier = event_service(node, &ServiceNames::event_of(name))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| err(format!("notifier on {name}"), e))?;
         Ok(Self {
             publisher,
-            notifier,
+            notifier: notifier_of(node, name)?,
         })
     }
 
