@@ -187,6 +187,24 @@ impl Ctx {
         })
     }
 
+    /// One turn of a consumer's receive loop (the sink, the bridge, the view): waits for a wake-up
+    /// on `wake` for at most `timeout` (a wait cut short by a signal, EINTR after SIGSTOP/SIGCONT,
+    /// is a spurious wake-up), then `Ok(false)` on a termination request, else heartbeats
+    /// ([`Ctx::beat`]) and `Ok(true)`: the caller drains its inputs.
+    pub fn next_turn(
+        &mut self,
+        wake: &iceoryx2::port::listener::Listener<Svc>,
+        timeout: Duration,
+    ) -> Result<bool, StageError> {
+        // (A zero timeout would block: wait at least 1 ms.)
+        let _ = wake.timed_wait(|_| {}, timeout.max(Duration::from_millis(1)));
+        if crate::ipc::stop_requested(&self.node, Duration::ZERO) {
+            return Ok(false);
+        }
+        self.beat()?;
+        Ok(true)
+    }
+
     /// Tells the launcher this stage is alive (at most every 200 ms), checking the database files
     /// each time ([`Ctx::check_db`]).
     pub fn beat(&mut self) -> Result<(), StageError> {

@@ -315,13 +315,7 @@ pub fn sink(mut ctx: Ctx) -> Result<(), StageError> {
     // counted and reported.
     let mut records = Records::open(&state, &out.join("timings.csv"));
     let mut order = Reorder::new(&ctx.cfg);
-    loop {
-        // A wait cut short by a signal (EINTR) is a spurious wake-up; only a termination ends it.
-        let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
-        if crate::ipc::stop_requested(&ctx.node, Duration::ZERO) {
-            break;
-        }
-        ctx.beat()?;
+    while ctx.next_turn(&listener, Duration::from_millis(100))? {
         while let Some(mut m) = sub.receive()? {
             m.header.stage_start_ns[Stage::Sink as usize] = now_ns();
             m.header.stage_end_ns[Stage::Sink as usize] = now_ns();

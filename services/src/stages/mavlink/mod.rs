@@ -167,18 +167,7 @@ pub fn mavlink_stage(mut ctx: Ctx) -> Result<(), StageError> {
             ctx.db.manifest.db_id
         ),
     );
-    loop {
-        if crate::ipc::stop_requested(&ctx.node, Duration::ZERO) {
-            break;
-        }
-        // (A zero timeout would block: wait at least 1 ms.)
-        let wait = next_out
-            .saturating_duration_since(Instant::now())
-            .max(Duration::from_millis(1));
-        // A wait cut short by a signal (EINTR) is a spurious wake-up; the loop's top ends on a
-        // termination request.
-        let _ = wake.timed_wait(|_| {}, wait);
-        ctx.beat()?;
+    while ctx.next_turn(&wake, next_out.saturating_duration_since(Instant::now()))? {
         let (ap, unix_offset_ns, boot_offset, gnss_new) = {
             let s = link.shared.lock().map_err(|_| io("link state poisoned"))?;
             let gnss_new = s.gnss.filter(|_| s.gnss_count > gnss_seen);

@@ -87,13 +87,7 @@ pub fn view_stage(mut ctx: Ctx) -> Result<(), StageError> {
     let mut bridge: Option<AutopilotMsg> = None;
     let mut next_health = Instant::now();
     let mut shown = 0u64;
-    loop {
-        // A wait cut short by a signal (EINTR) is a spurious wake-up; only a termination ends it.
-        let _ = wake.timed_wait(|_| {}, Duration::from_millis(100));
-        if crate::ipc::stop_requested(&ctx.node, Duration::ZERO) {
-            break;
-        }
-        ctx.beat()?;
+    while ctx.next_turn(&wake, Duration::from_millis(100))? {
         while let Some(m) = fixes.receive()? {
             hub.fix(view.fix_event(&m));
             shown += 1;
