@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 #! Honest uncertainty on data the system was not tuned to: accept/reject as a classifier and the
 #! calibration of the claimed sigmas (share of accepted fixes within 1/2/3 sigma_h, the largest
-#! error/sigma_h, the median sigma_h), for every set and every setting the docs recommend, with and
-#! without the attitude prior.
+#! error/sigma_h, the median sigma_h), for every set and every setting of perf/README.md's "Settings we
+#! stand behind", with and without the attitude prior.
 # Usage: perf/eval_uncertainty.sh [WORK_DIR] [SHARED_DIR]   (release build of geoloc first; the
 # databases and flights of perf/eval_trust.sh are built on the first run, plus an oblique Autzen flight)
 # SETTINGS="|--no-cascade" (a |-separated list of localize options; the empty one is the default)
@@ -58,7 +58,7 @@ for set in "caliterra:$W/cal.db:$CQ:$W/caliterra-attitude.csv" "caliterra-hard:$
   "autzen-low-steep:$W/autzenlow.db:$W/autzen-low-flight:set" "autzen-outside-db-area:$W/autzen10.db:$W/outside-flight:set" \
   "caliterra-low-nadir:$W/cal.db:$W/caliterra-low-nadir:set"; do
   IFS=: read -r name db q att <<<"$set"
-  IFS='|' read -r -a settings <<<"${SETTINGS:-|--no-cascade|--query-keypoints 256 --early-accept 60|--rerank 0}"
+  IFS='|' read -r -a settings <<<"${SETTINGS:-|--no-cascade|--rerank 0}"
   for opts in "${settings[@]}"; do
     # shellcheck disable=SC2086
     run "$name" "$db" "$q" none $opts
