@@ -26,5 +26,8 @@ fly autzen-10m.toml "$W/autzen-off" --off-nominal --frames 48 --seed 7
 # tilted a few degrees and moved sideways sees nearly the same image): 30-40 m above the Caliterra
 # database's 50 m, nadir to 84 deg, rendered from the real ortho and surface model with a real
 # camera's distortion and photometric changes.
+# A larger, distorted camera than the database's renders (800 x 600, 88 deg, k1 -0.11) at 50-100 m and
+# 45-65 deg: integrators fly all sorts of cameras (also perf/bench_reference.sh's second flight).
+fly autzen-10m.toml "$W/autzen-wide" --camera ../cameras/wide-800x600.toml --altitude 75 --altitude-swing 0.33 --tilt-min 45 --tilt-max 65 --frames 40 --seed 13
 fly caliterra.toml "$W/caliterra-low-nadir" --altitude 35 --altitude-swing 0.15 --tilt-min 84 --tilt-max 90 --frames 40 --seed 5
 CQ="$SHARED/data/caliterra/queries"

@@ -275,3 +275,89 @@ fn query_set_with_bad_images_gets_per_image_statuses() {
     assert_summary_agrees(&v, &j);
     assert!(out.join("trajectory.png").exists() && out.join("altitude.png").exists());
 }
+
+/// `simulate-flight --camera`: a flight flown with its own camera (larger, wider, more distorted
+/// than the database's) is rendered by that camera, carries it in its camera.toml, and localizes;
+/// a camera that cannot cover the database camera's view is refused before anything is rendered.
+#[test]
+fn a_flight_with_its_own_camera_is_rendered_by_it_and_localizes() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (_, db) = small_db(tmp.path());
+    let cfg = write_config(tmp.path(), &small_synthetic_config("sift", ""));
+    // The database camera is 320 x 240 at 80 deg; this one 400 x 300 at 92 deg with barrel distortion.
+    let f = 200.0 / (46.0f64).to_radians().tan();
+    let cam = |name: &str, f: f64, k1: f64| {
+        let p = tmp.path().join(name);
+        std::fs::write(
+            &p,
+            format!("width = 400\nheight = 300\nfx = {f}\nfy = {f}\ncx = 201.5\ncy = 148.5\nk1 = {k1}\nk2 = 0.01\n"),
+        )
+        .expect("write camera");
+        p
+    };
+    let wide = cam("wide.toml", f, -0.11);
+    let q = tmp.path().join("q");
+    run_ok(&[
+        "simulate-flight",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&q),
+        "--frames",
+        "6",
+        "--seed",
+        "3",
+        "--camera",
+        s(&wide),
+    ]);
+    let written = std::fs::read_to_string(q.join("camera.toml")).expect("camera.toml");
+    assert!(
+        written.contains("width = 400") && written.contains("k1 = -0.11"),
+        "{written}"
+    );
+    let img = std::fs::read_dir(q.join("images"))
+        .expect("images")
+        .flatten()
+        .next()
+        .expect("an image")
+        .path();
+    let m = RgbImage::read(&img).expect("image");
+    assert_eq!((m.width, m.height), (400, 300));
+    let out = tmp.path().join("out");
+    run_ok(&[
+        "localize",
+        "--db",
+        s(&db),
+        "--queries",
+        s(&q),
+        "--out",
+        s(&out),
+        "--top-n",
+        "3",
+    ]);
+    let j = judge_run(&db, &out, &q);
+    assert!(
+        j.correct >= 4 && j.false_accepts == 0 && j.marginal == 0,
+        "the wide, distorted camera's frames localize: {j:?}"
+    );
+    // A 40 deg camera covers far less than the database camera's 80 deg: refused, exit 2.
+    let narrow = cam("narrow.toml", 200.0 / (20.0f64).to_radians().tan(), 0.0);
+    let o = geoloc(&[
+        "simulate-flight",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&tmp.path().join("n")),
+        "--frames",
+        "2",
+        "--camera",
+        s(&narrow),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("flight's camera") && err.contains("covers only"),
+        "{err}"
+    );
+    assert!(!tmp.path().join("n/images").exists(), "nothing rendered");
+}

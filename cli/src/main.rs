@@ -250,6 +250,12 @@ enum Cmd {
         /// camera mount would report); 0 = no attitude.csv.
         #[arg(long, default_value_t = 1.0, value_parser = parse_metres)]
         attitude_noise_deg: f64,
+        /// The flight's camera, a camera.toml (width, height, fx, fy, cx, cy; OpenCV k1 k2 p1 p2 k3):
+        /// another size, field of view or lens than the database's (e.g. perf/cameras/); it must
+        /// cover the database camera's view after undistortion. Default: the database camera with
+        /// mild barrel distortion.
+        #[arg(long)]
+        camera: Option<PathBuf>,
     },
     /// Run the multi-process pipeline (capture, global-encode, retrieve, local-match, pnp, sink over
     /// iceoryx2 shared memory) from a pipeline config, supervise it, and print a per-stage summary
@@ -676,6 +682,7 @@ fn run(cli: Cli) -> Result<()> {
             off_nominal,
             clean,
             attitude_noise_deg,
+            camera,
         } => {
             let cfg = match (demo, config) {
                 (true, _) => config::demo_config(LocalKind::Sift),
@@ -700,6 +707,9 @@ fn run(cli: Cli) -> Result<()> {
                 tilt_max_deg: tilt_max.unwrap_or(t_hi),
                 realistic: !clean,
                 attitude_noise_deg: (attitude_noise_deg > 0.0).then_some(attitude_noise_deg),
+                camera: camera
+                    .map(|p| geoloc_core::queryset::CameraFile::read(&p))
+                    .transpose()?,
                 ..FlightOptions::default()
             };
             let r = simulate_flight(&cfg, &out, &opts)?;

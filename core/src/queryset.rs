@@ -35,6 +35,18 @@ pub struct CameraFile {
 }
 
 impl CameraFile {
+    /// Reads a `camera.toml` and gives the query camera it describes.
+    pub fn read(path: &Path) -> Result<QueryCamera, Error> {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| qerr(path, format!("cannot read: {e}")))?;
+        let cam: CameraFile = toml::from_str(&text).map_err(|e| qerr(path, e))?;
+        // The file named once, before the reason.
+        cam.query_camera().map_err(|e| match e {
+            Error::Config(why) => qerr(path, why),
+            e => e,
+        })
+    }
+
     /// The query camera it describes.
     pub fn query_camera(&self) -> Result<QueryCamera, Error> {
         let dist = [self.k1, self.k2, self.p1, self.p2, self.k3];
@@ -107,11 +119,7 @@ fn qerr(path: &Path, msg: impl std::fmt::Display) -> Error {
 impl QuerySet {
     /// Opens a query set directory.
     pub fn open(dir: &Path) -> Result<Self, Error> {
-        let cp = dir.join("camera.toml");
-        let text =
-            std::fs::read_to_string(&cp).map_err(|e| qerr(&cp, format!("cannot read: {e}")))?;
-        let cam: CameraFile = toml::from_str(&text).map_err(|e| qerr(&cp, e))?;
-        let camera = cam.query_camera()?;
+        let camera = CameraFile::read(&dir.join("camera.toml"))?;
         let idir = dir.join("images");
         let rd = std::fs::read_dir(&idir)
             .map_err(|e| qerr(&idir, format!("cannot list images: {e}")))?;

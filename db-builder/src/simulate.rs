@@ -42,6 +42,9 @@ pub struct FlightOptions {
     /// Write `attitude.csv`: each frame's tilt and roll from the truth plus Gaussian noise of this
     /// 1-sigma (deg), as an IMU and camera mount would report them; `None` = no file.
     pub attitude_noise_deg: Option<f64>,
+    /// The flight's own camera (another size, field of view or lens than the database's); it must
+    /// cover the database camera's view after undistortion. `None`: [`flight_camera`].
+    pub camera: Option<QueryCamera>,
 }
 
 impl Default for FlightOptions {
@@ -58,6 +61,7 @@ impl Default for FlightOptions {
             realistic: true,
             extent: 0.75,
             attitude_noise_deg: Some(1.0),
+            camera: None,
         }
     }
 }
@@ -275,7 +279,13 @@ pub fn simulate_flight(
     let mut flight_cfg = cfg.clone();
     flight_cfg.grid.tilts_deg = vec![opts.tilt_min_deg, opts.tilt_max_deg];
     let map = crate::build::load_map(&flight_cfg, &db_cam)?;
-    let q = flight_camera(&db_cam, opts.realistic);
+    let q = opts
+        .camera
+        .unwrap_or_else(|| flight_camera(&db_cam, opts.realistic));
+    // A camera whose undistorted view does not cover the database camera's cannot be localized:
+    // refused before anything is rendered, with the localizer's own reason.
+    geoloc_core::localize::QueryPreparer::new(q, db_cam)
+        .map_err(|e| BuildError::Config(format!("the flight's camera: {e}")))?;
     let poly = polygon_enu(&map.frame, &cfg.area_polygon());
     let (x0, y0, x1, y1) = poly
         .iter()
