@@ -14,7 +14,8 @@ work=$(mktemp -d)
 differ=0
 for set in "caliterra:$W/cal.db:$CQ" "caliterra-hard:$W/calh.db:$CQ" "autzen-off-nominal:$W/autzen10.db:$W/autzen-off" \
   "autzen-oblique:$W/autzen10.db:$W/autzen-oblique" "autzen-low-steep:$W/autzenlow.db:$W/autzen-low-flight" \
-  "autzen-outside-db-area:$W/autzen10.db:$W/outside-flight" "caliterra-low-nadir:$W/cal.db:$W/caliterra-low-nadir"; do
+  "autzen-outside-db-area:$W/autzen10.db:$W/outside-flight" "caliterra-low-nadir:$W/cal.db:$W/caliterra-low-nadir" \
+  "autzen-wide-camera:$W/autzen10.db:$W/autzen-wide"; do
   IFS=: read -r name db q <<<"$set"
   for att in "" "--no-attitude"; do
     for b in old new; do

@@ -56,7 +56,7 @@ echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 for set in "caliterra:$W/cal.db:$CQ:$W/caliterra-attitude.csv" "caliterra-hard:$W/calh.db:$CQ:$W/caliterra-attitude.csv" \
   "autzen-off-nominal:$W/autzen10.db:$W/autzen-off:set" "autzen-oblique:$W/autzen10.db:$W/autzen-oblique:set" \
   "autzen-low-steep:$W/autzenlow.db:$W/autzen-low-flight:set" "autzen-outside-db-area:$W/autzen10.db:$W/outside-flight:set" \
-  "caliterra-low-nadir:$W/cal.db:$W/caliterra-low-nadir:set"; do
+  "caliterra-low-nadir:$W/cal.db:$W/caliterra-low-nadir:set" "autzen-wide-camera:$W/autzen10.db:$W/autzen-wide:set"; do
   IFS=: read -r name db q att <<<"$set"
   IFS='|' read -r -a settings <<<"${SETTINGS:-|--no-cascade|--rerank 0}"
   for opts in "${settings[@]}"; do
