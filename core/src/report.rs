@@ -443,8 +443,7 @@ fn timeline_svg(frames: &[FrameSpans]) -> String {
 
 /// Percentiles (nearest rank) of a list of milliseconds: p50, p90, p99, max; `None` when empty.
 pub fn percentiles(v: Vec<f64>) -> Option<[f64; 4]> {
-    let at = |q: f64| crate::stats::percentile(&v, q);
-    Some([at(0.5)?, at(0.9)?, at(0.99)?, at(1.0)?])
+    crate::stats::percentiles(&v, [0.5, 0.9, 0.99, 1.0])
 }
 
 /// Per-stage latency of a single-process run from its frames' stage times.

@@ -5,13 +5,18 @@
 /// index `round(q (n - 1))` (the median of an even count is the upper middle value). `None` when
 /// `v` has no finite value.
 pub fn percentile(v: &[f64], q: f64) -> Option<f64> {
+    percentiles(v, [q]).map(|[p]| p)
+}
+
+/// Several [`percentile`]s of `v` from one sort.
+pub fn percentiles<const N: usize>(v: &[f64], qs: [f64; N]) -> Option<[f64; N]> {
     let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
     if s.is_empty() {
         return None;
     }
     s.sort_by(f64::total_cmp);
-    let i = ((s.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
-    s.get(i).copied()
+    let last = (s.len() - 1) as f64;
+    Some(qs.map(|q| s[(last * q.clamp(0.0, 1.0)).round() as usize]))
 }
 
 /// The median ([`percentile`] at 0.5).
@@ -35,5 +40,10 @@ mod tests {
         // An even count: the upper middle value.
         assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), Some(3.0));
         assert_eq!(percentile(&[1.0, 2.0], 2.0), Some(2.0), "q is clamped");
+        assert_eq!(
+            percentiles(&v, [0.0, 0.5, 1.0]),
+            Some([1.0, 3.0, 5.0]),
+            "one sort, the same values"
+        );
     }
 }

@@ -354,17 +354,24 @@ pub fn write_candidates(m: &mut CandidatesMeta, r: &Retrieved) {
     }
 }
 
-/// The frame's status as poses.csv writes it: `ok`, the reject reason, or the pipeline's error.
-pub fn pose_status(m: &PoseMsg) -> &'static str {
-    if m.header.error != 0 {
-        ErrorCode::status(m.header.error)
-    } else if m.ok == 1 {
-        Status::Ok.as_str()
+/// The localizer's verdict a pose message carries: `Ok` with a fix, else its reject reason (a code
+/// no build wrote, or `Ok` without a fix, is `Rejected`).
+pub fn pose_verdict(m: &PoseMsg) -> Status {
+    if m.ok == 1 {
+        Status::Ok
     } else {
         Status::from_code(m.reason)
             .filter(|r| !r.is_ok())
             .unwrap_or(Status::Rejected)
-            .as_str()
+    }
+}
+
+/// The frame's status as poses.csv writes it: `ok`, the reject reason, or the pipeline's error.
+pub fn pose_status(m: &PoseMsg) -> &'static str {
+    if m.header.error != 0 {
+        ErrorCode::status(m.header.error)
+    } else {
+        pose_verdict(m).as_str()
     }
 }
 

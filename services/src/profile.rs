@@ -99,13 +99,8 @@ pub struct Percentiles {
 }
 
 fn pct(v: Vec<f64>) -> Option<Percentiles> {
-    let at = |q: f64| geoloc_core::stats::percentile(&v, q);
-    Some(Percentiles {
-        p50: at(0.5)?,
-        p90: at(0.9)?,
-        p99: at(0.99)?,
-        max: at(1.0)?,
-    })
+    let [p50, p90, p99, max] = geoloc_core::stats::percentiles(&v, [0.5, 0.9, 0.99, 1.0])?;
+    Some(Percentiles { p50, p90, p99, max })
 }
 
 /// The profile of a run.

@@ -61,12 +61,10 @@ fn row(ctx: &Ctx, frame: &EnuFrame, qs: &QuerySet, index: usize, m: Option<&Pose
         roll_deg: m.roll_deg,
     });
     let fix = Fix {
-        status: if ok {
-            Status::Ok
-        } else {
-            Status::from_code(m.reason)
-                .filter(|r| !r.is_ok())
-                .unwrap_or(Status::Rejected)
+        // A failed frame (ok is false) never counts as accepted.
+        status: match crate::payload::pose_verdict(m) {
+            Status::Ok if !ok => Status::Rejected,
+            s => s,
         },
         pose,
         geodetic: ok.then_some(Geodetic {
