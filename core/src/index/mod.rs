@@ -18,6 +18,7 @@ mod pca;
 mod settings;
 
 pub use compact::*;
+pub(crate) use pca::dot;
 pub use pca::Pca;
 pub use settings::*;
 

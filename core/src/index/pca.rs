@@ -123,8 +123,9 @@ pub(super) fn normalise(v: &mut [f32]) -> bool {
     true
 }
 
-/// f32 inner product with 8 independent accumulators (vectorises).
-pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
+/// f32 inner product with 8 independent accumulators (vectorises; a plain `zip().sum()` is one
+/// dependent chain of scalar adds, since float addition may not be reordered).
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f32 = ca

@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use nalgebra::{Matrix3, Vector3, Vector6};
-use opencv::core::{Mat, Point2f, Point3f, TermCriteria, Vector, CV_64F};
+use opencv::core::{Mat, Point2f, Point3f, Vector, CV_64F};
 use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
 
@@ -16,8 +16,9 @@ use crate::Error;
 use super::config::{Acceptance, AcceptanceRule, LocalizerConfig, PnpMethod};
 use super::types::{dist3, k_mat, CandidateResult, Correspondences, Fix, StageTimes, Status};
 use super::uncertainty::{
-    centre_of, design_effect, hypothesis_weights, map_cov, other_minima, residuals, robust_cost,
-    rot_from_rvec, sigma_h, split_cov, AttitudePrior, ErrorTerms, Linearisation, Minimum,
+    centre_of, design_effect, hypothesis_weights, map_cov, other_minima, refine_lm, residuals,
+    robust_cost, rot_from_rvec, sigma_h, split_cov, AttitudePrior, ErrorTerms, Linearisation,
+    Minimum,
 };
 
 /// Stage "pnp": pose from one candidate's correspondences and its acceptance.
@@ -387,24 +388,17 @@ pub fn solve_pnp(
     if idx.len() < 6 {
         return Ok(None);
     }
-    let o_in: Vector<Point3f> = idx.iter().map(|&i| obj.get(i)).collect::<Result<_, _>>()?;
-    let i_in: Vector<Point2f> = idx.iter().map(|&i| img.get(i)).collect::<Result<_, _>>()?;
-    let crit = TermCriteria::new(
-        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
-        30,
-        1e-10,
-    )?;
-    let mut rv = Mat::default();
-    let mut tv = Mat::default();
+    let (mut rv, mut tv) = (Mat::default(), Mat::default());
     rvec.convert_to(&mut rv, CV_64F, 1.0, 0.0)?;
     tvec.convert_to(&mut tv, CV_64F, 1.0, 0.0)?;
-    calib3d::solve_pnp_refine_lm(&o_in, &i_in, &k, &dist, &mut rv, &mut tv, crit)?;
-    let r = rv.data_typed::<f64>()?;
-    let t = tv.data_typed::<f64>()?;
-    if r.len() != 3 || t.len() != 3 || r.iter().chain(t).any(|v| !v.is_finite()) {
+    let (r, t) = (rv.data_typed::<f64>()?, tv.data_typed::<f64>()?);
+    if r.len() != 3 || t.len() != 3 {
         return Ok(None);
     }
-    let p = Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2]);
+    let p0 = Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2]);
+    let Some(p) = refine_lm(cam, pts3, pts2, &idx, &p0) else {
+        return Ok(None);
+    };
     // Inliers after refinement, at the RANSAC threshold.
     let all: Vec<usize> = (0..pts3.len()).collect();
     let res_all = residuals(cam, &p, pts3, pts2, &all);
@@ -464,14 +458,13 @@ pub fn assess(
     let s2 = lin0.sigma2().max(1e-6);
     let pix: Vec<[f64; 2]> = idx.iter().map(|&i| pts2[i]).collect();
     let deff = design_effect(cam, &pix, &lin0.base);
-    let k = k_mat(cam)?;
     let (cost0, _) = robust_cost(cam, &sol.params, pts3, pts2, tau);
     let mut hyps = vec![Minimum {
         p: sol.params,
         cost: cost0,
         inliers: idx.clone(),
     }];
-    hyps.extend(other_minima(cam, &k, &sol.params, pts3, pts2, &idx, tau)?);
+    hyps.extend(other_minima(cam, &sol.params, pts3, pts2, &idx, tau));
     let att = |p: &Vector6<f64>| {
         let r_wc = rot_from_rvec(&Vector3::new(p[0], p[1], p[2])).transpose();
         attitude.map_or(f64::NAN, |a| a.angle_deg(&r_wc))
@@ -515,7 +508,7 @@ pub fn assess(
     let s2b = lin.sigma2().max(1e-6);
     let pnp = lin.centre_cov(s2b);
     let map_c = map_cov(cam, &lin, &sol.params, pts3, pts2, &idx, map);
-    let split = split_cov(cam, &k, &sol.params, pts3, pts2, &idx, s2b * deff)?;
+    let split = split_cov(cam, &sol.params, pts3, pts2, &idx, s2b * deff);
     let total = pnp * deff + map_c + alt + split;
     sol.cov = Some(pnp);
     let terms = ErrorTerms {

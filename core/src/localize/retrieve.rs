@@ -55,7 +55,7 @@ pub fn retrieve(
     let m = db.global_matrix();
     let sim = |i: usize| {
         let row = &m[i * g..(i + 1) * g];
-        let s = row.iter().zip(query).map(|(a, b)| a * b).sum::<f32>();
+        let s = crate::index::dot(row, query);
         if s.is_nan() {
             f32::NEG_INFINITY
         } else {
@@ -279,56 +279,7 @@ fn mutual_nn(
     let na: Vec<f32> = ma.rows().into_iter().map(|r| r.dot(&r)).collect();
     let nb: Vec<f32> = mb.rows().into_iter().map(|r| r.dot(&r)).collect();
     let r2 = ratio * ratio;
-    // Walk `dots` row by row (view descriptor j), keeping each query row's best two and each view
-    // descriptor's best query row: branch-free in lanes of 8 (so it vectorises), the row padded
-    // with f32::MAX, which never wins; the same values and ties (first index wins) as a scan with
-    // `<`. Indices are u32 to keep the selects one lane wide (n is a few thousand at most).
-    const L: usize = 8;
-    let m8 = m.div_ceil(L) * L;
-    let (mut b1, mut b2, mut bj) = (vec![f32::MAX; m8], vec![f32::MAX; m8], vec![0u32; m8]);
-    let mut best_b = vec![(f32::MAX, 0usize); n];
-    let mut row = vec![f32::MAX; m8];
-    for (j, col) in dots.chunks_exact(m).enumerate() {
-        let (nbj, ju) = (nb[j], j as u32);
-        for ((x, &dot), &a) in row.iter_mut().zip(col).zip(&na) {
-            *x = a + nbj - 2.0 * dot;
-        }
-        // Per lane: the row's smallest value and its first index.
-        let (mut lmin, mut larg) = ([f32::MAX; L], [0u32; L]);
-        let lanes = row
-            .chunks_exact(L)
-            .zip(b1.chunks_exact_mut(L))
-            .zip(b2.chunks_exact_mut(L).zip(bj.chunks_exact_mut(L)));
-        for (c, ((xs, b1s), (b2s, bjs))) in lanes.enumerate() {
-            let base = (c * L) as u32;
-            for l in 0..L {
-                let x = xs[l];
-                let better = x < b1s[l];
-                b2s[l] = if better {
-                    b1s[l]
-                } else if x < b2s[l] {
-                    x
-                } else {
-                    b2s[l]
-                };
-                b1s[l] = if better { x } else { b1s[l] };
-                bjs[l] = if better { ju } else { bjs[l] };
-                let low = x < lmin[l];
-                lmin[l] = if low { x } else { lmin[l] };
-                larg[l] = if low { base + l as u32 } else { larg[l] };
-            }
-        }
-        let min = lmin
-            .iter()
-            .fold(f32::MAX, |acc, &x| if x < acc { x } else { acc });
-        if min < f32::MAX {
-            // The first index holding the minimum: the smallest first index of the lanes that hold it.
-            let first = (0..L).filter(|&l| lmin[l] == min).map(|l| larg[l]).min();
-            if let Some(i) = first {
-                best_b[j] = (min, i as usize);
-            }
-        }
-    }
+    let (b1, b2, bj, best_b) = nearest_two(dots, &na, &nb, m);
     let fwd: Vec<(usize, f32, f32)> = (0..m).map(|i| (bj[i] as usize, b1[i], b2[i])).collect();
     Ok(fwd
         .iter()
@@ -336,6 +287,85 @@ fn mutual_nn(
         .filter(|(i, (j, b1, b2))| best_b[*j].1 == *i && *b1 < r2 * *b2)
         .map(|(i, (j, _, _))| (i, *j))
         .collect())
+}
+
+/// Per query row (columns of `dots`, `m` wide) its two smallest squared distances and the view row
+/// of the smallest; per view row its smallest and the query row holding it. On x86-64 with AVX2
+/// (checked at run time) the same loop compiled for AVX2: the baseline SSE2 has no blend, and this
+/// loop is most of re-ranking's time. Same values and ties either way.
+type Nearest = (Vec<f32>, Vec<f32>, Vec<u32>, Vec<(f32, usize)>);
+
+fn nearest_two(dots: &[f32], na: &[f32], nb: &[f32], m: usize) -> Nearest {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of
+            // `nearest_two_avx2`.
+            return unsafe { nearest_two_avx2(dots, na, nb, m) };
+        }
+    }
+    nearest_two_portable(dots, na, nb, m)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn nearest_two_avx2(dots: &[f32], na: &[f32], nb: &[f32], m: usize) -> Nearest {
+    nearest_two_portable(dots, na, nb, m)
+}
+
+#[inline(always)]
+fn nearest_two_portable(dots: &[f32], na: &[f32], nb: &[f32], m: usize) -> Nearest {
+    let n = nb.len();
+    // Walk `dots` row by row (view descriptor j), keeping each query row's best two and each view
+    // descriptor's best query row. Each pass is one simple branch-free loop, so that it vectorises
+    // (a loop that does all at once does not); the row is padded with f32::MAX, which never wins.
+    // The same values and ties (first index wins) as a scan with `<`. Indices are u32 to keep the
+    // selects one lane wide (n is a few thousand at most).
+    const L: usize = 8;
+    let m8 = m.div_ceil(L) * L;
+    let (mut b1, mut b2, mut bj) = (vec![f32::MAX; m8], vec![f32::MAX; m8], vec![0u32; m8]);
+    let mut best_b = vec![(f32::MAX, 0usize); n];
+    let mut row = vec![f32::MAX; m8];
+    for (j, col) in dots.chunks_exact(m).enumerate() {
+        let (nbj, ju) = (nb[j], j as u32);
+        for ((x, &dot), &a) in row.iter_mut().zip(col).zip(na) {
+            *x = a + nbj - 2.0 * dot;
+        }
+        let per_query = row
+            .iter()
+            .zip(b1.iter_mut())
+            .zip(b2.iter_mut().zip(bj.iter_mut()));
+        for ((&x, b1), (b2, bj)) in per_query {
+            let better = x < *b1;
+            let second = if x < *b2 { x } else { *b2 };
+            *b2 = if better { *b1 } else { second };
+            *bj = if better { ju } else { *bj };
+            *b1 = if better { x } else { *b1 };
+        }
+        let mut lmin = [f32::MAX; L];
+        for xs in row.chunks_exact(L) {
+            for l in 0..L {
+                lmin[l] = if xs[l] < lmin[l] { xs[l] } else { lmin[l] };
+            }
+        }
+        let min = lmin
+            .iter()
+            .fold(f32::MAX, |acc, &x| if x < acc { x } else { acc });
+        if min < f32::MAX {
+            // The first index holding it: the first lane-wide chunk that holds it, then within.
+            let chunk = row
+                .chunks_exact(L)
+                .position(|xs| xs.iter().fold(false, |any, &x| any | (x == min)));
+            let first = chunk.and_then(|c| {
+                let xs = &row[c * L..(c + 1) * L];
+                xs.iter().position(|&x| x == min).map(|l| c * L + l)
+            });
+            if let Some(i) = first {
+                best_b[j] = (min, i);
+            }
+        }
+    }
+    (b1, b2, bj, best_b)
 }
 
 /// Top-`n` views by the configured retrieval (`cfg.retrieval`): the exact scan ([`retrieve`]) or
@@ -438,6 +468,33 @@ mod tests {
             "centre {centre:?} against {:?}",
             pose.position
         );
+    }
+
+    #[test]
+    fn the_nearest_two_kernel_is_the_same_compiled_either_way() {
+        let mut s = 5u64;
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 1000) as f32 / 100.0
+        };
+        // 37 query rows (not a multiple of the lane width), 23 view rows, with repeated values.
+        let (m, n) = (37, 23);
+        let dots: Vec<f32> = (0..m * n).map(|_| rnd().round()).collect();
+        let na: Vec<f32> = (0..m).map(|_| rnd()).collect();
+        let nb: Vec<f32> = (0..n).map(|_| rnd()).collect();
+        let fast = nearest_two(&dots, &na, &nb, m);
+        assert_eq!(fast, nearest_two_portable(&dots, &na, &nb, m));
+        // And both the plain scan's answer: per view row the first query row of its minimum.
+        for j in 0..n {
+            let d: Vec<f32> = (0..m)
+                .map(|i| na[i] + nb[j] - 2.0 * dots[j * m + i])
+                .collect();
+            let min = d.iter().copied().fold(f32::MAX, f32::min);
+            let first = d.iter().position(|&x| x == min).expect("a minimum");
+            assert_eq!(fast.3[j], (min, first), "view row {j}");
+        }
     }
 
     #[test]

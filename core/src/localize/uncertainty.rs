@@ -9,13 +9,9 @@
 //! to a data set. ARCHITECTURE.md ("The error model of a fix") lists the terms.
 
 use nalgebra::{DMatrix, Matrix3, Matrix3x6, Matrix6, Rotation3, Unit, Vector3, Vector6};
-use opencv::core::{Mat, Point2f, Point3f, TermCriteria, Vector, CV_64F};
-use opencv::prelude::*;
 
 use crate::camera::Camera;
 use crate::db::MapError;
-
-use crate::Error;
 
 /// A prior on the camera's attitude: the gravity direction (tilt and roll) from the vehicle's IMU
 /// and the camera mount, with its 1-sigma angle. Heading is not used (magnetometers are often wrong
@@ -287,32 +283,118 @@ pub(crate) fn map_cov(
     cov
 }
 
-/// Levenberg-Marquardt refinement (OpenCV) of a pose vector on the given correspondences.
+/// Levenberg-Marquardt refinement of a pose vector (rvec, tvec) on the correspondences `idx`: the
+/// sum of squared reprojection errors under the database camera (pinhole, no distortion), over a
+/// rotation perturbation on the left (R <- exp([w]x) R) and the translation, with the analytic
+/// Jacobian and Marquardt's damping of the normal matrix's diagonal; at most 30 iterations, ending
+/// when a step moves the pose by less than 1e-10 or the cost stops falling (the criteria of the
+/// OpenCV `solvePnPRefineLM` it replaced, whose matrix traffic cost ~20x the arithmetic). A step
+/// that puts a point behind the camera is refused. `None` for fewer than 3 points or a pose that
+/// is not finite.
 pub(crate) fn refine_lm(
-    k: &Mat,
-    obj: &Vector<Point3f>,
-    img: &Vector<Point2f>,
+    cam: &Camera,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    idx: &[usize],
     p: &Vector6<f64>,
-) -> Result<Option<Vector6<f64>>, Error> {
-    let crit = TermCriteria::new(
-        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
-        30,
-        1e-10,
-    )?;
-    let mut rv = Mat::from_slice(&[p[0], p[1], p[2]])?.try_clone()?;
-    let mut tv = Mat::from_slice(&[p[3], p[4], p[5]])?.try_clone()?;
-    let (mut rv2, mut tv2) = (Mat::default(), Mat::default());
-    rv.convert_to(&mut rv2, CV_64F, 1.0, 0.0)?;
-    tv.convert_to(&mut tv2, CV_64F, 1.0, 0.0)?;
-    rv = rv2.reshape(1, 3)?.try_clone()?;
-    tv = tv2.reshape(1, 3)?.try_clone()?;
-    opencv::calib3d::solve_pnp_refine_lm(obj, img, k, &Mat::default(), &mut rv, &mut tv, crit)?;
-    let r = rv.data_typed::<f64>()?;
-    let t = tv.data_typed::<f64>()?;
-    if r.len() != 3 || t.len() != 3 || r.iter().chain(t).any(|v| !v.is_finite()) {
-        return Ok(None);
+) -> Option<Vector6<f64>> {
+    if idx.len() < 3 || p.iter().any(|v| !v.is_finite()) {
+        return None;
     }
-    Ok(Some(Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2])))
+    let mut r = rot_from_rvec(&Vector3::new(p[0], p[1], p[2]));
+    let mut t = Vector3::new(p[3], p[4], p[5]);
+    let mut cur = normal_equations(cam, &r, &t, pts3, pts2, idx);
+    let mut lambda = 1e-3;
+    for _ in 0..30 {
+        let mut damped = cur.jtj;
+        for k in 0..6 {
+            damped[(k, k)] += lambda * cur.jtj[(k, k)].max(1e-12);
+        }
+        let Some(ch) = damped.cholesky() else {
+            lambda *= 10.0;
+            continue;
+        };
+        let d = ch.solve(&-cur.jtr);
+        let r2 = Rotation3::from_scaled_axis(Vector3::new(d[0], d[1], d[2])).matrix() * r;
+        let t2 = t + Vector3::new(d[3], d[4], d[5]);
+        let trial = normal_equations(cam, &r2, &t2, pts3, pts2, idx);
+        if trial.behind <= cur.behind && trial.cost < cur.cost {
+            let fell = cur.cost - trial.cost;
+            (r, t, cur) = (r2, t2, trial);
+            lambda = (lambda / 10.0).max(1e-12);
+            if d.norm() < 1e-10 || fell <= 1e-15 * cur.cost.max(1e-300) {
+                break;
+            }
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e12 || d.norm() < 1e-10 {
+                break;
+            }
+        }
+    }
+    let rv = Rotation3::from_matrix_unchecked(r).scaled_axis();
+    let q = Vector6::new(rv.x, rv.y, rv.z, t.x, t.y, t.z);
+    q.iter().all(|v| v.is_finite()).then_some(q)
+}
+
+/// The Gauss-Newton normal equations of the reprojection error at (R, t), the Jacobian taken with
+/// respect to a left rotation perturbation and the translation.
+struct Normal {
+    jtj: Matrix6<f64>,
+    jtr: Vector6<f64>,
+    cost: f64,
+    /// Points at or behind the camera (left out of the sums).
+    behind: usize,
+}
+
+fn normal_equations(
+    cam: &Camera,
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    pts3: &[Vector3<f64>],
+    pts2: &[[f64; 2]],
+    idx: &[usize],
+) -> Normal {
+    let mut n = Normal {
+        jtj: Matrix6::zeros(),
+        jtr: Vector6::zeros(),
+        cost: 0.0,
+        behind: 0,
+    };
+    for &i in idx {
+        let y = r * pts3[i];
+        let x = y + t;
+        if x.z <= 1e-9 || !x.z.is_finite() {
+            n.behind += 1;
+            continue;
+        }
+        let iz = 1.0 / x.z;
+        let (u, v) = (cam.fx * x.x * iz + cam.cx, cam.fy * x.y * iz + cam.cy);
+        let (ru, rv) = (u - pts2[i][0], v - pts2[i][1]);
+        // d(u, v)/dX, then dX/dw = -[y]x (left perturbation) and dX/dt = I.
+        let du = Vector3::new(cam.fx * iz, 0.0, -cam.fx * x.x * iz * iz);
+        let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * x.y * iz * iz);
+        let ju = Vector6::new(
+            y.y * du.z - y.z * du.y,
+            y.z * du.x - y.x * du.z,
+            y.x * du.y - y.y * du.x,
+            du.x,
+            du.y,
+            du.z,
+        );
+        let jv = Vector6::new(
+            y.y * dv.z - y.z * dv.y,
+            y.z * dv.x - y.x * dv.z,
+            y.x * dv.y - y.y * dv.x,
+            dv.x,
+            dv.y,
+            dv.z,
+        );
+        n.jtj += ju * ju.transpose() + jv * jv.transpose();
+        n.jtr += ju * ru + jv * rv;
+        n.cost += ru * ru + rv * rv;
+    }
+    n
 }
 
 /// The pose vector of a camera rotated, centre and orientation together, by `angle` about a world
@@ -371,35 +453,6 @@ pub(crate) fn robust_cost(
     (cost, inl)
 }
 
-/// The correspondences `idx` as OpenCV's object and image points.
-fn cv_points(
-    pts3: &[Vector3<f64>],
-    pts2: &[[f64; 2]],
-    idx: &[usize],
-) -> (Vector<Point3f>, Vector<Point2f>) {
-    let obj = idx
-        .iter()
-        .map(|&i| Point3f::new(pts3[i].x as f32, pts3[i].y as f32, pts3[i].z as f32))
-        .collect();
-    let img = idx
-        .iter()
-        .map(|&i| Point2f::new(pts2[i][0] as f32, pts2[i][1] as f32))
-        .collect();
-    (obj, img)
-}
-
-/// Levenberg-Marquardt refinement of `p` on the correspondences `idx`.
-fn refine_on(
-    k: &Mat,
-    pts3: &[Vector3<f64>],
-    pts2: &[[f64; 2]],
-    idx: &[usize],
-    p: &Vector6<f64>,
-) -> Result<Option<Vector6<f64>>, Error> {
-    let (obj, img) = cv_points(pts3, pts2, idx);
-    refine_lm(k, &obj, &img, p)
-}
-
 /// Other local minima of the robust cost: refinements started from the solution rotated about its
 /// inliers' centroid by 5, 12 and 25 deg, both ways, about the east, north and across-view axes
 /// (the tilt/position trade-off of a near-planar scene, the planar pose ambiguity, a set of matches
@@ -407,13 +460,12 @@ fn refine_on(
 /// it has itself. Minima whose centre lies within 0.5 m of the solution's are the solution.
 pub(crate) fn other_minima(
     cam: &Camera,
-    k: &Mat,
     p: &Vector6<f64>,
     pts3: &[Vector3<f64>],
     pts2: &[[f64; 2]],
     idx: &[usize],
     tau: f64,
-) -> Result<Vec<Minimum>, Error> {
+) -> Vec<Minimum> {
     let n = idx.len().max(1) as f64;
     let pivot: Vector3<f64> = idx.iter().map(|&i| pts3[i]).sum::<Vector3<f64>>() / n;
     let c0 = centre_of(p);
@@ -423,19 +475,17 @@ pub(crate) fn other_minima(
     if side.norm() > 0.1 {
         axes.push(side);
     }
-    // The solution's inliers as OpenCV points, once for every start.
-    let (obj, img) = cv_points(pts3, pts2, idx);
     let mut out: Vec<Minimum> = Vec::new();
     for axis in axes {
         for deg in [5.0f64, 12.0, 25.0, -5.0, -12.0, -25.0] {
             let start = rotated_about(p, &pivot, axis, deg.to_radians());
-            let Some(q) = refine_lm(k, &obj, &img, &start)? else {
+            let Some(q) = refine_lm(cam, pts3, pts2, idx, &start) else {
                 continue;
             };
             let (mut cost, mut inl) = robust_cost(cam, &q, pts3, pts2, tau);
             let mut q = q;
             if inl.len() >= 6 {
-                if let Some(q2) = refine_on(k, pts3, pts2, &inl, &q)? {
+                if let Some(q2) = refine_lm(cam, pts3, pts2, &inl, &q) {
                     let (c2, i2) = robust_cost(cam, &q2, pts3, pts2, tau);
                     if c2 < cost && i2.len() >= 6 {
                         (q, cost, inl) = (q2, c2, i2);
@@ -457,7 +507,7 @@ pub(crate) fn other_minima(
             });
         }
     }
-    Ok(out)
+    out
 }
 
 /// Covariance of the camera centre from errors confined to image regions that the pose absorbs
@@ -469,13 +519,12 @@ pub(crate) fn other_minima(
 /// are skipped.
 pub(crate) fn split_cov(
     cam: &Camera,
-    k: &Mat,
     p: &Vector6<f64>,
     pts3: &[Vector3<f64>],
     pts2: &[[f64; 2]],
     idx: &[usize],
     s2: f64,
-) -> Result<Matrix3<f64>, Error> {
+) -> Matrix3<f64> {
     let mut total = Matrix3::zeros();
     for axis in 0..2 {
         let mut by: Vec<usize> = idx.to_vec();
@@ -486,7 +535,7 @@ pub(crate) fn split_cov(
         }
         let mut halves = Vec::with_capacity(2);
         for half in [a, b] {
-            let Some(q) = refine_on(k, pts3, pts2, half, p)? else {
+            let Some(q) = refine_lm(cam, pts3, pts2, half, p) else {
                 break;
             };
             let Some(l) = Linearisation::at(cam, &q, pts3, pts2, half) else {
@@ -505,7 +554,7 @@ pub(crate) fn split_cov(
             }
         }
     }
-    Ok(total / 2.0)
+    total / 2.0
 }
 
 /// Weights of the solution (index 0) and the other minima as hypotheses: exp(-chi^2 / 2) with chi^2
@@ -536,6 +585,92 @@ mod tests {
         (0..n)
             .map(|i| [((i * 37) % 640) as f64, ((i * 53) % 480) as f64])
             .collect()
+    }
+
+    /// A camera 80 m above undulating ground, tilted, its 3D points and their noisy pixels.
+    fn solve_scene(noise_px: f64) -> (Vector6<f64>, Vec<Vector3<f64>>, Vec<[f64; 2]>) {
+        let truth = Vector6::new(2.4, 0.3, -0.2, 3.0, -5.0, 90.0);
+        let r = rot_from_rvec(&Vector3::new(truth[0], truth[1], truth[2]));
+        let t = Vector3::new(truth[3], truth[4], truth[5]);
+        let c = -(r.transpose() * t);
+        let mut s = 11u64;
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 20_001) as f64 / 10_000.0 - 1.0
+        };
+        let (mut pts3, mut pts2) = (Vec::new(), Vec::new());
+        for px in grid_pixels(150) {
+            // The ray through the pixel, to ground at z = 3 sin(x / 9).
+            let ray = r.transpose() * cam().ray(px[0], px[1]);
+            let mut d = (c.z - 0.0) / -ray.z;
+            for _ in 0..20 {
+                let p = c + ray * d;
+                d += (3.0 * (p.x / 9.0).sin() - p.z) / ray.z;
+            }
+            pts3.push(c + ray * d);
+            pts2.push([px[0] + noise_px * rnd(), px[1] + noise_px * rnd()]);
+        }
+        (truth, pts3, pts2)
+    }
+
+    #[test]
+    fn refinement_finds_the_pose_from_a_rotated_start_and_agrees_with_opencv() {
+        use opencv::core::{Mat, Point2f, Point3f, TermCriteria, Vector, CV_64F};
+        use opencv::prelude::*;
+        let (truth, pts3, pts2) = solve_scene(0.0);
+        let all: Vec<usize> = (0..pts3.len()).collect();
+        let pivot = pts3.iter().sum::<Vector3<f64>>() / pts3.len() as f64;
+        let start = rotated_about(&truth, &pivot, Vector3::x(), 12f64.to_radians());
+        let q = refine_lm(&cam(), &pts3, &pts2, &all, &start).expect("refined");
+        let off = (centre_of(&q) - centre_of(&truth)).norm();
+        assert!(off < 1e-6, "exact pixels: the true centre, {off} m off");
+        // With noisy pixels: the minimum OpenCV's solvePnPRefineLM finds from the same start.
+        let (_, pts3, pts2) = solve_scene(0.8);
+        let ours = refine_lm(&cam(), &pts3, &pts2, &all, &start).expect("refined");
+        let obj: Vector<Point3f> = pts3
+            .iter()
+            .map(|p| Point3f::new(p.x as f32, p.y as f32, p.z as f32))
+            .collect();
+        let img: Vector<Point2f> = pts2
+            .iter()
+            .map(|p| Point2f::new(p[0] as f32, p[1] as f32))
+            .collect();
+        let k = crate::localize::types::k_mat(&cam()).expect("K");
+        let as_mat = |v: &[f64]| {
+            let m = Mat::from_slice(v).expect("mat").try_clone().expect("clone");
+            let mut d = Mat::default();
+            m.convert_to(&mut d, CV_64F, 1.0, 0.0).expect("f64");
+            d.reshape(1, 3).expect("3x1").try_clone().expect("clone")
+        };
+        let (mut rv, mut tv) = (
+            as_mat(&start.as_slice()[..3]),
+            as_mat(&start.as_slice()[3..]),
+        );
+        let crit = TermCriteria::new(3, 30, 1e-10).expect("criteria");
+        opencv::calib3d::solve_pnp_refine_lm(
+            &obj,
+            &img,
+            &k,
+            &Mat::default(),
+            &mut rv,
+            &mut tv,
+            crit,
+        )
+        .expect("OpenCV refine");
+        let (r, t) = (
+            rv.data_typed::<f64>().expect("r"),
+            tv.data_typed::<f64>().expect("t"),
+        );
+        let theirs = Vector6::new(r[0], r[1], r[2], t[0], t[1], t[2]);
+        let d = (centre_of(&ours) - centre_of(&theirs)).norm();
+        assert!(d < 1e-3, "ours and OpenCV's minimum {d} m apart");
+        let noisy_off = (centre_of(&ours) - centre_of(&truth)).norm();
+        assert!(
+            noisy_off > 1e-4 && noisy_off < 0.5,
+            "noise moves the centre a little: {noisy_off} m"
+        );
     }
 
     #[test]
