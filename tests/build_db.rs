@@ -38,6 +38,10 @@ fn database_holds_every_pose_and_true_3d_points() {
     let m = &db.manifest;
     assert_eq!(m.features.global_dim, db.global_matrix().len() / db.len());
     let cam = m.camera;
+    // The surface the views were rendered from: a stored point lies on it, not only on its ray.
+    let cfg = AreaConfig::from_str(&small_synthetic_config("orb", ""), tmp.path()).expect("config");
+    let map = geoloc_db_builder::load_map(&cfg, &cam).expect("map");
+    let mut dz: Vec<f64> = Vec::new();
     let mut total = 0;
     for i in 0..db.len() {
         let pose: Pose = db.pose(i);
@@ -54,12 +58,30 @@ fn database_holds_every_pose_and_true_3d_points() {
                 k.u,
                 k.v
             );
+            // Its height is the surface model's there (bilinear between cell centres; the renderer's
+            // mesh runs through the same centres).
+            if let Some(z) = map.terrain.sample(k.x as f64, k.y as f64) {
+                dz.push((k.z as f64 - z).abs());
+            }
         }
         let g = &db.global_matrix()[i * m.features.global_dim..(i + 1) * m.features.global_dim];
         let n: f32 = g.iter().map(|x| x * x).sum();
         assert!((n - 1.0).abs() < 1e-3, "global descriptor norm {n}");
         total += kps.len();
     }
+    // Most points lie on the surface to a fraction of a centimetre; those on walls and roof edges (a
+    // vertical mesh face: a hair sideways is metres of height) are the tail. A depth wrong along the
+    // ray moves them all.
+    dz.sort_by(f64::total_cmp);
+    let q = |p: f64| dz[((dz.len() - 1) as f64 * p) as usize];
+    let res = map.terrain.res;
+    assert!(dz.len() > 1000, "{} points on the surface model", dz.len());
+    assert!(
+        q(0.5) < 0.01 * res && q(0.9) < 0.5 * res,
+        "stored 3D points off the surface model: median {:.3} m, 90th percentile {:.3} m (cell {res} m)",
+        q(0.5),
+        q(0.9)
+    );
     assert_eq!(total, m.keypoints);
     assert!(
         db.total_bytes() as f64 / (db.len() as f64) < 100e3,
