@@ -486,12 +486,45 @@ fn a_gpu_execution_provider_that_does_not_load_is_an_error_not_a_cpu_build() {
         "cuda",
     ]);
     let err = String::from_utf8_lossy(&o.stderr);
-    // On a machine whose ONNX Runtime has CUDA the build runs on it; here (CPU wheel) it must refuse.
-    if o.status.success() {
-        assert!(Database::open(&out).is_ok());
+    // CUDA can run only where ONNX Runtime ships its CUDA provider beside the runtime library and
+    // the machine has an NVIDIA device; anywhere else a build that succeeds ran on the CPU.
+    let runtime = glob_one(&repo_root().join(".venv/lib"), "libonnxruntime.so");
+    let cuda = runtime.is_some_and(|r| {
+        r.with_file_name("libonnxruntime_providers_cuda.so")
+            .exists()
+    }) && std::path::Path::new("/dev/nvidiactl").exists();
+    if cuda {
+        assert!(
+            o.status.success(),
+            "CUDA is here, the build must use it: {err}"
+        );
+        Database::open(&out).expect("the CUDA build's database");
     } else {
-        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert_eq!(
+            o.status.code(),
+            Some(2),
+            "no CUDA here: the build must refuse, not build on the CPU: {err}"
+        );
         assert!(err.contains("no fallback to CPU"), "{err}");
         assert!(!out.exists());
     }
+}
+
+/// The first file under `dir` (any depth) whose name starts with `prefix`.
+fn glob_one(dir: &std::path::Path, prefix: &str) -> Option<std::path::PathBuf> {
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if e.file_name().to_string_lossy().starts_with(prefix) {
+                return Some(p);
+            }
+        }
+    }
+    None
 }
