@@ -716,3 +716,38 @@ pub fn assert_not_blank(shot: &Path) {
         "a blank page: mean {mean:?}, deviation {dev:?}"
     );
 }
+
+/// Every file and folder iceoryx2 made for the pipeline `instance`, found by the test itself (not by
+/// the services' own clean-up code): names holding `geoloc_<instance>_` under /dev/shm and
+/// /tmp/iceoryx2 at any depth, and the node folders (/tmp/iceoryx2/nodes/ID) that hold such files.
+pub fn iceoryx_files(instance: &str) -> Vec<PathBuf> {
+    let needle = format!("geoloc_{instance}_");
+    let mut out = Vec::new();
+    walk_named(Path::new("/dev/shm"), &needle, &mut out);
+    walk_named(Path::new("/tmp/iceoryx2"), &needle, &mut out);
+    out
+}
+
+fn walk_named(dir: &Path, needle: &str, out: &mut Vec<PathBuf>) {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in rd.flatten() {
+        let p = e.path();
+        let name = e.file_name().to_string_lossy().to_string();
+        if p.is_dir() && !p.is_symlink() {
+            walk_named(&p, needle, out);
+        }
+        if name.contains(needle) {
+            // A node's folder (/tmp/iceoryx2/nodes/ID) holds its files: it is the pipeline's too.
+            if let Some(parent) = p.parent() {
+                if parent.parent() == Some(Path::new("/tmp/iceoryx2/nodes"))
+                    && !out.iter().any(|q| q == parent)
+                {
+                    out.push(parent.to_path_buf());
+                }
+            }
+            out.push(p);
+        }
+    }
+}

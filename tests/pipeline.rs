@@ -45,8 +45,14 @@ fn poses(path: &Path) -> Vec<(String, String, f64, f64, f64)> {
         .collect()
 }
 
+/// What a stopped pipeline left in shared memory and iceoryx2's folders, by the test's own walk: all
+/// but the node counter (`*global_mgmt`), which iceoryx2 keeps for the next launch of the instance.
 fn shm_leftovers(instance: &str) -> Vec<String> {
-    geoloc_services::ipc::leftover_files(instance)
+    iceoryx_files(instance)
+        .iter()
+        .map(|p| p.to_string_lossy().to_string())
+        .filter(|p| !p.ends_with("global_mgmt"))
+        .collect()
 }
 
 /// The per-stage profile of a run, read from outside: `out/trace.json` parsed against

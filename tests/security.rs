@@ -4,37 +4,13 @@
 //! (`nobody`; the test needs root to switch users and says so when it cannot); the same probe as
 //! the owner succeeds, so a probe that could not connect at all would fail the test.
 
-use std::os::unix::fs::PermissionsExt;
+use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::os::unix::process::CommandExt;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 
 use geoloc_db_builder::simulate::FlightOptions;
 use geoloc_tests::*;
-
-fn walk(dir: &Path, needle: &str, out: &mut Vec<PathBuf>) {
-    let Ok(rd) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for e in rd.flatten() {
-        let p = e.path();
-        let name = e.file_name().to_string_lossy().to_string();
-        if p.is_dir() && !p.is_symlink() {
-            walk(&p, needle, out);
-        }
-        if name.contains(needle) {
-            // A node's folder (/tmp/iceoryx2/nodes/ID) holds its files: it is the pipeline's too.
-            if let Some(parent) = p.parent() {
-                if parent.parent() == Some(Path::new("/tmp/iceoryx2/nodes"))
-                    && !out.iter().any(|q| q == parent)
-                {
-                    out.push(parent.to_path_buf());
-                }
-            }
-            out.push(p);
-        }
-    }
-}
 
 fn probe(uid: Option<u32>, args: &[String]) -> serde_json::Value {
     // Another user may not be able to reach the build folder (a checkout under /root): run a copy
@@ -84,10 +60,25 @@ fn another_user_can_neither_read_frames_nor_publish_poses() {
     let cfg_path = pipeline_config(dir, &inst, "mode = \"realtime\"\nrate_hz = 2.0", "");
     let launch = launch_until_poses(&cfg_path, dir, 1);
     // Everything iceoryx2 created for this pipeline, and its modes.
-    let mut files = Vec::new();
-    let needle = format!("geoloc_{inst}_");
-    walk(Path::new("/dev/shm"), &needle, &mut files);
-    walk(Path::new("/tmp/iceoryx2"), &needle, &mut files);
+    let files = iceoryx_files(&inst);
+    // iceoryx2's own folders: another user who could write into them could remove or replace the
+    // pipeline's files.
+    let me = nix::unistd::getuid().as_raw();
+    for d in [
+        "/tmp/iceoryx2",
+        "/tmp/iceoryx2/services",
+        "/tmp/iceoryx2/nodes",
+    ] {
+        let m = std::fs::symlink_metadata(d).unwrap_or_else(|e| panic!("{d}: {e}"));
+        assert!(m.is_dir(), "{d} is not a folder");
+        assert_eq!(m.uid(), me, "{d} belongs to uid {}", m.uid());
+        assert_eq!(
+            m.permissions().mode() & 0o022,
+            0,
+            "{d} is writable by others: {:o}",
+            m.permissions().mode()
+        );
+    }
     assert!(files.len() > 10, "too few iceoryx2 files found: {files:?}");
     assert!(
         files
@@ -153,11 +144,13 @@ fn another_user_can_neither_read_frames_nor_publish_poses() {
         assert_ne!(other[what], "ok", "uid 65534 could {what}: {other}");
     }
     assert_ne!(other["node"], serde_json::Value::Null, "{other}");
-    // The owner, with the same probe (no fake pose): it connects.
-    args.push("--no-publish".into());
+    // The owner, with the same probe: it connects, reads frames and publishes a pose (the positive
+    // control: the probe can publish where it is allowed to, so the other user's refusal is the
+    // permissions' doing).
     let owner = probe(None, &args);
     assert_eq!(owner["node"], "ok", "{owner}");
     assert_eq!(owner["subscribe_frames"], "ok", "{owner}");
+    assert_eq!(owner["publish_pose"], "ok", "{owner}");
     let _ = nix::sys::signal::kill(
         nix::unistd::Pid::from_raw(launch.id() as i32),
         nix::sys::signal::Signal::SIGTERM,
