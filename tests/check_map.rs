@@ -142,9 +142,9 @@ fn check_map_passes_the_real_maps_and_catches_broken_copies() {
     let png = opencv::imgcodecs::imread(s(&d.join("preview.png")), opencv::imgcodecs::IMREAD_COLOR)
         .expect("preview");
     use opencv::prelude::MatTraitConst;
-    // Readable: 1024 pixels on the longer side whatever the ortho's resolution.
+    // Readable: 1024 pixels wide whatever the ortho's resolution.
     assert!(
-        png.cols().max(png.rows()) >= 1000 && png.cols().min(png.rows()) > 100,
+        png.cols() >= 1000 && png.rows() > 100,
         "preview {}x{}",
         png.cols(),
         png.rows()
@@ -168,7 +168,7 @@ fn check_map_passes_the_real_maps_and_catches_broken_copies() {
         opencv::imgcodecs::imread(s(&d2.join("preview.png")), opencv::imgcodecs::IMREAD_COLOR)
             .expect("preview");
     assert!(
-        png.cols().max(png.rows()) >= 1000,
+        png.cols() >= 1000,
         "preview of a 2 m ortho {}x{}",
         png.cols(),
         png.rows()

@@ -639,14 +639,23 @@ pub fn chromium() -> Option<PathBuf> {
     }
 }
 
+/// The width in page pixels the report and the live view draw their map at (issue 33: readable,
+/// not the overview's ~200 px): the tests hold the pages to it.
+pub const MAP_DRAWN_WIDTH: f64 = 1000.0;
+
 /// Where the report and the live view must draw each accepted fix of a run's `poses.csv`: its
-/// position in the database's ENU frame on the database's overview (drawn 1:1 at the page's top
-/// left). Returns (image, x, y) per accepted fix and the overview's width.
+/// position in the database's ENU frame on the database's overview, scaled to
+/// [`MAP_DRAWN_WIDTH`] pixels wide at the page's top left. Returns (image, x, y) per accepted fix
+/// and the map's drawn width.
 pub fn fix_pixels(db: &Path, poses_csv: &Path) -> (Vec<(String, f64, f64)>, usize) {
     let db = geoloc_core::db::Database::open(db).expect("db");
     let (ov, info) = db.overview().expect("the database has an overview");
     let frame = geoloc_core::geodesy::EnuFrame::new(db.manifest.origin);
-    let m_per_px = (info.max_x - info.min_x) / ov.width as f64;
+    assert!(
+        ov.height <= 3 * ov.width,
+        "the test area is not over 3 times taller than wide"
+    );
+    let m_per_px = (info.max_x - info.min_x) / MAP_DRAWN_WIDTH;
     let text = std::fs::read_to_string(poses_csv).expect("poses");
     let mut out = Vec::new();
     for l in text.lines().skip(1) {
@@ -666,7 +675,7 @@ pub fn fix_pixels(db: &Path, poses_csv: &Path) -> (Vec<(String, f64, f64)>, usiz
             (info.max_y - e[1]) / m_per_px,
         ));
     }
-    (out, ov.width)
+    (out, MAP_DRAWN_WIDTH as usize)
 }
 
 /// A screenshot has a red fix mark within 2 px of every expected place, and no red along the top

@@ -94,6 +94,7 @@ fn the_report_renders_in_a_browser_with_every_fix_where_poses_csv_puts_it() {
         console_errors(&err)
     );
     assert_not_blank(&img);
-    // Every fix is a red dot at its place on the map (the map is drawn 1:1 at the page's top left).
+    // Every fix is a red dot at its place on the map (drawn 1000 px wide at the page's top left: at
+    // the overview's own size the marks would be elsewhere).
     assert_fixes_drawn(&tmp.path().join("shot.png"), &expected, map_width);
 }

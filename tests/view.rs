@@ -169,6 +169,13 @@ fn the_live_view_shows_fixes_as_they_arrive_in_a_browser() {
         );
         assert!(dx.hypot(dy) < 0.5, "{name} drawn {dx:.2}, {dy:.2} px off");
     }
+    // The map as the browser laid it out: the width the marks were placed for.
+    let width = page.eval("document.getElementById('map').getBoundingClientRect().width");
+    assert_eq!(
+        width.as_f64(),
+        Some(map_width as f64),
+        "the map's rendered width"
+    );
     let shot = tmp.path().join("live.png");
     page.screenshot(&shot);
     assert_not_blank(&shot);

@@ -57,7 +57,21 @@ fn esc(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
-/// Pixel of an ENU point on the page's map (the database's overview, drawn 1:1).
+/// Width of the page's map in page pixels (the overview is scaled to it).
+pub const MAP_WIDTH_PX: usize = 1000;
+
+/// The size the map is drawn at for an overview of `w` x `h` pixels: [`MAP_WIDTH_PX`] wide, or
+/// narrower for an area more than 3 times taller than wide (at most 3 x MAP_WIDTH_PX tall).
+pub fn drawn_size(w: usize, h: usize) -> (usize, usize) {
+    let (w, h) = (w.max(1) as f64, h.max(1) as f64);
+    let s = (MAP_WIDTH_PX as f64 / w).min(3.0 * MAP_WIDTH_PX as f64 / h);
+    (
+        ((w * s).round() as usize).max(1),
+        ((h * s).round() as usize).max(1),
+    )
+}
+
+/// Pixel of an ENU point on the page's map (the database's overview, scaled to [`drawn_size`]).
 #[derive(Debug, Clone, Copy)]
 pub struct MapFrame {
     min_x: f64,
@@ -141,10 +155,13 @@ fn page(
             )
         }
     };
+    // Drawn MAP_WIDTH_PX wide whatever the overview's size (3 times that tall at most): the browser
+    // upsamples the overview and the marks are drawn in page pixels over it, so they stay sharp.
+    let (dw, dh) = drawn_size(w, h);
     let mf = MapFrame {
         min_x: info.min_x,
         max_y: info.max_y,
-        m_per_px: (info.max_x - info.min_x) / w as f64,
+        m_per_px: (info.max_x - info.min_x) / dw as f64,
     };
     let enu = |g: Geodetic| frame.to_enu(g);
     let tg = |t: &Truth| Geodetic {
@@ -158,8 +175,8 @@ fn page(
     let b64 = base64::engine::general_purpose::STANDARD.encode(&png);
     let _ = write!(
         svg,
-        "<svg id=\"map\" xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" viewBox=\"0 0 {w} {h}\">\
-         <image href=\"data:image/png;base64,{b64}\" x=\"0\" y=\"0\" width=\"{w}\" height=\"{h}\"/>"
+        "<svg id=\"map\" xmlns=\"http://www.w3.org/2000/svg\" width=\"{dw}\" height=\"{dh}\" viewBox=\"0 0 {dw} {dh}\">\
+         <image href=\"data:image/png;base64,{b64}\" x=\"0\" y=\"0\" width=\"{dw}\" height=\"{dh}\" preserveAspectRatio=\"none\"/>"
     );
     let truth_pts: Vec<(f64, f64)> = rows
         .iter()
@@ -370,7 +387,7 @@ fn page(
          <style>body{{margin:0;font-family:sans-serif;background:#fff;color:#111}}#map{{display:block}}\
          main{{padding:8px 16px}}table{{border-collapse:collapse;font-size:13px}}td,th{{border:1px solid #ccc;padding:2px 6px;text-align:right}}\
          tr.rejected{{background:#fde}}</style></head><body>\n{svg}\n<main><h1>{title}</h1>{summary}\
-         <p>Map: the area's ortho ({w} x {h} px, {:.2} m per pixel). Red: accepted fixes, white: their \
+         <p>Map: the area's ortho (its {w} x {h} px overview drawn {dw} x {dh}, {:.2} m per drawn pixel). Red: accepted fixes, white: their \
          1-sigma circles (sigma_h), green: truth, yellow: fix to truth, magenta crosses: rejected frames \
          at their truth (hover for the reason).</p><ul>{notes}</ul>{stages}<h2>Frames</h2>{table}</main>{script}</body></html>\n",
         mf.m_per_px

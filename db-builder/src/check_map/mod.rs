@@ -442,7 +442,7 @@ fn nodata_shares(r: &mut MapCheck, map: &MapData) {
     }
 }
 
-/// The ortho (1024 pixels on the longer side) with the surface model's missing cells in red, the search
+/// The ortho (1024 pixels wide, at most 3072 tall) with the surface model's missing cells in red, the search
 /// area's outline in yellow, the grid positions in cyan (red where no map lies under them) and the
 /// findings written in the corner.
 fn draw_preview(
@@ -454,9 +454,10 @@ fn draw_preview(
 ) -> Result<(), BuildError> {
     let cv = |e: opencv::Error| BuildError::Core(geoloc_core::Error::OpenCv(e));
     let (x0, y0, x1, y1) = map.extent();
-    // 1024 pixels on the longer side, the ortho upsampled where it is coarser: readable whatever
-    // the area's size or the ortho's resolution.
-    let s = (x1 - x0).max(y1 - y0) / 1024.0;
+    // 1024 pixels wide (3072 tall at most: an area over 3 times taller than wide is drawn
+    // narrower), the ortho upsampled where it is coarser: readable on a screen whatever the area's
+    // size, shape or the ortho's resolution.
+    let s = ((x1 - x0) / 1024.0).max((y1 - y0) / 3072.0);
     let (w, h) = (
         ((x1 - x0) / s).ceil().max(1.0) as i32,
         ((y1 - y0) / s).ceil().max(1.0) as i32,
