@@ -6,7 +6,8 @@
 //! shared memory left, accepted fixes after the last fault and at least 90 % of the frames with a
 //! pose accepted, no restart for a stop shorter than the hang timeout, restarts within the p99
 //! bound (2.5 s), frames lost per fault within the rate x (outage + 4 s) bound per kind, private
-//! memory growth within 256 KB/min and descriptors flat (+2 at most), and a clean exit.
+//! memory growth within 256 KB/min and descriptors flat (+2 at most), every stage stopped beyond its
+//! hang timeout found hung and no hang found that such a fault does not explain, and a clean exit.
 
 use std::process::Command;
 
@@ -123,6 +124,15 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
         show()
     );
     assert_eq!(r["restarts_after_short_pauses"], 0, "{}", show());
+    // Hangs: every stage stopped beyond its timeout found hung in time (where no other fault
+    // crowds the window), and no hang that a hang fault does not explain.
+    assert!(empty("hangs_missed"), "{}", show());
+    assert!(empty("hangs_unexplained"), "{}", show());
+    assert!(
+        r["hangs_detected"].as_u64().unwrap_or(0) > 0,
+        "the hang faults were never found: {}",
+        show()
+    );
     assert!(
         r["restarts"].as_u64().unwrap_or(0) > 0,
         "no fault restarted anything: {}",

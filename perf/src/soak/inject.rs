@@ -50,7 +50,7 @@ impl Soak {
                         // Stopped beyond its hang timeout: the launcher must kill and restart it.
                         sig(pid, Signal::SIGSTOP);
                         std::thread::spawn(move || {
-                            std::thread::sleep(Duration::from_secs(12));
+                            std::thread::sleep(Duration::from_secs_f64(HANG_STOP_S));
                             let _ = kill(Pid::from_raw(pid), Signal::SIGCONT);
                         });
                     }

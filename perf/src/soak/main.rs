@@ -118,6 +118,14 @@ const BACKOFF_MS: f64 = 100.0;
 const HANG_S: f64 = 3.0;
 const CAPTURE_HANG_S: f64 = 8.0;
 
+/// How long after its hang timeout a stopped stage may take to be found hung (the launcher's
+/// heartbeat check and its log line).
+const HANG_SLACK_S: f64 = 3.0;
+
+/// How long a hang fault keeps its stage stopped (inject.rs), so the window in which a hang line
+/// is that fault's.
+const HANG_STOP_S: f64 = 12.0;
+
 /// A line of the launcher's log with the time it arrived.
 #[derive(Clone)]
 struct LogLine {

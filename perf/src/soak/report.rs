@@ -170,10 +170,55 @@ impl Soak {
                 }
             }
         }
-        let hangs_detected = log
+        let hang_lines: Vec<&LogLine> = log
             .iter()
             .filter(|l| l.text.contains(" hung (no heartbeat"))
-            .count();
+            .collect();
+        let hangs_detected = hang_lines.len();
+        // Hangs checked: a stage stopped beyond its hang timeout must be found hung (a line naming
+        // it) within its timeout + HANG_SLACK_S, judged where no other fault falls in that window
+        // (another fault may restart the stage or the launcher first); and no hang is found that a
+        // hang fault does not explain (a 5 s camera stall, a 1 s pause, a stopped launcher).
+        let window = |f: &Fault| (outage_s(f) + HANG_SLACK_S) * 1e9;
+        let (mut hangs_judged, mut hangs_missed) = (0usize, Vec::new());
+        for (k, f) in faults
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| f.kind == "hang-stage")
+        {
+            let until = f.t_ns + window(f) as u64;
+            let crowded = faults
+                .iter()
+                .enumerate()
+                .any(|(j, g)| j != k && g.t_ns >= f.t_ns && g.t_ns <= until);
+            if crowded {
+                continue;
+            }
+            hangs_judged += 1;
+            let stage = f.target.trim_start_matches("geoloc-");
+            let found = hang_lines
+                .iter()
+                .any(|l| l.t_ns >= f.t_ns && l.t_ns <= until && l.text.contains(stage));
+            if !found {
+                hangs_missed.push(format!(
+                    "{} stopped at {:.1} s: not found hung within {:.0} s",
+                    f.target,
+                    secs(f.t_ns, self.t0_ns),
+                    window(f) / 1e9
+                ));
+            }
+        }
+        let hangs_unexplained: Vec<String> = hang_lines
+            .iter()
+            .filter(|l| {
+                !faults.iter().any(|f| {
+                    f.kind == "hang-stage"
+                        && l.t_ns >= f.t_ns
+                        && l.t_ns <= f.t_ns + (window(f) + HANG_STOP_S * 1e9) as u64
+                })
+            })
+            .map(|l| format!("{:.1} s: {}", secs(l.t_ns, self.t0_ns), l.text.trim()))
+            .collect();
         let paused_restarts: usize = faults
             .iter()
             .enumerate()
@@ -300,6 +345,8 @@ impl Soak {
             || !lost_over.is_empty()
             || restart_over
             || !growth_over.is_empty()
+            || !hangs_missed.is_empty()
+            || !hangs_unexplained.is_empty()
             || !clean_exit;
         let json = serde_json::json!({
             "minutes": self.args.minutes,
@@ -354,6 +401,9 @@ impl Soak {
             "restart_over_bound": restart_over,
             "max_growth_kb_per_min": self.args.max_growth_kb_per_min,
             "growth_over_bound": growth_over,
+            "hangs_judged": hangs_judged,
+            "hangs_missed": hangs_missed,
+            "hangs_unexplained": hangs_unexplained,
         });
         let mut json = json;
         if let (Some(o), Some(b)) = (json.as_object_mut(), bounds.as_object()) {
