@@ -160,6 +160,94 @@ fn caliterra_real_photos_localize_against_a_coarse_map() {
     );
 }
 
+/// A copy of the Caliterra query set whose photos carry a DJI-style XMP packet (an APP1 segment
+/// after the start of image, `drone-dji:GimbalPitchDegree` / `GimbalRollDegree` attributes as DJI
+/// writes them) with the truth's tilt and roll, the pitch moved by `pitch_off_deg`.
+fn caliterra_with_xmp(cal: &Path, dir: &Path, pitch_off_deg: f64) -> std::path::PathBuf {
+    let q = dir.join("queries");
+    std::fs::create_dir_all(q.join("images")).expect("dir");
+    for f in ["camera.toml", "truth.csv"] {
+        std::fs::copy(cal.join("queries").join(f), q.join(f)).expect("copy");
+    }
+    let truth = std::fs::read_to_string(cal.join("queries/truth.csv")).expect("truth");
+    for l in truth.lines().skip(1) {
+        let f: Vec<&str> = l.split(',').collect();
+        let (tilt, roll): (f64, f64) = (f[5].parse().expect("tilt"), f[6].parse().expect("roll"));
+        let xmp = format!(
+            "http://ns.adobe.com/xap/1.0/\0<?xpacket begin=\"\u{feff}\" id=\"W5M0MpCehiHzreSzNTczkc9d\"?>\
+             <x:xmpmeta xmlns:x=\"adobe:ns:meta/\"><rdf:RDF xmlns:rdf=\"http://www.w3.org/1999/02/22-rdf-syntax-ns#\">\
+             <rdf:Description rdf:about=\"DJI Meta Data\" xmlns:drone-dji=\"http://www.dji.com/drone-dji/1.0/\" \
+             drone-dji:AbsoluteAltitude=\"+377.53\" drone-dji:GimbalRollDegree=\"{roll:+.2}\" \
+             drone-dji:GimbalYawDegree=\"+3.80\" drone-dji:GimbalPitchDegree=\"{:+.2}\" \
+             drone-dji:FlightRollDegree=\"+1.10\" drone-dji:FlightPitchDegree=\"-2.30\"/>\
+             </rdf:RDF></x:xmpmeta><?xpacket end=\"w\"?>",
+            -(tilt + pitch_off_deg)
+        );
+        let jpeg = std::fs::read(cal.join("queries/images").join(f[0])).expect("photo");
+        assert_eq!(jpeg[..2], [0xFF, 0xD8], "{} is a JPEG", f[0]);
+        let mut out = jpeg[..2].to_vec();
+        out.extend_from_slice(&[0xFF, 0xE1]);
+        out.extend_from_slice(&((xmp.len() + 2) as u16).to_be_bytes());
+        out.extend_from_slice(xmp.as_bytes());
+        out.extend_from_slice(&jpeg[2..]);
+        std::fs::write(q.join("images").join(f[0]), out).expect("write");
+    }
+    q
+}
+
+/// The camera's attitude from the photos' own metadata (`--attitude-from-photo`): read from a
+/// DJI-style XMP packet, used as the prior (the real photos localize with it; a pitch 30 deg wrong
+/// gets the fixes refused as disagreeing with it).
+#[test]
+fn the_attitude_a_photo_carries_in_its_xmp_is_the_prior() {
+    let shared = shared().expect("../shared (with data/caliterra) must lie beside the repository");
+    let cal = shared.join("data/caliterra");
+    let tmp = tempfile::tempdir().expect("tmp");
+    let db = cached_db(&repo_root().join("perf/areas/caliterra-hard.toml"));
+    let models = shared.join("models");
+    let run = |name: &str, pitch_off: f64| {
+        let q = caliterra_with_xmp(&cal, &tmp.path().join(name), pitch_off);
+        let out = tmp.path().join(name).join("out");
+        let said = run_ok(&[
+            "localize",
+            "--db",
+            s(&db),
+            "--queries",
+            s(&q),
+            "--out",
+            s(&out),
+            "--top-n",
+            "3",
+            "--models-dir",
+            s(&models),
+            "--attitude-from-photo",
+        ]);
+        assert!(
+            said.contains(
+                "attitude from the photos' metadata: 15 of 15 photos carry one (sigma 3 deg)"
+            ),
+            "{said}"
+        );
+        (
+            judge_run(&db, &out, &q),
+            std::fs::read_to_string(out.join("poses.csv")).expect("poses"),
+        )
+    };
+    let (right, _) = run("right", 0.0);
+    assert_eq!(right.false_accepts, 0, "{right:?}");
+    assert!(right.correct >= 14, "with their own attitude: {right:?}");
+    let (wrong, poses) = run("wrong", 30.0);
+    assert_eq!(wrong.false_accepts, 0, "{wrong:?}");
+    let refused = poses
+        .lines()
+        .filter(|l| l.contains(",attitude_mismatch,"))
+        .count();
+    assert!(
+        refused >= 12 && wrong.accepted <= 3,
+        "a pitch 30 deg wrong must be refused: {refused} attitude mismatches, {wrong:?}"
+    );
+}
+
 /// Negative coordinates are values, not flags, and a truth.csv naming images without their
 /// extension still matches them (or says clearly that nothing matched).
 #[test]

@@ -206,6 +206,16 @@ enum Cmd {
         /// Ignore the query set's attitude.csv (decide from the image alone).
         #[arg(long)]
         no_attitude: bool,
+        /// Take each photo's attitude prior from its own metadata instead of attitude.csv: the
+        /// gimbal's pitch and roll that DJI drones write into the JPEG's XMP packet
+        /// (drone-dji:GimbalPitchDegree / GimbalRollDegree; tilt = -pitch). Photos without them get
+        /// no prior.
+        #[arg(long, conflicts_with_all = ["attitude", "no_attitude"])]
+        attitude_from_photo: bool,
+        /// The 1-sigma (deg) claimed for an attitude read from a photo (--attitude-from-photo): a
+        /// gimbal's angle against the horizon and the drone's attitude estimate under it.
+        #[arg(long, default_value_t = geoloc_core::xmp::PHOTO_ATTITUDE_SIGMA_DEG, value_parser = parse_sigma_deg, requires = "attitude_from_photo")]
+        photo_attitude_sigma_deg: f64,
         /// The localizer's settings: the same names, defaults and checks as a pipeline config's
         /// `[localize]` table.
         #[command(flatten)]
@@ -651,6 +661,8 @@ fn run(cli: Cli) -> Result<()> {
             no_tracking,
             attitude,
             no_attitude,
+            attitude_from_photo,
+            photo_attitude_sigma_deg,
             loc,
         } => {
             let top_n = if top_n.is_empty() {
@@ -662,10 +674,11 @@ fn run(cli: Cli) -> Result<()> {
                 top_n: top_n[0],
                 ..loc
             };
-            let att = match (attitude, no_attitude) {
-                (Some(p), _) => AttitudeChoice::File(p),
-                (None, true) => AttitudeChoice::None,
-                (None, false) => AttitudeChoice::QuerySet,
+            let att = match (attitude, no_attitude, attitude_from_photo) {
+                (_, _, true) => AttitudeChoice::Photo(photo_attitude_sigma_deg),
+                (Some(p), _, _) => AttitudeChoice::File(p),
+                (None, true, _) => AttitudeChoice::None,
+                (None, false, _) => AttitudeChoice::QuerySet,
             };
             localize(&db, &queries, &out, &top_n, !no_tracking, cfg, att).map(|_| ())
         }
@@ -725,6 +738,13 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 /// A non-negative, finite number (metres or degrees).
+fn parse_sigma_deg(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 45.0 => Ok(v),
+        _ => Err(format!("'{s}' is not an angle in (0, 45] degrees")),
+    }
+}
+
 fn parse_metres(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),

@@ -26,3 +26,4 @@ pub mod queryset;
 pub mod report;
 pub mod stats;
 pub mod vlad;
+pub mod xmp;

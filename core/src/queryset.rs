@@ -167,6 +167,20 @@ impl QuerySet {
         };
         Ok(self)
     }
+
+    /// Replaces the attitude priors with those each photo carries in its own metadata (the DJI
+    /// gimbal angles of its XMP packet, [`crate::xmp`]) at `sigma_deg`; photos without are left
+    /// without a prior.
+    pub fn with_photo_attitude(mut self, sigma_deg: f64) -> Result<Self, Error> {
+        let mut attitude = BTreeMap::new();
+        for p in &self.images {
+            if let (Some(a), Some(n)) = (crate::xmp::photo_attitude(p, sigma_deg)?, p.file_name()) {
+                attitude.insert(n.to_string_lossy().to_string(), a);
+            }
+        }
+        self.attitude = attitude;
+        Ok(self)
+    }
 }
 
 /// Reads `attitude.csv`.

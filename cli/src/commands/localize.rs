@@ -7,6 +7,8 @@ pub(crate) enum AttitudeChoice {
     QuerySet,
     File(PathBuf),
     None,
+    /// From each photo's XMP gimbal angles, with this sigma (deg).
+    Photo(f64),
 }
 
 pub(crate) fn localize(
@@ -26,6 +28,15 @@ pub(crate) fn localize(
         AttitudeChoice::QuerySet => qs,
         AttitudeChoice::File(p) => qs.with_attitude(Some(&p))?,
         AttitudeChoice::None => qs.with_attitude(None)?,
+        AttitudeChoice::Photo(sigma) => {
+            let qs = qs.with_photo_attitude(sigma)?;
+            println!(
+                "attitude from the photos' metadata: {} of {} photos carry one (sigma {sigma} deg)",
+                qs.attitude.len(),
+                qs.images.len()
+            );
+            qs
+        }
     };
     if qs.images.is_empty() {
         bail!(
