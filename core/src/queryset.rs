@@ -170,16 +170,22 @@ impl QuerySet {
 
     /// Replaces the attitude priors with those each photo carries in its own metadata (the DJI
     /// gimbal angles of its XMP packet, [`crate::xmp`]) at `sigma_deg`; photos without are left
-    /// without a prior.
-    pub fn with_photo_attitude(mut self, sigma_deg: f64) -> Result<Self, Error> {
+    /// without a prior, as is a photo whose packet cannot be read (a warning names it: one bad
+    /// file does not stop a flight, as a bad image does not).
+    pub fn with_photo_attitude(mut self, sigma_deg: f64) -> Self {
         let mut attitude = BTreeMap::new();
         for p in &self.images {
-            if let (Some(a), Some(n)) = (crate::xmp::photo_attitude(p, sigma_deg)?, p.file_name()) {
-                attitude.insert(n.to_string_lossy().to_string(), a);
+            let Some(n) = p.file_name() else { continue };
+            match crate::xmp::photo_attitude(p, sigma_deg) {
+                Ok(Some(a)) => {
+                    attitude.insert(n.to_string_lossy().to_string(), a);
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!("no attitude prior for {}: {e}", p.display()),
             }
         }
         self.attitude = attitude;
-        Ok(self)
+        self
     }
 }
 

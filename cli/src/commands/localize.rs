@@ -29,7 +29,7 @@ pub(crate) fn localize(
         AttitudeChoice::File(p) => qs.with_attitude(Some(&p))?,
         AttitudeChoice::None => qs.with_attitude(None)?,
         AttitudeChoice::Photo(sigma) => {
-            let qs = qs.with_photo_attitude(sigma)?;
+            let qs = qs.with_photo_attitude(sigma);
             println!(
                 "attitude from the photos' metadata: {} of {} photos carry one (sigma {sigma} deg)",
                 qs.attitude.len(),
