@@ -174,6 +174,8 @@ fn localize_flags_and_the_pipeline_localize_table_are_one_list() {
         "gpu",
         "attitude",
         "no-attitude",
+        "attitude-from-photo",
+        "photo-attitude-sigma-deg",
         "help",
         "no-cascade",
         "no-resolution-match",
