@@ -1,7 +1,7 @@
 //! Fuzz targets on the stable toolchain (proptest): every parser of outside input gets seeded,
 //! mutated inputs and must answer with a value or a clear error, never a panic, a hang or a value
-//! that is silently wrong. Targets: the area, pipeline and camera configs, truth.csv and image
-//! decoding (from the checked-in corpus, `tests/corpus/`), the database reader (truncated, edited
+//! that is silently wrong. Targets: the area, pipeline and camera configs, truth.csv, image
+//! decoding and the photos' XMP gimbal angles (from the checked-in corpus, `tests/corpus/`), the database reader (truncated, edited
 //! and extended files of a real database), and every message a stage receives (headers and payloads
 //! from a hostile or buggy publisher: wrong lengths, counts past the payload, NaN/inf, view ids
 //! outside the database). `GEOLOC_FUZZ_CASES` sets the cases per target (CI: the defaults below);
@@ -235,6 +235,33 @@ fn fuzz_image_decoding() {
         Ok(())
     })
     .unwrap_or_else(|e| panic!("image: {e}"));
+}
+
+/// The photo metadata reader (`--attitude-from-photo`): mutated DJI-style XMP packets in JPEG
+/// headers give an angle pair of finite numbers, no angle, or an error, never a panic; the seeds
+/// themselves read back as written.
+#[test]
+fn fuzz_photo_xmp() {
+    let files = corpus("xmp");
+    for (name, bytes) in &files {
+        let got = geoloc_core::xmp::gimbal_angles(bytes).expect("a seed reads");
+        let want = match name.as_str() {
+            "dji-attributes.jpg" => (-89.9, 0.0),
+            "dji-elements.jpg" => (-45.0, -1.5),
+            other => panic!("seed {other} without its expected angles"),
+        };
+        assert_eq!(got, Some(want), "{name}");
+    }
+    let n = files.len();
+    let mut r = runner(600, 19);
+    r.run(&(0..n, edits()), |(k, e)| {
+        let input = mutate(&files[k].1, &e);
+        if let Ok(Some((pitch, roll))) = geoloc_core::xmp::gimbal_angles(&input) {
+            assert!(pitch.is_finite() && roll.is_finite(), "{pitch} {roll}");
+        }
+        Ok(())
+    })
+    .unwrap_or_else(|e| panic!("xmp: {e}"));
 }
 
 /// A small real SIFT database, built once for the database and message targets.
