@@ -1,11 +1,12 @@
 //! Fuzz targets on the stable toolchain (proptest): every parser of outside input gets seeded,
 //! mutated inputs and must answer with a value or a clear error, never a panic, a hang or a value
 //! that is silently wrong. Targets: the area, pipeline and camera configs, truth.csv, image
-//! decoding and the photos' XMP gimbal angles (from the checked-in corpus, `tests/corpus/`), the database reader (truncated, edited
-//! and extended files of a real database), and every message a stage receives (headers and payloads
-//! from a hostile or buggy publisher: wrong lengths, counts past the payload, NaN/inf, view ids
-//! outside the database). `GEOLOC_FUZZ_CASES` sets the cases per target (CI: the defaults below);
-//! the seed is fixed, so a failure reproduces. Bugs found are the named regression tests at the end.
+//! decoding and the photos' XMP gimbal angles (from the checked-in corpus, `tests/corpus/`), the
+//! database reader (truncated, edited and extended files of a real database), and every message a
+//! stage receives (headers and payloads from a hostile or buggy publisher: wrong lengths, counts
+//! past the payload, NaN/inf, view ids outside the database). `GEOLOC_FUZZ_CASES` sets the cases
+//! per target (CI: the defaults below); the seed is fixed, so a failure reproduces. Bugs found are
+//! the named regression tests at the end.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
