@@ -293,6 +293,16 @@ impl Soak {
                 )
             })
             .collect();
+        // Frames the camera made at its rate from the first frame with a pose to the end, against
+        // the frames seen in any launch (sequence numbers within a launch, gaps included): what
+        // never arrived across restarts and relaunches shows here, not in the per-launch gaps.
+        // Reported, not judged (each fault silences the camera for its own outage by design).
+        let first_capture_ns = poses.values().map(|m| m.header.capture_ns).min();
+        let frames_at_rate = first_capture_ns
+            .map(|c| (secs(end_ns, c) * self.args.rate_hz).floor().max(0.0) as usize)
+            .unwrap_or(0);
+        let frames_never_seen = frames_at_rate.saturating_sub(captured);
+        let accepted_share_of_frames_at_rate = ok as f64 / frames_at_rate.max(1) as f64;
         let last_fault_ns = faults.last().map(|f| f.t_ns).unwrap_or(self.t0_ns);
         let poses_after_last_fault = poses
             .values()
@@ -401,6 +411,9 @@ impl Soak {
             "restart_over_bound": restart_over,
             "max_growth_kb_per_min": self.args.max_growth_kb_per_min,
             "growth_over_bound": growth_over,
+            "frames_at_rate": frames_at_rate,
+            "frames_never_seen": frames_never_seen,
+            "accepted_share_of_frames_at_rate": accepted_share_of_frames_at_rate,
             "hangs_judged": hangs_judged,
             "hangs_missed": hangs_missed,
             "hangs_unexplained": hangs_unexplained,
