@@ -371,25 +371,14 @@ fn normal_equations(
         let iz = 1.0 / x.z;
         let (u, v) = (cam.fx * x.x * iz + cam.cx, cam.fy * x.y * iz + cam.cy);
         let (ru, rv) = (u - pts2[i][0], v - pts2[i][1]);
-        // d(u, v)/dX, then dX/dw = -[y]x (left perturbation) and dX/dt = I.
-        let du = Vector3::new(cam.fx * iz, 0.0, -cam.fx * x.x * iz * iz);
-        let dv = Vector3::new(0.0, cam.fy * iz, -cam.fy * x.y * iz * iz);
-        let ju = Vector6::new(
-            y.y * du.z - y.z * du.y,
-            y.z * du.x - y.x * du.z,
-            y.x * du.y - y.y * du.x,
-            du.x,
-            du.y,
-            du.z,
-        );
-        let jv = Vector6::new(
-            y.y * dv.z - y.z * dv.y,
-            y.z * dv.x - y.x * dv.z,
-            y.x * dv.y - y.y * dv.x,
-            dv.x,
-            dv.y,
-            dv.z,
-        );
+        // d(u, v)/dX, then dX/dw = -[y]x (left perturbation) and dX/dt = I: a residual's row is
+        // (y x d, d) for its d = d(residual)/dX.
+        let row = |d: Vector3<f64>| {
+            let w = y.cross(&d);
+            Vector6::new(w.x, w.y, w.z, d.x, d.y, d.z)
+        };
+        let ju = row(Vector3::new(cam.fx * iz, 0.0, -cam.fx * x.x * iz * iz));
+        let jv = row(Vector3::new(0.0, cam.fy * iz, -cam.fy * x.y * iz * iz));
         n.jtj += ju * ju.transpose() + jv * jv.transpose();
         n.jtr += ju * ru + jv * rv;
         n.cost += ru * ru + rv * rv;
