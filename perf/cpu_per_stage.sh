@@ -4,7 +4,8 @@
 #! mode, one replica per stage; `perf record -a` over 5 s of steady state (from 4 s after the start:
 #! give a query set long enough, e.g. a flight's images repeated) and each stage process's CPU per
 #! frame (its samples over the frames the pipeline made in that window).
-#! Usage: perf/cpu_per_stage.sh OLD_GEOLOC NEW_GEOLOC DB QUERYSET MODELS_DIR [ROUNDS]   (needs perf, root)
+#! Usage: perf/cpu_per_stage.sh OLD_GEOLOC NEW_GEOLOC DB QUERYSET MODELS_DIR [ROUNDS]   (needs root and
+#! perf: Debian's linux-perf package, not installed by scripts/setup.sh; not part of the tests)
 set -euo pipefail
 old=$(realpath "$1"); new=$(realpath "$2"); db=$(realpath "$3"); qs=$(realpath "$4"); models=$(realpath "$5")
 rounds=${6:-3}

@@ -86,17 +86,32 @@ fn angle_name(local: &[u8]) -> Option<&'static str> {
 /// The attitude prior of a photo file from its XMP gimbal angles, with `sigma_deg`; `None` when
 /// the photo carries none.
 pub fn photo_attitude(path: &Path, sigma_deg: f64) -> Result<Option<AttitudePrior>, Error> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let angles = gimbal_angles(&bytes).map_err(|e| match e {
+    use std::io::Read;
+    // The packet sits in the header segments: read the first MiB, the whole file only when the
+    // header runs past it (the image itself is read again by the localizer).
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut head = Vec::new();
+    file.take(HEAD_BYTES)
+        .read_to_end(&mut head)
+        .map_err(|e| Error::io(path, e))?;
+    let named = |e: Error| match e {
         Error::Image(m) => Error::Image(format!("{}: {m}", path.display())),
         e => e,
-    })?;
+    };
+    let mut angles = gimbal_angles(&head).map_err(named)?;
+    if angles.is_none() && head.len() as u64 == HEAD_BYTES {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        angles = gimbal_angles(&bytes).map_err(named)?;
+    }
     Ok(angles.map(|(pitch, roll)| AttitudePrior {
         tilt_deg: -pitch,
         roll_deg: roll,
         sigma_deg,
     }))
 }
+
+/// How much of a photo is read first for its XMP packet.
+const HEAD_BYTES: u64 = 1 << 20;
 
 /// The XMP packet of a JPEG: the first APP1 segment headed by the XMP namespace, as text.
 fn xmp_packet(jpeg: &[u8]) -> Option<&str> {
