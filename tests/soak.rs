@@ -1,13 +1,17 @@
 //! The short soak (the long one is `perf/soak.sh`): the `soak` binary replays a flight in a loop
-//! through `geoloc launch` in realtime mode for 3 minutes while it injects 20 seeded faults, each of
+//! through `geoloc launch` in realtime mode for 4 minutes while it injects 20 seeded faults, each of
 //! its 10 kinds twice (SIGKILL and SIGSTOP of stages and of the launcher, a stalled camera, an
 //! exiting stage, a full output disk, the database moved away and replaced). It must end with every
 //! fault injected, every pose belonging to its frame, no false accept, no orphaned process, no
 //! shared memory left, accepted fixes after the last fault and at least 90 % of the frames with a
-//! pose accepted, no restart for a stop shorter than the hang timeout, restarts within the p99
-//! bound (2.5 s), frames lost per fault within the rate x (outage + 4 s) bound per kind, private
-//! memory growth within 256 KB/min and descriptors flat (+2 at most), every stage stopped beyond its
-//! hang timeout found hung and no hang found that such a fault does not explain, and a clean exit.
+//! pose accepted, no restart for a stop shorter than the hang timeout, every fault-free stage
+//! restart seen from outside within 2.5 s, frames lost (against the frames the camera made, across
+//! restarts and relaunches) per fault within the rate x (outage + 4 s) bound per kind, each stage's
+//! private memory growth within 256 KB/min where judged (joined over its restarts; at least one
+//! stage judged) and descriptors flat (+2 at most), every stage stopped beyond its hang timeout
+//! found hung and no hang found that such a fault does not explain, and a clean exit. The soak's
+//! test-only switches (`GEOLOC_TEST_LEAK_KB_PER_MIN=1024`, `GEOLOC_TEST_SLOW_START_S=3`,
+//! `GEOLOC_TEST_SKIP_ON_RESUME=20`) each make it fail (tests/README.md).
 
 use std::process::Command;
 
@@ -23,7 +27,7 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
         bin.display()
     );
     let o = Command::new(&bin)
-        .args(["--minutes", "3", "--faults", "20", "--seed", "5", "--work"])
+        .args(["--minutes", "4", "--faults", "20", "--seed", "5", "--work"])
         .arg(tmp.path())
         .output()
         .expect("run soak");
@@ -47,9 +51,13 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
         "faults_not_injected",
         "kinds_not_injected",
         "frames_lost_over_bound",
-        "restart_ms_after_first_delay_p99",
+        "frames_made",
+        "frames_lost",
+        "restart_seen_ms_judged",
         "restart_over_bound",
         "growth_over_bound",
+        "stage_minutes_judged",
+        "stages_not_judged",
         "clean_exit",
         "failure",
     ]
@@ -102,11 +110,27 @@ fn soak_with_faults_keeps_every_pose_with_its_frame() {
     assert!(empty("frames_lost_over_bound"), "{}", show());
     assert_eq!(r["restart_over_bound"], false, "{}", show());
     assert!(
-        r["restart_ms_after_first_delay_p99"].as_f64().is_some(),
-        "no restart at the first back-off delay was timed: {}",
+        r["restart_seen_ms_judged"].as_f64().is_some(),
+        "no restart was timed from outside: {}",
         show()
     );
     assert!(empty("growth_over_bound"), "{}", show());
+    // The memory bound judged something: stage-minutes of samples after warm-up.
+    assert!(
+        r["stage_minutes_judged"].as_f64().unwrap_or(0.0) > 0.0,
+        "no stage's memory was judged: {}",
+        show()
+    );
+    // Frames lost are counted against the frames the camera made, across relaunches.
+    let (made, with_pose) = (
+        r["frames_made"].as_u64().unwrap_or(0),
+        r["frames_with_pose"].as_u64().unwrap_or(0),
+    );
+    assert!(
+        made >= with_pose && made > 0 && r["frames_lost"].as_u64() == Some(made - with_pose),
+        "{}",
+        show()
+    );
     assert_eq!(r["wrong_image_index"], 0, "{}", show());
     assert_eq!(r["pose_of_another_frame"], 0, "{}", show());
     assert_eq!(r["false_accepts"], 0, "{}", show());

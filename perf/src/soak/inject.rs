@@ -27,6 +27,7 @@ impl Soak {
             t_ns,
             note: String::new(),
             injected: false,
+            outage_measured_s: None,
         };
         let sig = |pid: i32, s: Signal| {
             let _ = kill(Pid::from_raw(pid), s);
@@ -183,6 +184,7 @@ impl Soak {
                     .push(format!("killed at {:.1} s", f.t_s));
                 *epoch += 1;
                 *launch = self.start_launch(*epoch)?;
+                f.outage_measured_s = Some(secs(now_ns(), t_ns));
             }
             other => bail!("unknown fault {other}"),
         }

@@ -12,6 +12,7 @@
 //! that stopped), so a test can run a short soak.
 
 mod inject;
+mod measure;
 mod report;
 mod setup;
 
@@ -65,21 +66,44 @@ struct Args {
     /// XFeat local features matched by LighterGlue (the learned-model stages) instead of SIFT.
     #[arg(long)]
     models: Option<PathBuf>,
-    /// Bound on the 99th percentile of the restart time (stage seen dead or hung -> its
-    /// replacement's first heartbeat) of kill and hang faults at the first back-off delay.
+    /// Bound on the restart time as the soak sees it: from the death it caused (a killed stage;
+    /// a stage killed while the database is away, less the 1.5 s it is away) to the arrival of
+    /// the first pose of a frame captured after it, less one frame period and the pipeline's
+    /// median latency (capture to pose). Its 99th percentile where there are 100 samples or
+    /// more, else the largest (the launcher's own "ready again" times are reported beside it).
     #[arg(long, default_value_t = 2500.0)]
-    max_restart_p99_ms: f64,
+    max_restart_ms: f64,
     /// Bound on the frames lost per fault, on average per kind, beyond what the fault itself
     /// silences (its outage: the hang timeout, the stop, the stall): rate x (outage + this).
     #[arg(long, default_value_t = 4.0)]
     lost_margin_s: f64,
-    /// Bound on the growth of a process's private memory (RssAnon) after a 60 s warm-up, per
-    /// minute (median of the last third of its samples against the first third; processes that
-    /// lived 2 minutes or more). The sink keeps every pose for its report by design (424 bytes
-    /// each: 51 KB/min at 2 Hz).
+    /// Bound on the growth of a stage's private memory (RssAnon) per minute, joined over its
+    /// processes (each restart is one): after each one's warm-up (--warmup-s), the median of the
+    /// last third of its samples against the first third, pooled over the processes (see
+    /// measure.rs). The sink keeps every pose for its report by design (424 bytes each: 51 KB/min
+    /// at 2 Hz).
     #[arg(long, default_value_t = 256.0)]
     max_growth_kb_per_min: f64,
+    /// Seconds after each process's start that its memory is not judged (models, arenas and
+    /// caches fill then).
+    #[arg(long, default_value_t = 30.0)]
+    warmup_s: f64,
+    /// A stage's memory is judged when this many minutes of its processes' samples after warm-up
+    /// were taken (joined over its restarts); fewer are reported as not judged.
+    #[arg(long, default_value_t = 0.5)]
+    min_judged_minutes: f64,
+    /// Run the pipeline with glibc's own malloc thresholds. Without this the soak fixes them
+    /// (`GLIBC_TUNABLES`, see [`FIXED_MALLOC`]) so that freed memory goes back to the kernel at
+    /// once and a process's private memory is what it holds: glibc's adaptive threshold keeps
+    /// megabytes that it returns in steps, which a short window reads as growth. A leak shows
+    /// either way.
+    #[arg(long)]
+    native_malloc: bool,
 }
+
+/// glibc's malloc with the mmap and trim thresholds fixed at 128 KiB (their adaptive raising
+/// off): large blocks are mapped and unmapped, and the heap's top is returned past 128 KiB.
+const FIXED_MALLOC: &str = "glibc.malloc.mmap_threshold=131072:glibc.malloc.trim_threshold=131072";
 
 /// Fault kinds. The schedule is stratified: every run of `KINDS.len()` faults holds each kind
 /// once, in a seeded order, so a run of at least that many faults has every kind.
@@ -107,6 +131,7 @@ fn outage_s(f: &Fault) -> f64 {
         "stall-camera" => 5.0,
         "error-exit" => 1.5,
         "stop-launcher" => 4.0,
+        "kill-launcher" => f.outage_measured_s.unwrap_or(0.0),
         _ => 0.0,
     }
 }
@@ -137,6 +162,8 @@ struct LogLine {
 #[derive(Clone, Copy)]
 struct Got {
     epoch: u32,
+    /// When the soak received it (ns, the capture's clock).
+    recv_ns: u64,
     msg: PoseMsg,
 }
 
@@ -151,6 +178,9 @@ struct Fault {
     /// False when the fault could not be injected (nothing to hit, no tmpfs): reported, not
     /// counted.
     injected: bool,
+    /// A killed launcher's outage as the soak saw it: from the kill to the new launcher's stages
+    /// all ready (the stages following it down, the relaunch, every stage's start).
+    outage_measured_s: Option<f64>,
 }
 
 /// One /proc sample of a pipeline process: resident memory split as the kernel counts it
@@ -169,20 +199,6 @@ struct Sample {
 struct Proc {
     name: String,
     samples: Vec<Sample>,
-}
-
-/// Growth of one process from 60 s after its start to its end (KB, descriptors).
-#[derive(Clone, Copy, serde::Serialize)]
-struct Growth {
-    rss_kb: i64,
-    anon_kb: i64,
-    /// Median of the last third minus median of the first third of the window.
-    anon_kb_late: i64,
-    anon_kb_per_min: f64,
-    file_kb: i64,
-    shmem_kb: i64,
-    fds: i64,
-    lived_s: f64,
 }
 
 struct Launch {
@@ -294,9 +310,12 @@ impl Soak {
     fn start_launch(&mut self, epoch: u32) -> Result<Launch> {
         geoloc_services::ipc::close_on_exec_all();
         let from = self.log.lock().map(|l| l.len()).unwrap_or(0);
-        let mut child = Command::new(self.bin.join("geoloc"))
-            .args(["launch", "--config"])
-            .arg(&self.cfg)
+        let mut cmd = Command::new(self.bin.join("geoloc"));
+        cmd.args(["launch", "--config"]).arg(&self.cfg);
+        if !self.args.native_malloc && std::env::var_os("GLIBC_TUNABLES").is_none() {
+            cmd.env("GLIBC_TUNABLES", FIXED_MALLOC);
+        }
+        let mut child = cmd
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
@@ -380,7 +399,11 @@ impl Soak {
             while !s2.load(Ordering::Relaxed) {
                 while let Ok(Some(p)) = sub.receive() {
                     if let Ok(mut g) = got.lock() {
-                        g.push(Got { epoch, msg: *p });
+                        g.push(Got {
+                            epoch,
+                            recv_ns: now_ns(),
+                            msg: *p,
+                        });
                     }
                 }
                 let _ = node.wait(Duration::from_millis(20));
@@ -443,7 +466,7 @@ impl Soak {
                             });
                     }
                 }
-                std::thread::sleep(Duration::from_secs(2));
+                std::thread::sleep(Duration::from_secs(1));
             }
         })
     }

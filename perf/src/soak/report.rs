@@ -8,7 +8,11 @@ use anyhow::Result;
 use geoloc_core::geodesy::{EnuFrame, Geodetic};
 use geoloc_ipc_types::PoseMsg;
 
+use super::measure::{first_through, missing_frames, stage_growth, MemSample, Seen, StageGrowth};
 use super::*;
+
+/// The shortest window of a process's samples after its warm-up that is judged (s).
+const MIN_WINDOW_S: f64 = 10.0;
 
 /// The `p`-th percentile (`p` in 0..=100).
 pub(super) fn percentile(v: &[f64], p: f64) -> Option<f64> {
@@ -54,13 +58,26 @@ impl Soak {
             })
             .collect();
         let got = self.got.lock().map(|g| g.clone()).unwrap_or_default();
-        // One pose per (launch, sequence).
+        // One pose per (launch, sequence), with when it arrived.
+        let mut arrived: BTreeMap<(u32, u64), u64> = BTreeMap::new();
         let mut poses: BTreeMap<(u32, u64), PoseMsg> = BTreeMap::new();
         for g in &got {
             poses
                 .entry((g.epoch, g.msg.header.sequence))
                 .or_insert(g.msg);
+            arrived
+                .entry((g.epoch, g.msg.header.sequence))
+                .or_insert(g.recv_ns);
         }
+        let seen: Vec<Seen> = poses
+            .iter()
+            .map(|(&(epoch, seq), m)| Seen {
+                epoch,
+                seq,
+                capture_ns: m.header.capture_ns,
+                recv_ns: arrived.get(&(epoch, seq)).copied().unwrap_or(0),
+            })
+            .collect();
         let dist = |a: [f64; 3], b: [f64; 3]| {
             ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
         };
@@ -102,32 +119,19 @@ impl Soak {
                 }
             }
         }
-        // Frames lost: sequence numbers without a pose, within each launch, attributed to the fault
-        // before their (interpolated) capture time.
+        // Frames lost: frames the camera made (its clock, and the sequence numbers within a
+        // launch) without a pose, from the first pose to the last, across restarts and relaunches
+        // (measure.rs), attributed to the fault before their (interpolated) capture time.
+        let missing = missing_frames(&seen, self.args.rate_hz);
         let mut lost_by_fault = vec![0usize; faults.len()];
         let mut lost_before_faults = 0usize;
-        let mut captured = 0usize;
-        let mut by_epoch: BTreeMap<u32, Vec<(u64, u64)>> = BTreeMap::new();
-        for ((e, s), m) in &poses {
-            by_epoch
-                .entry(*e)
-                .or_default()
-                .push((*s, m.header.capture_ns));
-        }
-        for seqs in by_epoch.values() {
-            for w in seqs.windows(2) {
-                let ((s0, c0), (s1, c1)) = (w[0], w[1]);
-                captured += 1;
-                for s in s0 + 1..s1 {
-                    let c = c0 + (c1.saturating_sub(c0)) * (s - s0) / (s1 - s0);
-                    match faults.iter().rposition(|f| f.t_ns <= c) {
-                        Some(k) => lost_by_fault[k] += 1,
-                        None => lost_before_faults += 1,
-                    }
-                }
+        for &c in &missing {
+            match faults.iter().rposition(|f| f.t_ns <= c) {
+                Some(k) => lost_by_fault[k] += 1,
+                None => lost_before_faults += 1,
             }
-            captured += 1;
         }
+        let frames_made = seen.len() + missing.len();
         // Restart times from the launcher's log, labelled with the fault before them.
         let log = self.log.lock().map(|l| l.clone()).unwrap_or_default();
         let mut restarts: BTreeMap<String, Vec<f64>> = BTreeMap::new();
@@ -230,79 +234,108 @@ impl Soak {
                     .count()
             })
             .sum();
-        // Growth per process that lived at least 2 minutes, after a 60 s warm-up: from the median
-        // of the window's first third to the median of its last third (medians: the allocator
-        // keeps and returns memory in steps of arenas, single samples move both ways), per minute.
-        // Judged on private memory (RssAnon): mapped database pages (RssFile) and iceoryx2
-        // segments (RssShmem) are bounded by the files' sizes and reported apart. Per process
-        // name, the longest-lived instance (the best estimate); descriptors the most of any.
+        // Growth per stage, joined over its processes (each restart is one), after a warm-up
+        // after each start (measure.rs). Judged on private memory (RssAnon): mapped database pages
+        // (RssFile) and iceoryx2 segments (RssShmem) are bounded by the files' sizes.
         let procs = self.procs.lock().map(|p| {
             p.iter()
                 .map(|(pid, pr)| (*pid, pr.name.clone(), pr.samples.clone()))
                 .collect::<Vec<_>>()
         });
-        let median = |v: &mut Vec<u64>| -> i64 {
-            v.sort_unstable();
-            v.get(v.len() / 2).copied().unwrap_or(0) as i64
-        };
-        let mut growth: BTreeMap<String, Growth> = BTreeMap::new();
-        for (_, name, s) in procs.unwrap_or_default() {
-            let (Some(first), Some(last)) = (s.first(), s.last()) else {
-                continue;
-            };
-            if last.t_ns.saturating_sub(first.t_ns) < 120_000_000_000 {
-                continue;
-            }
-            let Some(base) = s.iter().find(|x| x.t_ns >= first.t_ns + 60_000_000_000) else {
-                continue;
-            };
-            let w: Vec<&Sample> = s.iter().filter(|x| x.t_ns >= base.t_ns).collect();
-            let third = (w.len() / 3).max(1);
-            let (early, late) = (&w[..third], &w[w.len() - third..]);
-            let med = |part: &[&Sample], f: fn(&Sample) -> u64| {
-                median(&mut part.iter().map(|x| f(x)).collect())
-            };
-            let centre = |part: &[&Sample]| part[part.len() / 2].t_ns;
-            let d = |a: u64, b: u64| a as i64 - b as i64;
-            let late_kb = med(late, |x| x.anon_kb) - med(early, |x| x.anon_kb);
-            let g = Growth {
-                rss_kb: d(last.rss_kb, base.rss_kb),
-                anon_kb: d(last.anon_kb, base.anon_kb),
-                anon_kb_late: late_kb,
-                anon_kb_per_min: late_kb as f64
-                    / (secs(centre(late), centre(early)) / 60.0).max(1e-3),
-                file_kb: d(last.file_kb, base.file_kb),
-                shmem_kb: d(last.shmem_kb, base.shmem_kb),
-                fds: d(last.fds as u64, base.fds as u64),
-                lived_s: secs(last.t_ns, first.t_ns),
-            };
-            let e = growth.entry(name).or_insert(g);
-            let fds = e.fds.max(g.fds);
-            if g.lived_s > e.lived_s {
-                *e = g;
-            }
-            e.fds = fds;
+        let procs = procs.unwrap_or_default();
+        let mut by_stage: BTreeMap<String, Vec<Vec<MemSample>>> = BTreeMap::new();
+        for (_, name, s) in &procs {
+            by_stage.entry(name.clone()).or_default().push(
+                s.iter()
+                    .map(|x| MemSample {
+                        t_ns: x.t_ns,
+                        anon_kb: x.anon_kb,
+                        fds: x.fds,
+                    })
+                    .collect(),
+            );
         }
+        let growth: BTreeMap<String, StageGrowth> = by_stage
+            .iter()
+            .map(|(k, v)| (k.clone(), stage_growth(v, self.args.warmup_s, MIN_WINDOW_S)))
+            .collect();
+        let judged = |g: &StageGrowth| g.minutes_judged >= self.args.min_judged_minutes;
+        let stage_minutes_judged: f64 = growth
+            .values()
+            .filter(|g| judged(g))
+            .map(|g| g.minutes_judged)
+            .sum();
+        let stages_not_judged: Vec<String> = growth
+            .iter()
+            .filter(|(_, g)| !judged(g))
+            .map(|(k, g)| format!("{k}: {:.1} min after warm-up", g.minutes_judged))
+            .collect();
         let growth_over: Vec<String> = growth
             .iter()
-            .filter(|(_, g)| g.anon_kb_per_min > self.args.max_growth_kb_per_min || g.fds > 2)
+            .filter(|(_, g)| {
+                (judged(g) && g.kb_per_min > self.args.max_growth_kb_per_min) || g.fds > 2
+            })
             .map(|(k, g)| {
                 format!(
-                    "{k}: private memory {:+.0} KB/min after warm-up, descriptors {:+}",
-                    g.anon_kb_per_min, g.fds
+                    "{k}: private memory {:+.0} KB/min after warm-up over {:.1} min of {} processes, descriptors {:+}",
+                    g.kb_per_min, g.minutes_judged, g.processes_judged, g.fds
                 )
             })
             .collect();
-        // Frames the camera made at its rate from the first frame with a pose to the end, against
-        // the frames seen in any launch (sequence numbers within a launch, gaps included): what
-        // never arrived across restarts and relaunches shows here, not in the per-launch gaps.
-        // Reported, not judged (each fault silences the camera for its own outage by design).
-        let first_capture_ns = poses.values().map(|m| m.header.capture_ns).min();
-        let frames_at_rate = first_capture_ns
-            .map(|c| (secs(end_ns, c) * self.args.rate_hz).floor().max(0.0) as usize)
-            .unwrap_or(0);
-        let frames_never_seen = frames_at_rate.saturating_sub(captured);
-        let accepted_share_of_frames_at_rate = ok as f64 / frames_at_rate.max(1) as f64;
+        // Every sample, for a look at what the verdict rests on.
+        let mut csv = String::from("stage,pid,t_s,rss_kb,anon_kb,file_kb,shmem_kb,fds\n");
+        for (pid, name, s) in &procs {
+            for x in s {
+                csv.push_str(&format!(
+                    "{name},{pid},{:.1},{},{},{},{},{}\n",
+                    secs(x.t_ns, self.t0_ns),
+                    x.rss_kb,
+                    x.anon_kb,
+                    x.file_kb,
+                    x.shmem_kb,
+                    x.fds
+                ));
+            }
+        }
+        std::fs::write(work.join("memory.csv"), csv)?;
+        let accepted_share_of_frames_made = ok as f64 / frames_made.max(1) as f64;
+        // Restarts as the soak sees them: from a death it caused to the first pose of a frame
+        // captured after it (such a frame passed through the new process), less one frame period
+        // and the pipeline's median latency; judged where no other fault comes first.
+        let latencies: Vec<f64> = seen
+            .iter()
+            .filter(|x| x.recv_ns > 0)
+            .map(|x| x.recv_ns.saturating_sub(x.capture_ns) as f64 / 1e6)
+            .collect();
+        let latency_p50_ms = percentile(&latencies, 50.0).unwrap_or(0.0);
+        let period_ms = 1000.0 / self.args.rate_hz;
+        let mut restart_seen_ms: Vec<f64> = Vec::new();
+        let mut restart_seen: Vec<String> = Vec::new();
+        for (k, f) in faults.iter().enumerate() {
+            let designed_ms = match f.kind.as_str() {
+                "kill-stage" => 0.0,
+                "error-exit" => outage_s(f) * 1e3,
+                _ => continue,
+            };
+            let Some(r) = first_through(&seen, f.t_ns) else {
+                continue;
+            };
+            if faults.get(k + 1).is_some_and(|g| g.t_ns <= r) {
+                continue;
+            }
+            let ms = (r - f.t_ns) as f64 / 1e6 - designed_ms - period_ms - latency_p50_ms;
+            restart_seen_ms.push(ms);
+            restart_seen.push(format!(
+                "{} {} at {:.1} s: {ms:.0} ms",
+                f.kind, f.target, f.t_s
+            ));
+        }
+        // A 99th percentile needs about 100 samples to mean one; below that the largest is judged.
+        let restart_judged_ms = if restart_seen_ms.len() >= 100 {
+            percentile(&restart_seen_ms, 99.0)
+        } else {
+            percentile(&restart_seen_ms, 100.0)
+        };
         let last_fault_ns = faults.last().map(|f| f.t_ns).unwrap_or(self.t0_ns);
         let poses_after_last_fault = poses
             .values()
@@ -340,8 +373,7 @@ impl Soak {
                 )
             })
             .collect();
-        let restart_p99 = percentile(&first_delay_restarts, 99.0);
-        let restart_over = restart_p99.is_some_and(|v| v > self.args.max_restart_p99_ms);
+        let restart_over = restart_judged_ms.is_some_and(|v| v > self.args.max_restart_ms);
         let broken = wrong_index > 0
             || other_frame > 0
             || !self.orphans.is_empty()
@@ -368,7 +400,8 @@ impl Soak {
             "launches": self.launcher_exits.len(),
             "launcher_exits": self.launcher_exits,
             "frames_with_pose": poses.len(),
-            "frames_seen": captured,
+            "frames_made": frames_made,
+            "frames_lost": missing.len(),
             "frames_lost_without_fault": lost_before_faults,
             "accepted": ok,
             "accepted_share": accepted_share,
@@ -389,7 +422,7 @@ impl Soak {
             "restart_ms_by_fault": restarts.iter().map(|(k, v)| (k.clone(), serde_json::json!({"n": v.len(), "p50": percentile(v, 50.0), "p99": percentile(v, 99.0), "max": percentile(v, 100.0)}))).collect::<serde_json::Map<_, _>>(),
             "hangs_detected": hangs_detected,
             "restarts_after_short_pauses": paused_restarts,
-            "growth_per_process": growth.iter().map(|(k, g)| (k.clone(), serde_json::json!(g))).collect::<serde_json::Map<_, _>>(),
+            "growth_per_stage": growth.iter().map(|(k, g)| (k.clone(), serde_json::json!(g))).collect::<serde_json::Map<_, _>>(),
             "orphans": self.orphans,
             "processes_left": left_processes.iter().map(|(p, n)| format!("{n} ({p})")).collect::<Vec<_>>(),
             "shm_left": leftovers,
@@ -407,13 +440,18 @@ impl Soak {
             "features": if self.args.models.is_some() { "xfeat + lighterglue" } else { "sift" },
             "frames_lost_bound_per_kind": by_kind.keys().map(|k| (k.clone(), serde_json::json!(lost_bound(k)))).collect::<serde_json::Map<_, _>>(),
             "frames_lost_over_bound": lost_over,
-            "max_restart_p99_ms": self.args.max_restart_p99_ms,
+            "max_restart_ms": self.args.max_restart_ms,
+            "restart_seen_ms_p99": (restart_seen_ms.len() >= 100).then(|| percentile(&restart_seen_ms, 99.0)).flatten(),
+            "restart_seen_ms_max": percentile(&restart_seen_ms, 100.0),
+            "restart_seen_ms_judged": restart_judged_ms,
+            "restarts_seen": restart_seen,
+            "latency_ms_p50": latency_p50_ms,
             "restart_over_bound": restart_over,
             "max_growth_kb_per_min": self.args.max_growth_kb_per_min,
             "growth_over_bound": growth_over,
-            "frames_at_rate": frames_at_rate,
-            "frames_never_seen": frames_never_seen,
-            "accepted_share_of_frames_at_rate": accepted_share_of_frames_at_rate,
+            "stage_minutes_judged": stage_minutes_judged,
+            "stages_not_judged": stages_not_judged,
+            "accepted_share_of_frames_made": accepted_share_of_frames_made,
             "hangs_judged": hangs_judged,
             "hangs_missed": hangs_missed,
             "hangs_unexplained": hangs_unexplained,
@@ -452,18 +490,16 @@ impl Soak {
                     .join("; ")
             ));
         }
-        md.push_str("\n| process (longest-lived) | RSS | private (RssAnon) | private, last third vs first (medians) | per min | mapped files | shared memory | descriptors | lived |\n|---|---|---|---|---|---|---|---|---|\n");
+        md.push_str("\n| stage | private memory per min (pooled) | minutes judged | processes judged / seen | descriptors |\n|---|---|---|---|---|\n");
         for (k, g) in &growth {
             md.push_str(&format!(
-                "| {k} | {:+} KB | {:+} KB | {:+} KB | {:+.1} KB | {:+} KB | {:+} KB | {:+} | {:.0} s |\n",
-                g.rss_kb,
-                g.anon_kb,
-                g.anon_kb_late,
-                g.anon_kb_per_min,
-                g.file_kb,
-                g.shmem_kb,
-                g.fds,
-                g.lived_s
+                "| {k} | {:+.1} KB | {:.1}{} | {} / {} | {:+} |\n",
+                g.kb_per_min,
+                g.minutes_judged,
+                if judged(g) { "" } else { " (not judged)" },
+                g.processes_judged,
+                g.processes,
+                g.fds
             ));
         }
         md.push_str(&format!("\n{json:#}\n"));

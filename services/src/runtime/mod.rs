@@ -8,6 +8,7 @@
 //! their own (timers, reordering, a link thread).
 
 mod source;
+pub mod test_faults;
 mod transform;
 
 pub use source::{run_source, FrameSource};
@@ -134,6 +135,8 @@ pub struct Ctx {
     /// frames it handled (reported when it ends: the zero-copy measurement).
     copied: u64,
     frames: u64,
+    /// A deliberate leak for the soak's tests ([`test_faults`]); `None` in flight.
+    leak: Option<test_faults::Leak>,
 }
 
 impl std::ops::Deref for Ctx {
@@ -175,7 +178,13 @@ impl Ctx {
                 msg: format!("{e:?}"),
             })?;
         let poll = env.cfg.pipeline.wakeup == crate::config::Wakeup::Poll;
+        test_faults::slow_start(stage.name(), || {
+            let _ = heartbeat.notify_with_custom_event_id(EventId::new(
+                geoloc_ipc_types::heartbeat_id(stage, env.replica),
+            ));
+        });
         Ok(Self {
+            leak: test_faults::Leak::from_env(stage.name()),
             env,
             node,
             heartbeat,
@@ -210,6 +219,9 @@ impl Ctx {
     pub fn beat(&mut self) -> Result<(), StageError> {
         if self.last_beat.elapsed() >= Duration::from_millis(200) {
             self.check_db()?;
+            if let Some(l) = self.leak.as_mut() {
+                l.tick();
+            }
             let _ = self.heartbeat.notify_with_custom_event_id(EventId::new(
                 geoloc_ipc_types::heartbeat_id(self.stage, self.replica),
             ));

@@ -33,10 +33,13 @@ pub fn run_source<S: FrameSource>(mut ctx: Ctx) -> Result<(), StageError> {
     let outdir = ctx.out_dir();
     std::fs::create_dir_all(&outdir).map_err(|e| StageError::Io(e.to_string()))?;
     let progress = outdir.join("capture.progress");
-    let start: usize = std::fs::read_to_string(&progress)
+    let start: usize = match std::fs::read_to_string(&progress)
         .ok()
-        .and_then(|s| s.trim().parse().ok())
-        .unwrap_or(0);
+        .and_then(|s| s.trim().parse::<usize>().ok())
+    {
+        Some(i) => i + super::test_faults::skip_on_resume(),
+        None => 0,
+    };
     src.seek(start)?;
     let images = src.total();
     let repeat = ctx.cfg.pipeline.repeat && images.is_some_and(|n| n > 0);
