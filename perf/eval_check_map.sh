@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 #! check-map's co-registration judged as a classifier: every real map pair of ../shared (Caliterra at
-#! its 0.1 m ortho and averaged to 0.5 m, Autzen in both CRSs) unshifted and with the ortho shifted by
+#! its 0.1 m ortho and averaged to 0.5 m, Autzen in both CRSs, and Autzen's ortho over its dense
+#! LiDAR strip) unshifted and with the ortho shifted by
 #! 0.5, 1, 2, 3, 5 and 8 m in four directions ([map] ortho_shift_m); prints one row per case (exit
 #! code, the co-registration finding) and a summary: false alarms on the unshifted pairs, detections
 #! of the >= 3 m shifts.
@@ -14,11 +15,14 @@ trap 'rm -rf "$work"' EXIT
 # name | ortho | surface model | extra [map] line | search area (the perf/areas configs')
 cal='{ min_lat = 30.17065, min_lon = -98.09044, max_lat = 30.17166, max_lon = -98.08889 }'
 autz='{ min_lat = 44.05582, min_lon = -123.07030, max_lat = 44.05798, max_lon = -123.06730 }'
+# Over Autzen's dense 1 m LiDAR strip (its highest returns: roofs, trees and banks resolved).
+strip='{ min_lat = 44.05014, min_lon = -123.07308, max_lat = 44.05131, max_lon = -123.06934 }'
 pairs=(
   "caliterra|$shared/data/caliterra/ortho.tif|$shared/data/caliterra/dsm.tif||$cal"
   "caliterra-0.5m|$shared/data/caliterra/ortho.tif|$shared/data/caliterra/dsm.tif|ortho_resolution_m = 0.5|$cal"
   "autzen-utm|$shared/data/autzen/ortho_0.3m_utm10n.tif|$shared/data/autzen/dsm_1m_utm10n.tif||$autz"
   "autzen-lambert-ft|$shared/data/autzen/ortho_1ft_oregon_lambert.tif|$shared/data/autzen/dsm_1m_utm10n.tif||$autz"
+  "autzen-lidar-strip|$shared/data/autzen/ortho_0.3m_utm10n.tif|$shared/data/autzen/dsm_lidar_strip_1m_utm10n.tif||$strip"
 )
 printf '%-28s %6s %5s %4s  %s\n' pair shift dir exit finding
 fa=0; unshifted=0; det=0; big=0

@@ -327,7 +327,8 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
             let tol = (2.0 * used).max(di.pixel_size_m);
             let sig = c.sigma_m[0].hypot(c.sigma_m[1]);
             let beyond = c.share_beyond(tol);
-            if c.peak < COREG_TRUSTED {
+            let verdict = coreg_verdict(&c, tol);
+            if verdict == CoregVerdict::Weak {
                 r.add(
                     Severity::Warning,
                     "coregistration",
@@ -339,7 +340,7 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
                         c.peak
                     ),
                 );
-            } else if c.at_limit {
+            } else if verdict == CoregVerdict::NotMeasured {
                 r.add(
                     Severity::Warning,
                     "coregistration",
@@ -351,7 +352,7 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
                         c.searched_m
                     ),
                 );
-            } else if e.hypot(n) - 2.0 * sig > tol && beyond >= 0.95 && c.beats_unshifted >= 0.95 {
+            } else if verdict == CoregVerdict::Problem {
                 r.add(
                     Severity::Problem,
                     "coregistration",
@@ -368,14 +369,14 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
                         -n
                     ),
                 );
-            } else if e.hypot(n) > tol {
+            } else if verdict == CoregVerdict::CannotTell {
                 r.add(
                     Severity::Warning,
                     "coregistration",
                     format!(
                         "cannot tell whether the ortho is off the surface model: the estimate {e:.1} m E, \
-                         {n:.1} m N (+-{sig:.1} m over {COREG_DRAWS} draws of the area's tiles) is not 2 sigma \
-                         beyond the tolerance of {tol:.1} m ({:.0} % of the draws beyond it; {:.0} % correlate \
+                         {n:.1} m N (+-{sig:.1} m over {COREG_DRAWS} draws of the area's tiles) is neither 2 sigma \
+                         beyond the tolerance of {tol:.1} m nor within it in 95 % of the draws ({:.0} % of the draws beyond it; {:.0} % correlate \
                          better than no shift; edge \
                          correlation {:.2} there, {:.2} unshifted); declare what you know ([map] \
                          coregistration_sigma_m)",
@@ -410,6 +411,39 @@ pub fn check_map(cfg: &AreaConfig, preview: Option<&Path>) -> Result<MapCheck, B
         r.preview = Some(p.to_path_buf());
     }
     Ok(r)
+}
+
+/// What a co-registration estimate says against the tolerance `tol` (m).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum CoregVerdict {
+    /// The edges correlate too weakly to trust any peak.
+    Weak,
+    /// The peak stayed on the widest search window's edge.
+    NotMeasured,
+    /// More than 2 sigma beyond the tolerance, beyond it in >= 95 % of the draws and better than
+    /// no shift in >= 95 %.
+    Problem,
+    /// Neither significantly beyond the tolerance nor significantly within it: an all-clear would
+    /// claim more than the rasters show.
+    CannotTell,
+    /// Within the tolerance, and so in >= 95 % of the draws.
+    Within,
+}
+
+fn coreg_verdict(c: &Coregistration, tol: f64) -> CoregVerdict {
+    let d = c.shift_m[0].hypot(c.shift_m[1]);
+    let sig = c.sigma_m[0].hypot(c.sigma_m[1]);
+    if c.peak < COREG_TRUSTED {
+        CoregVerdict::Weak
+    } else if c.at_limit {
+        CoregVerdict::NotMeasured
+    } else if d - 2.0 * sig > tol && c.share_beyond(tol) >= 0.95 && c.beats_unshifted >= 0.95 {
+        CoregVerdict::Problem
+    } else if d <= tol && c.share_beyond(tol) <= 0.05 {
+        CoregVerdict::Within
+    } else {
+        CoregVerdict::CannotTell
+    }
 }
 
 fn nodata_shares(r: &mut MapCheck, map: &MapData) {
@@ -558,6 +592,40 @@ mod tests {
         map.texture.x0 += 60.0;
         let c = coregistration(&map).expect("estimate");
         assert!(c.at_limit || c.peak < COREG_TRUSTED, "{c:?}");
+    }
+
+    #[test]
+    fn an_estimate_is_within_the_tolerance_only_by_more_than_two_sigma() {
+        let est = |e: f64, sigma: f64, draws: Vec<[f64; 2]>| Coregistration {
+            shift_m: [e, 0.0],
+            peak: 0.3,
+            at_zero: 0.1,
+            cell_m: 1.0,
+            searched_m: 8.0,
+            at_limit: false,
+            sigma_m: [sigma, 0.0],
+            draws_m: draws,
+            beats_unshifted: 1.0,
+        };
+        // 0.9 m with a 1-sigma of 4.4 m: no all-clear (an 8 m shift of a real pair read so).
+        let spread = vec![[5.0, 0.0], [-4.0, 0.0], [0.5, 0.0], [3.0, 1.0]];
+        assert_eq!(
+            coreg_verdict(&est(0.9, 4.4, spread), 1.0),
+            CoregVerdict::CannotTell
+        );
+        assert_eq!(
+            coreg_verdict(&est(0.2, 0.2, vec![[0.2, 0.1]; 20]), 1.0),
+            CoregVerdict::Within
+        );
+        assert_eq!(
+            coreg_verdict(&est(4.0, 0.5, vec![[4.0, 0.0]; 10]), 1.0),
+            CoregVerdict::Problem
+        );
+        // Beyond by the estimate but not by 2 sigma.
+        assert_eq!(
+            coreg_verdict(&est(2.0, 1.0, vec![[2.0, 0.0]; 10]), 1.0),
+            CoregVerdict::CannotTell
+        );
     }
 
     #[test]
