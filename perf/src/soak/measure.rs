@@ -71,7 +71,8 @@ pub(super) struct StageGrowth {
     /// Processes that contributed a window, and processes seen.
     pub processes_judged: usize,
     pub processes: usize,
-    /// The largest descriptor growth of one process over its window.
+    /// The largest sustained descriptor growth of one process over its window (3 x its smallest
+    /// quarter-to-quarter rise of the floor, as for memory).
     pub fds: i64,
 }
 
@@ -111,7 +112,15 @@ pub(super) fn stage_growth(
         min += (start(q[3]) - start(q[0])) / 3.0 / 60.0;
         g.minutes_judged += span_s / 60.0;
         g.processes_judged += 1;
-        g.fds = g.fds.max(b.fds as i64 - a.fds as i64);
+        // Descriptors the same way: a peer's restart opens its new segments before the old ones
+        // close (+3 for a while), a descriptor leak raises the floor in every quarter.
+        let fd_floor = |p: &[&MemSample]| p.iter().map(|x| x.fds).min().unwrap_or(0) as i64;
+        let fd_rise = (1..4)
+            .map(|k| fd_floor(q[k]) - fd_floor(q[k - 1]))
+            .min()
+            .unwrap_or(0)
+            .max(0);
+        g.fds = g.fds.max(3 * fd_rise);
     }
     g.kb_per_min = if min > 0.0 { kb / min } else { 0.0 };
     g
@@ -201,6 +210,17 @@ mod tests {
             x.anon_kb += 400;
         }
         assert!(stage_growth(&[step], 20.0, 20.0).kb_per_min.abs() < 1.0);
+        // Descriptors: a peer's restart (+3 for a while) is no growth, one more in every quarter is.
+        let mut peer = proc(0.0, 80, 0.0, 0);
+        for x in peer.iter_mut().filter(|x| x.t_ns > 60_000_000_000) {
+            x.fds += 3;
+        }
+        assert_eq!(stage_growth(&[peer], 20.0, 20.0).fds, 0);
+        let mut leak_fd = proc(0.0, 80, 0.0, 0);
+        for x in leak_fd.iter_mut() {
+            x.fds += (x.t_ns / 5_000_000_000) as usize;
+        }
+        assert!(stage_growth(&[leak_fd], 20.0, 20.0).fds > 2);
         // Windows too short are not judged.
         assert_eq!(
             stage_growth(&[proc(0.0, 30, 0.0, 0)], 20.0, 20.0).processes_judged,
