@@ -83,7 +83,15 @@ pub(super) fn stage_growth(
     warmup_s: f64,
     min_window_s: f64,
 ) -> StageGrowth {
-    let floor = |p: &[&MemSample]| p.iter().map(|x| x.anon_kb).min().unwrap_or(0) as f64;
+    // The smallest quarter-to-quarter rise of the quarters' floors (0 if any fell).
+    let rise = |q: &[&[&MemSample]], of: fn(&MemSample) -> i64| -> i64 {
+        let floor = |p: &[&MemSample]| p.iter().map(|x| of(x)).min().unwrap_or(0);
+        (1..4)
+            .map(|k| floor(q[k]) - floor(q[k - 1]))
+            .min()
+            .unwrap_or(0)
+            .max(0)
+    };
     let start = |p: &[&MemSample]| p.first().map(|x| x.t_ns).unwrap_or(0) as f64 / 1e9;
     let mut g = StageGrowth {
         processes: procs.len(),
@@ -104,23 +112,13 @@ pub(super) fn stage_growth(
         let q: Vec<&[&MemSample]> = (0..4)
             .map(|k| &w[k * w.len() / 4..(k + 1) * w.len() / 4])
             .collect();
-        let rise = (1..4)
-            .map(|k| floor(q[k]) - floor(q[k - 1]))
-            .fold(f64::INFINITY, f64::min)
-            .max(0.0);
-        kb += rise;
+        kb += rise(&q, |x| x.anon_kb as i64) as f64;
         min += (start(q[3]) - start(q[0])) / 3.0 / 60.0;
         g.minutes_judged += span_s / 60.0;
         g.processes_judged += 1;
         // Descriptors the same way: a peer's restart opens its new segments before the old ones
         // close (+3 for a while), a descriptor leak raises the floor in every quarter.
-        let fd_floor = |p: &[&MemSample]| p.iter().map(|x| x.fds).min().unwrap_or(0) as i64;
-        let fd_rise = (1..4)
-            .map(|k| fd_floor(q[k]) - fd_floor(q[k - 1]))
-            .min()
-            .unwrap_or(0)
-            .max(0);
-        g.fds = g.fds.max(3 * fd_rise);
+        g.fds = g.fds.max(3 * rise(&q, |x| x.fds as i64));
     }
     g.kb_per_min = if min > 0.0 { kb / min } else { 0.0 };
     g
