@@ -22,16 +22,27 @@ pub(super) fn missing_frames(seen: &[Seen], rate_hz: f64) -> Vec<u64> {
     let mut s: Vec<&Seen> = seen.iter().collect();
     s.sort_by_key(|x| (x.capture_ns, x.epoch, x.seq));
     let mut out = Vec::new();
+    // Frames the clock counted beyond the sequence in the pair before (same launch): a capture
+    // that wakes up behind may send one frame and then number the ones it missed, which the
+    // clock gap before that frame has already counted.
+    let mut clock_ahead = 0u64;
     for w in s.windows(2) {
         let (a, b) = (w[0], w[1]);
         let dt = b.capture_ns.saturating_sub(a.capture_ns) as f64 / 1e9;
         let by_clock = ((dt * rate_hz).round() as i64 - 1).max(0) as u64;
-        let by_seq = if a.epoch == b.epoch {
+        let same_launch = a.epoch == b.epoch;
+        let by_seq = if same_launch {
             b.seq.saturating_sub(a.seq + 1)
         } else {
             0
         };
-        let n = by_clock.max(by_seq);
+        let counted_before = by_seq.saturating_sub(by_clock).min(clock_ahead);
+        let n = by_clock.max(by_seq) - counted_before;
+        clock_ahead = if same_launch {
+            by_clock.saturating_sub(by_seq)
+        } else {
+            0
+        };
         for k in 1..=n {
             out.push(a.capture_ns + (b.capture_ns - a.capture_ns) * k / (n + 1));
         }
@@ -150,6 +161,16 @@ mod tests {
         let m = missing_frames(&v, 2.0);
         assert_eq!(m.len(), 5 + 2 + 3, "{m:?}");
         assert!(m.iter().all(|&t| t > 2_000_000_000 && t < 8_500_000_000));
+        // A capture stopped for 5 s sends one frame when it wakes and then numbers the 9 it
+        // missed: 9 lost (the clock's), not 18.
+        let mut woke: Vec<Seen> = (1..=4).map(|k| seen(0, k, 0.5 * k as f64)).collect();
+        woke.push(seen(0, 5, 7.0));
+        woke.extend((15..=18).map(|k| seen(0, k, 7.0 + 0.5 * (k - 14) as f64 - 0.499)));
+        assert_eq!(missing_frames(&woke, 2.0).len(), 9, "{woke:?}");
+        // Numbers skipped later, away from the clock's gap, still count.
+        let mut later = woke.clone();
+        later.extend((30..=33).map(|k| seen(0, k, 9.5 + 0.5 * (k - 29) as f64)));
+        assert_eq!(missing_frames(&later, 2.0).len(), 9 + 11, "{later:?}");
         // Nothing missing in a steady stream, whatever the order of arrival.
         let mut steady: Vec<Seen> = (1..=20).map(|k| seen(0, k, 0.5 * k as f64)).collect();
         steady.reverse();

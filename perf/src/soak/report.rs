@@ -132,6 +132,38 @@ impl Soak {
             }
         }
         let frames_made = seen.len() + missing.len();
+        // Every frame the camera made, in capture order: a pose (when it arrived, accepted or
+        // not) or a frame lost (with the fault it is counted against), for a look at the losses.
+        let mut frames: Vec<(u64, String)> = poses
+            .iter()
+            .map(|(&(epoch, seq), m)| {
+                let recv = arrived.get(&(epoch, seq)).copied().unwrap_or(0);
+                (
+                    m.header.capture_ns,
+                    format!(
+                        "{:.3},pose,{epoch},{seq},{:.3},{}",
+                        secs(m.header.capture_ns, self.t0_ns),
+                        secs(recv, self.t0_ns),
+                        m.ok
+                    ),
+                )
+            })
+            .collect();
+        for &c in &missing {
+            let fault = faults
+                .iter()
+                .rposition(|f| f.t_ns <= c)
+                .map(|k| format!("{} {}", k + 1, faults[k].kind))
+                .unwrap_or_default();
+            frames.push((c, format!("{:.3},lost,,,,{fault}", secs(c, self.t0_ns))));
+        }
+        frames.sort_by_key(|f| f.0);
+        let mut csv = String::from("capture_s,what,launch,seq,arrived_s,ok_or_fault\n");
+        for (_, l) in &frames {
+            csv.push_str(l);
+            csv.push('\n');
+        }
+        std::fs::write(work.join("frames.csv"), csv)?;
         // Restart times from the launcher's log, labelled with the fault before them.
         let log = self.log.lock().map(|l| l.clone()).unwrap_or_default();
         let mut restarts: BTreeMap<String, Vec<f64>> = BTreeMap::new();

@@ -72,6 +72,14 @@ pub fn run_source<S: FrameSource>(mut ctx: Ctx) -> Result<(), StageError> {
         }
         if ctx.realtime() {
             let due = t0 + period.mul_f64((i - start) as f64);
+            while Instant::now() < due {
+                if crate::ipc::stop_requested(&ctx.node, Duration::from_millis(2)) {
+                    return Ok(());
+                }
+                ctx.beat()?;
+            }
+            // Checked after the wait, just before the frame is taken: a capture stopped while it
+            // waited wakes up behind, and takes the frame of now, not one due seconds ago.
             let now = Instant::now();
             if now > due + max_behind {
                 let at =
@@ -86,13 +94,6 @@ pub fn run_source<S: FrameSource>(mut ctx: Ctx) -> Result<(), StageError> {
                 if total.is_some_and(|t| i >= t) {
                     break;
                 }
-            }
-            let due = t0 + period.mul_f64((i - start) as f64);
-            while Instant::now() < due {
-                if crate::ipc::stop_requested(&ctx.node, Duration::from_millis(2)) {
-                    return Ok(());
-                }
-                ctx.beat()?;
             }
         } else {
             loop {
