@@ -18,7 +18,8 @@ fn geotiffs_in_metres_and_feet_load_back_to_the_same_map() {
         ..SynthParams::default()
     });
     let o = truth.frame.origin;
-    for units in ["m", "ft"] {
+    // Metres; feet across (heights in metres); feet across and up (the band's unit "ft").
+    for units in ["m", "ft", "ft-z"] {
         let (op, dp) = (
             tmp.path().join(format!("o_{units}.tif")),
             tmp.path().join(format!("d_{units}.tif")),

@@ -591,13 +591,16 @@ pub fn load_gdal(
 }
 
 /// Writes an ENU map as two GeoTIFFs in a transverse Mercator CRS centred on the frame origin
-/// (`units` "m" or "ft"), so the GDAL path can be exercised with files of a known truth.
+/// (`units` "m"; "ft": feet across, heights in metres without a unit, the ambiguous case; "ft-z":
+/// heights in feet too, the band's unit type "ft"), so the GDAL path can be exercised with files of
+/// a known truth.
 pub fn write_geotiff(map: &MapData, ortho: &Path, dem: &Path, units: &str) -> Result<(), Error> {
     let o = map.frame.origin;
     let (unit, k) = match units {
-        "ft" => ("ft", 0.3048),
+        "ft" | "ft-z" => ("ft", 0.3048),
         _ => ("m", 1.0),
     };
+    let kz = if units == "ft-z" { k } else { 1.0 };
     let proj = format!(
         "+proj=tmerc +lat_0={} +lon_0={} +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +towgs84=0,0,0 +units={unit} +no_defs",
         o.lat_deg, o.lon_deg
@@ -641,7 +644,12 @@ pub fn write_geotiff(map: &MapData, ortho: &Path, dem: &Path, units: &str) -> Re
     for row in 0..h.height {
         for col in 0..h.width {
             let v = h.at(col, row);
-            data[(h.height - 1 - row) * h.width + col] = if v.is_finite() { v } else { -9999.0 };
+            // Heights in feet for "ft-z", as a US state-plane DSM has them.
+            data[(h.height - 1 - row) * h.width + col] = if v.is_finite() {
+                (f64::from(v) / kz) as f32
+            } else {
+                -9999.0
+            };
         }
     }
     let mut band = ds.rasterband(1).map_err(|e| map_err(dem, e))?;
@@ -650,5 +658,17 @@ pub fn write_geotiff(map: &MapData, ortho: &Path, dem: &Path, units: &str) -> Re
     let mut buf = gdal::raster::Buffer::new((h.width, h.height), data);
     band.write((0, 0), (h.width, h.height), &mut buf)
         .map_err(|e| map_err(dem, e))?;
+    drop(ds);
+    if units == "ft-z" {
+        // The band's unit type where GDAL keeps what a format cannot hold (its PAM side file;
+        // the gdal crate has no setter for it): the loader must read the heights as feet.
+        let mut aux = dem.as_os_str().to_owned();
+        aux.push(".aux.xml");
+        std::fs::write(
+            &aux,
+            "<PAMDataset>\n  <PAMRasterBand band=\"1\">\n    <UnitType>ft</UnitType>\n  </PAMRasterBand>\n</PAMDataset>\n",
+        )
+        .map_err(|e| Error::io(std::path::PathBuf::from(aux), e))?;
+    }
     Ok(())
 }
