@@ -56,9 +56,11 @@ start)
   chmod 600 "$state/munge/munge.key"
   "$MUNGED" --force --socket="$state/munge/munge.sock" --key-file="$state/munge/munge.key" \
     --pid-file="$state/munged.pid" --log-file="$state/munged.log" --seed-file="$state/munge/seed"
+  # Both sockets held while the second is chosen: closed first, the kernel may hand out the same
+  # port twice (slurmctld then "talks with itself" and slurmd cannot bind).
   port="${SLURM_PORT:-$(python3 -c 'import socket
-s=socket.socket(); s.bind(("127.0.0.1",0)); p=s.getsockname()[1]; s.close()
-t=socket.socket(); t.bind(("127.0.0.1",0)); q=t.getsockname()[1]; t.close(); print(p, q)')}"
+s=socket.socket(); s.bind(("127.0.0.1",0)); t=socket.socket(); t.bind(("127.0.0.1",0))
+print(s.getsockname()[1], t.getsockname()[1]); s.close(); t.close()')}"
   read -r ctld_port d_port <<<"$port"
   d_port="${d_port:-$((ctld_port + 1))}"
   host="$(hostname -s)"
