@@ -123,11 +123,15 @@ impl Soak {
         // launch) without a pose, from the first pose to the last, across restarts and relaunches
         // (measure.rs), attributed to the fault before their (interpolated) capture time.
         let missing = missing_frames(&seen, self.args.rate_hz);
+        let fault_of: Vec<Option<usize>> = missing
+            .iter()
+            .map(|&c| faults.iter().rposition(|f| f.t_ns <= c))
+            .collect();
         let mut lost_by_fault = vec![0usize; faults.len()];
         let mut lost_before_faults = 0usize;
-        for &c in &missing {
-            match faults.iter().rposition(|f| f.t_ns <= c) {
-                Some(k) => lost_by_fault[k] += 1,
+        for f in &fault_of {
+            match f {
+                Some(k) => lost_by_fault[*k] += 1,
                 None => lost_before_faults += 1,
             }
         }
@@ -149,10 +153,8 @@ impl Soak {
                 )
             })
             .collect();
-        for &c in &missing {
-            let fault = faults
-                .iter()
-                .rposition(|f| f.t_ns <= c)
+        for (&c, f) in missing.iter().zip(&fault_of) {
+            let fault = f
                 .map(|k| format!("{} {}", k + 1, faults[k].kind))
                 .unwrap_or_default();
             frames.push((c, format!("{:.3},lost,,,,{fault}", secs(c, self.t0_ns))));
