@@ -3,7 +3,9 @@
 
 use geoloc_core::camera::{Camera, Pose};
 use geoloc_core::extractors::local_extractor;
-use geoloc_core::features::{FeatureConfig, GlobalKind, ImageDescriptor, LocalKind};
+use geoloc_core::features::{
+    FeatureConfig, GlobalKind, ImageDescriptor, LocalExtractor, LocalKind,
+};
 use geoloc_core::image::RgbImage;
 use geoloc_core::onnx::{EffnetDescriptor, OnnxExtractor};
 use geoloc_core::render::{render, RenderOptions};
@@ -100,6 +102,72 @@ fn onnx_extractors_and_contract() {
         .err()
         .expect("refused");
     assert!(e.to_string().contains("cannot load"), "{e}");
+}
+
+/// XFeat cut at its dense maps with its detection in Rust gives the whole model's features: on real
+/// photos (prepared at 640 x 480 and, resized for the network, at 800 x 600) and on a render, every
+/// keypoint kept, in order but for exact near-ties, with its score and descriptor.
+#[test]
+fn xfeat_cut_at_its_dense_maps_gives_the_whole_models_features() {
+    let Some(shared) = require_shared() else {
+        return;
+    };
+    let model = shared.join("models/xfeat_k2048.onnx");
+    let exec = Default::default();
+    let mut cut = OnnxExtractor::new(&model, LocalKind::Xfeat, 2048, 1, &exec).expect("cut");
+    assert!(cut.is_derived(), "the shipped XFeat model is derived");
+    let mut whole = OnnxExtractor::whole(&model, LocalKind::Xfeat, 2048, 1, &exec).expect("whole");
+    assert!(!whole.is_derived());
+    let photos = shared.join("data/caliterra/queries/images");
+    let mut images = Vec::new();
+    for name in ["IMG_9356.jpg", "IMG_9366.jpg"] {
+        let img = RgbImage::read(&photos.join(name)).expect("photo");
+        images.push(img.resized(640, 480).expect("resize"));
+        images.push(img.resized(800, 600).expect("resize"));
+    }
+    images.push(view());
+    for (i, img) in images.iter().enumerate() {
+        // Half the frame masked out: the kept keypoints are the same after the mask too.
+        let mask: Vec<bool> = (0..img.width * img.height)
+            .map(|p| p % img.width < img.width / 2)
+            .collect();
+        for m in [None, Some(mask.as_slice())] {
+            let a = whole.extract(img.view(), m).expect("whole");
+            let b = cut.extract(img.view(), m).expect("cut");
+            let what = format!(
+                "image {i} ({}x{}), mask {}",
+                img.width,
+                img.height,
+                m.is_some()
+            );
+            assert!(a.keypoints.len() > 200, "{what}: {}", a.keypoints.len());
+            assert_eq!(a.keypoints.len(), b.keypoints.len(), "{what}");
+            let (mut ra, mut rb) = (Vec::new(), Vec::new());
+            let mut swapped = 0;
+            for (j, (ka, sa)) in a.keypoints.iter().zip(&a.scores).enumerate() {
+                // Row order may differ between equal scores (1e-6 apart at most).
+                let k = if b.keypoints[j] == *ka {
+                    j
+                } else {
+                    swapped += 1;
+                    let k = b.keypoints.iter().position(|kb| kb == ka);
+                    let k = k.unwrap_or_else(|| panic!("{what}: keypoint {ka:?} missing"));
+                    assert!((b.scores[k] - sa).abs() < 1e-6, "{what}: {ka:?} not a tie");
+                    k
+                };
+                assert!((b.scores[k] - sa).abs() < 1e-6, "{what}: score of {ka:?}");
+                a.descriptors.row_f32(j, &mut ra);
+                b.descriptors.row_f32(k, &mut rb);
+                let worst = ra
+                    .iter()
+                    .zip(&rb)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0f32, f32::max);
+                assert!(worst < 1e-5, "{what}: descriptor of {ka:?} off by {worst}");
+            }
+            assert!(swapped <= 4, "{what}: {swapped} rows out of order");
+        }
+    }
 }
 
 #[test]

@@ -26,4 +26,5 @@ pub mod queryset;
 pub mod report;
 pub mod stats;
 pub mod vlad;
+pub mod xfeat;
 pub mod xmp;

@@ -138,6 +138,18 @@ pub(crate) fn open_session(
     inputs: &[&str],
     outputs: &[&str],
 ) -> Result<Session, Error> {
+    open_session_of(path, None, threads, exec, inputs, outputs)
+}
+
+/// [`open_session`] of the model `path`, or of `model` (bytes derived from it) when given.
+fn open_session_of(
+    path: &Path,
+    model: Option<&[u8]>,
+    threads: usize,
+    exec: &Execution,
+    inputs: &[&str],
+    outputs: &[&str],
+) -> Result<Session, Error> {
     if !path.exists() {
         return Err(model_err(path, "file does not exist"));
     }
@@ -184,7 +196,10 @@ pub(crate) fn open_session(
                 })
             }
         })
-        .and_then(|mut b| b.commit_from_file(path))
+        .and_then(|mut b| match model {
+            Some(bytes) => b.commit_from_memory(bytes),
+            None => b.commit_from_file(path),
+        })
         .map_err(|e| model_err(path, format!("ONNX Runtime cannot load it: {e}")))?;
     let have_in: Vec<String> = session
         .inputs()
@@ -239,10 +254,23 @@ pub struct OnnxExtractor {
     kind: LocalKind,
     path: PathBuf,
     max_keypoints: usize,
+    /// XFeat cut at its dense maps, its detection done in Rust ([`crate::xfeat`]); `None`: the
+    /// model runs whole.
+    dense: Option<Dense>,
+}
+
+/// The outputs of a derived XFeat model and the detection that follows them.
+struct Dense {
+    heatmap: String,
+    reliability: String,
+    descriptors: String,
+    detection: crate::xfeat::Detection,
 }
 
 impl OnnxExtractor {
-    /// Loads and checks the model.
+    /// Loads and checks the model. An XFeat model of the exported shape runs cut at its dense
+    /// maps, with its detection in Rust ([`crate::xfeat`]: the same keypoints, scores and
+    /// descriptors, a third less time); any other runs whole.
     pub fn new(
         path: &Path,
         kind: LocalKind,
@@ -250,23 +278,117 @@ impl OnnxExtractor {
         threads: usize,
         exec: &Execution,
     ) -> Result<Self, Error> {
+        Self::open(path, kind, max_keypoints, threads, exec, true)
+    }
+
+    /// [`Self::new`], the model always run whole (the reference the derived model is checked
+    /// against).
+    pub fn whole(
+        path: &Path,
+        kind: LocalKind,
+        max_keypoints: usize,
+        threads: usize,
+        exec: &Execution,
+    ) -> Result<Self, Error> {
+        Self::open(path, kind, max_keypoints, threads, exec, false)
+    }
+
+    fn open(
+        path: &Path,
+        kind: LocalKind,
+        max_keypoints: usize,
+        threads: usize,
+        exec: &Execution,
+        derive: bool,
+    ) -> Result<Self, Error> {
         if !matches!(kind, LocalKind::Xfeat | LocalKind::Aliked) {
             return Err(Error::Backend(format!("{kind:?} is not an ONNX extractor")));
         }
-        let session = open_session(
+        let whole = |dense| -> Result<Self, Error> {
+            let session = open_session(
+                path,
+                threads,
+                exec,
+                &["image"],
+                &["keypoints", "scores", "descriptors"],
+            )?;
+            Ok(Self {
+                session,
+                kind,
+                path: path.to_path_buf(),
+                max_keypoints,
+                dense,
+            })
+        };
+        if !(derive && kind == LocalKind::Xfeat && path.exists()) {
+            return whole(None);
+        }
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let d = match crate::xfeat::derive(&bytes) {
+            Ok(d) => d,
+            Err(why) => {
+                tracing::info!(
+                    "{}: runs whole (its detection is not the exported XFeat's: {why})",
+                    path.display()
+                );
+                return whole(None);
+            }
+        };
+        // The whole model's contract is checked on the file itself, then the cut one opened.
+        whole(None)?;
+        let session = open_session_of(
             path,
+            Some(&d.model),
             threads,
             exec,
             &["image"],
-            &["keypoints", "scores", "descriptors"],
+            &[&d.heatmap, &d.reliability, &d.descriptors],
         )?;
+        tracing::debug!(
+            "{}: cut at its dense maps, detection in Rust ({:?})",
+            path.display(),
+            d.detection
+        );
         Ok(Self {
             session,
             kind,
             path: path.to_path_buf(),
             max_keypoints,
+            dense: Some(Dense {
+                heatmap: d.heatmap,
+                reliability: d.reliability,
+                descriptors: d.descriptors,
+                detection: d.detection,
+            }),
         })
     }
+
+    /// Whether the model runs cut at its dense maps (XFeat's detection in Rust).
+    pub fn is_derived(&self) -> bool {
+        self.dense.is_some()
+    }
+}
+
+/// A keypoint `(x, y)` of the extractor's input, in the pixels of an image it was resized from by
+/// `(sx, sy)`, if `mask` keeps it.
+fn kept_keypoint(
+    (x, y): (f32, f32),
+    (sx, sy): (f32, f32),
+    img: RgbView<'_>,
+    mask: Option<&[bool]>,
+) -> Option<[f32; 2]> {
+    let x = (x + 0.5) / sx - 0.5;
+    let y = (y + 0.5) / sy - 0.5;
+    if let Some(m) = mask {
+        let (xi, yi) = (x.round() as isize, y.round() as isize);
+        if xi < 0 || yi < 0 || xi as usize >= img.width || yi as usize >= img.height {
+            return None;
+        }
+        if !m[yi as usize * img.width + xi as usize] {
+            return None;
+        }
+    }
+    Some([x, y])
 }
 
 impl LocalExtractor for OnnxExtractor {
@@ -274,7 +396,7 @@ impl LocalExtractor for OnnxExtractor {
         // Both extractors need H and W multiples of 32.
         let w32 = ((img.width as f64 / 32.0).round() as usize).max(1) * 32;
         let h32 = ((img.height as f64 / 32.0).round() as usize).max(1) * 32;
-        let (sx, sy) = (
+        let scale = (
             w32 as f32 / img.width as f32,
             h32 as f32 / img.height as f32,
         );
@@ -293,41 +415,78 @@ impl LocalExtractor for OnnxExtractor {
             .session
             .run(ort::inputs!["image" => input])
             .map_err(|e| model_err(&self.path, e))?;
-        let (ks, kp) = outputs["keypoints"]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| model_err(&self.path, e))?;
-        let (_, sc) = outputs["scores"]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| model_err(&self.path, e))?;
-        let (ds, de) = outputs["descriptors"]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| model_err(&self.path, e))?;
+        let tensor = |name: &str| {
+            outputs[name]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| model_err(&self.path, e))
+        };
+        let expect_dim = self.kind.encoding().1;
+        let (mut keypoints, mut scores, mut desc) = (Vec::new(), Vec::new(), Vec::new());
+        if let Some(dense) = &self.dense {
+            let (hs, heat) = tensor(&dense.heatmap)?;
+            let (rs, rel) = tensor(&dense.reliability)?;
+            let (ds, dmap) = tensor(&dense.descriptors)?;
+            let (h8, w8) = (h32 / 8, w32 / 8);
+            let fits = hs[..] == [1, 1, h32 as i64, w32 as i64]
+                && rs[..] == [1, 1, h8 as i64, w8 as i64]
+                && ds[..] == [1, expect_dim as i64, h8 as i64, w8 as i64];
+            if !fits {
+                return Err(model_err(
+                    &self.path,
+                    format!("the cut model's maps do not fit: heatmap {hs:?}, reliability {rs:?}, descriptors {ds:?} for a {w32}x{h32} image"),
+                ));
+            }
+            let peaks = dense.detection.peaks(
+                crate::xfeat::Map {
+                    data: heat,
+                    w: w32,
+                    h: h32,
+                },
+                crate::xfeat::Map {
+                    data: rel,
+                    w: w8,
+                    h: h8,
+                },
+            );
+            for p in peaks {
+                let Some(k) = kept_keypoint((p.x as f32, p.y as f32), scale, img, mask) else {
+                    continue;
+                };
+                keypoints.push(k);
+                scores.push(p.score);
+                crate::xfeat::descriptor(dmap, expect_dim, (w8, h8), (w32, h32), p, &mut desc);
+                if keypoints.len() >= self.max_keypoints {
+                    break;
+                }
+            }
+            return Ok(LocalFeatures {
+                keypoints,
+                scores,
+                descriptors: Descriptors::Float {
+                    dim: expect_dim,
+                    data: desc.into(),
+                },
+            });
+        }
+        let (ks, kp) = tensor("keypoints")?;
+        let (_, sc) = tensor("scores")?;
+        let (ds, de) = tensor("descriptors")?;
         let n = sc.len();
         let dim = *ds.last().unwrap_or(&0) as usize;
-        let expect_dim = self.kind.encoding().1;
         if ks.len() != 2 || kp.len() != 2 * n || dim != expect_dim || de.len() != n * dim {
             return Err(model_err(
                 &self.path,
                 format!("outputs do not fit the contract: keypoints {ks:?}, {n} scores, descriptors {ds:?} (want dim {expect_dim})"),
             ));
         }
-        let (mut keypoints, mut scores, mut desc) = (Vec::new(), Vec::new(), Vec::new());
         for i in 0..n {
             if sc[i] <= 0.0 {
                 continue; // XFeat padding rows
             }
-            let x = (kp[2 * i] + 0.5) / sx - 0.5;
-            let y = (kp[2 * i + 1] + 0.5) / sy - 0.5;
-            if let Some(m) = mask {
-                let (xi, yi) = (x.round() as isize, y.round() as isize);
-                if xi < 0 || yi < 0 || xi as usize >= img.width || yi as usize >= img.height {
-                    continue;
-                }
-                if !m[yi as usize * img.width + xi as usize] {
-                    continue;
-                }
-            }
-            keypoints.push([x, y]);
+            let Some(k) = kept_keypoint((kp[2 * i], kp[2 * i + 1]), scale, img, mask) else {
+                continue;
+            };
+            keypoints.push(k);
             scores.push(sc[i]);
             desc.extend_from_slice(&de[i * dim..(i + 1) * dim]);
             if keypoints.len() >= self.max_keypoints {
