@@ -248,6 +248,15 @@ fn nchw(img: RgbView<'_>) -> Vec<f32> {
     out
 }
 
+/// One [0, 1] plane of an RGB image's channel mean, as XFeat's first op (ReduceMean over the
+/// channels) computes it from the planes of [`nchw`]: XFeat reads a gray image the same.
+fn gray_plane(img: RgbView<'_>) -> Vec<f32> {
+    img.data
+        .chunks_exact(3)
+        .map(|px| (px[0] as f32 / 255.0 + px[1] as f32 / 255.0 + px[2] as f32 / 255.0) / 3.0)
+        .collect()
+}
+
 /// XFeat or ALIKED through ONNX Runtime.
 pub struct OnnxExtractor {
     session: Session,
@@ -408,8 +417,13 @@ impl LocalExtractor for OnnxExtractor {
             resized = img.resized(w32, h32)?;
             resized.view()
         };
-        let data = nchw(src);
-        let input = TensorRef::from_array_view(([1usize, 3, h32, w32], data.as_slice()))
+        // The cut XFeat takes the channel mean its whole model would compute first.
+        let (data, channels) = if self.dense.is_some() {
+            (gray_plane(src), 1)
+        } else {
+            (nchw(src), 3)
+        };
+        let input = TensorRef::from_array_view(([1usize, channels, h32, w32], data.as_slice()))
             .map_err(|e| model_err(&self.path, e))?;
         let outputs = self
             .session
