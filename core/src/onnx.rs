@@ -343,8 +343,9 @@ impl OnnxExtractor {
                 return whole(None);
             }
         };
-        // The whole model's contract is checked on the file itself, then the cut one opened.
-        whole(None)?;
+        // `derive` found the contract's three outputs in the graph; the cut session checks the
+        // input, and each extraction the maps' shapes (no second session, nor a second TensorRT
+        // engine, for the whole model).
         let session = open_session_of(
             path,
             Some(&d.model),
