@@ -313,7 +313,7 @@ impl OnnxExtractor {
         if !matches!(kind, LocalKind::Xfeat | LocalKind::Aliked) {
             return Err(Error::Backend(format!("{kind:?} is not an ONNX extractor")));
         }
-        let whole = |dense| -> Result<Self, Error> {
+        let whole = || -> Result<Self, Error> {
             let session = open_session(
                 path,
                 threads,
@@ -326,11 +326,11 @@ impl OnnxExtractor {
                 kind,
                 path: path.to_path_buf(),
                 max_keypoints,
-                dense,
+                dense: None,
             })
         };
         if !(derive && kind == LocalKind::Xfeat && path.exists()) {
-            return whole(None);
+            return whole();
         }
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let d = match crate::xfeat::derive(&bytes) {
@@ -340,7 +340,7 @@ impl OnnxExtractor {
                     "{}: runs whole (its detection is not the exported XFeat's: {why})",
                     path.display()
                 );
-                return whole(None);
+                return whole();
             }
         };
         // `derive` found the contract's three outputs in the graph; the cut session checks the
