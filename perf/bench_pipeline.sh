@@ -16,11 +16,14 @@ db=$(realpath "$1"); qs=$(realpath "$2"); models=${3:-}; threads=${4:-1}
 ep=${EP:-cpu}; replicas=${REPLICAS:-1}; encode_replicas=${ENCODE_REPLICAS:-1}; mode=${MODE:-fast}
 bin=${GEOLOC:-$(dirname "$(realpath "$0")")/../target/release/geoloc}
 case "$bin" in */debug/*) echo "warning: $bin is a dev-profile build (this workspace at opt-level 1): time the release build" >&2 ;; esac
-# The launcher runs the stage binaries beside geoloc: `cargo build -p geoloc` alone leaves them as they were.
+# The launcher runs the stage binaries beside geoloc, and `cargo build -p geoloc` alone leaves them as they
+# were: this workspace's own build is brought up to date, both; another build (GEOLOC=) must have them.
+if [ -z "${GEOLOC:-}" ]; then
+  (cd "$(dirname "$(realpath "$0")")/.." && CARGO_TARGET_DIR=target cargo build --release -q -p geoloc -p geoloc-services)
+fi
 for stage in capture global-encode retrieve local-match pnp sink; do
-  s="$(dirname "$bin")/geoloc-$stage"
-  if [ ! -x "$s" ] || [ "$s" -ot "$bin" ]; then
-    echo "error: $s is missing or older than $bin: build both (cargo build --release -p geoloc -p geoloc-services)" >&2
+  if [ ! -x "$(dirname "$bin")/geoloc-$stage" ]; then
+    echo "error: $(dirname "$bin")/geoloc-$stage is missing: build it with geoloc (cargo build --release -p geoloc -p geoloc-services)" >&2
     exit 2
   fi
 done
