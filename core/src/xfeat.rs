@@ -390,26 +390,18 @@ mod tests {
             threshold: 0.05,
             top_k: 10,
         };
-        let p = d.peaks(
-            Map { data: &heat, w, h },
-            Map {
-                data: &rel,
-                w: 2,
-                h: 2,
-            },
-        );
+        let heat = Map { data: &heat, w, h };
+        let rel = Map {
+            data: &rel,
+            w: 2,
+            h: 2,
+        };
+        let p = d.peaks(heat, rel);
         let at: Vec<(usize, usize)> = p.iter().map(|p| (p.x, p.y)).collect();
         assert_eq!(at, vec![(5, 5), (3, 12)]);
         assert!(p[0].score > p[1].score);
         let one = Detection { top_k: 1, ..d };
-        let p1 = one.peaks(
-            Map { data: &heat, w, h },
-            Map {
-                data: &rel,
-                w: 2,
-                h: 2,
-            },
-        );
+        let p1 = one.peaks(heat, rel);
         assert_eq!(p1.len(), 1);
         assert_eq!((p1[0].x, p1[0].y), (5, 5));
     }
